@@ -1,0 +1,321 @@
+"""The typed configuration: pydantic v2 models of the YAML file, loading and ``--set`` overrides.
+
+Every user-facing field has units in its name and a description.  Unknown keys are errors
+(``extra="forbid"``).  Defaults are the physical task of DESIGN §1, so an empty YAML file is the
+default MuJoCo run.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from peghole_cli.errors import ConfigError
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=False, validate_assignment=True)
+
+
+Vec3 = tuple[float, float, float]
+Vec7 = tuple[float, float, float, float, float, float, float]
+Vec6 = tuple[float, float, float, float, float, float]
+
+
+# ============================================================================ backends
+
+
+class Perturbation(Section):
+    """Deliberate plant/model mismatch, to emulate identification and calibration error."""
+
+    enabled: bool = Field(False, description="Apply the perturbations below to the simulated plant.")
+    link_mass_rel: float = Field(0.0, ge=0.0, le=0.5, description="Relative std of link-mass errors (plant vs model).")
+    friction_rel: float = Field(0.0, ge=0.0, le=1.0, description="Relative std of Gaz friction-parameter errors.")
+    camera_mount_mm: float = Field(0.0, ge=0.0, le=20.0, description="Std of the camera-mount translation error [mm].")
+    camera_mount_deg: float = Field(0.0, ge=0.0, le=5.0, description="Std of the camera-mount rotation error [deg].")
+    load_mass_kg: float = Field(0.0, ge=-1.0, le=1.0, description="Mass added to the load (gripper+peg) in the plant [kg].")
+
+
+class MujocoBackendConfig(Section):
+    kind: Literal["mujoco"] = "mujoco"
+    timestep_s: float = Field(0.001, gt=0.0, le=0.001, description="Physics time step [s]; the 1 ms control period is an integer number of steps.")
+    velocity_gain_Nm_s_per_rad: Vec7 = Field(
+        (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0),
+        description="Gains of the emulated internal joint-velocity loop of the Panda [N m s/rad].",
+    )
+    perturbation: Perturbation = Field(default_factory=Perturbation, description="Plant/model mismatch.")
+    render_gl: Literal["egl", "osmesa", "glfw"] = Field("egl", description="MuJoCo OpenGL backend for offscreen rendering (MUJOCO_GL).")
+
+
+class PybulletBackendConfig(Section):
+    kind: Literal["pybullet"] = "pybullet"
+    timestep_s: float = Field(0.001, gt=0.0, le=0.001, description="Physics time step [s].")
+    perturbation: Perturbation = Field(default_factory=Perturbation, description="Plant/model mismatch.")
+
+
+class LibfrankaStubConfig(Section):
+    kind: Literal["libfranka_stub"] = "libfranka_stub"
+    robot_ip: str = Field("172.16.0.2", description="Address of the Panda's control box (FCI).")
+    camera_serial: str | None = Field(None, description="Serial number of the D435 to open; the first one found if unset.")
+
+
+class ReplayBackendConfig(Section):
+    kind: Literal["replay"] = "replay"
+    recording: str = Field("", description="Path of the MCAP recording to serve.")
+    atol: float = Field(0.0, ge=0.0, description="Absolute tolerance when comparing replayed commands with recorded ones (0 = bit-exact).")
+
+
+BackendConfig = Annotated[
+    MujocoBackendConfig | PybulletBackendConfig | LibfrankaStubConfig | ReplayBackendConfig,
+    Field(discriminator="kind"),
+]
+
+
+# ============================================================================ world
+
+
+class WorkpieceConfig(Section):
+    length_m: float = Field(0.25, gt=0.05, lt=0.6, description="Sheet size along its x axis [m].")
+    width_m: float = Field(0.16, gt=0.05, lt=0.4, description="Sheet size along its y axis [m].")
+    thickness_m: float = Field(0.002, gt=0.0005, lt=0.01, description="Sheet thickness [m].")
+    n_holes: int = Field(4, ge=1, le=8, description="Number of holes.")
+    hole_diameter_m: float = Field(0.0124, gt=0.002, lt=0.05, description="Hole diameter [m].")
+    speckle_radius_px: float = Field(2.0, gt=0.5, lt=10.0, description="Mean speckle radius in the image at the scan stand-off [px].")
+    speckle_coverage: float = Field(0.5, gt=0.1, lt=0.9, description="Fraction of the surface covered by black speckles.")
+    texture_px: int = Field(4096, ge=512, le=16384, description="Speckle texture resolution along the sheet length [px].")
+
+
+class PegConfig(Section):
+    diameter_m: float = Field(0.0122, gt=0.002, lt=0.05, description="Peg diameter [m].")
+    length_m: float = Field(0.030, gt=0.005, lt=0.2, description="Cylindrical part δ of the peg (paper Fig. 2) [m].")
+    chamfer_m: float = Field(0.001, ge=0.0, lt=0.005, description="45° tip chamfer [m].")
+    mass_kg: float = Field(0.05, gt=0.0, lt=2.0, description="Peg mass [m].")
+
+
+class PlacementConfig(Section):
+    nominal_xyz_m: Vec3 = Field((0.55, 0.0, 0.0), description="Nominal workpiece position in the base frame (on the table) [m].")
+    nominal_yaw_deg: float = Field(0.0, description="Nominal workpiece yaw [deg].")
+    uncertainty_xy_m: float = Field(0.04, ge=0.0, le=0.2, description="True position is nominal ± this in x and y [m].")
+    uncertainty_yaw_deg: float = Field(15.0, ge=0.0, le=90.0, description="True yaw is nominal ± this [deg].")
+
+
+class TargetConfig(Section):
+    pattern: Literal["checkerboard", "charuco"] = Field("checkerboard", description="Calibration target type.")
+    rows: int = Field(7, ge=3, le=30, description="Inner corners along the target's y axis.")
+    cols: int = Field(10, ge=3, le=30, description="Inner corners along the target's x axis.")
+    square_m: float = Field(0.012, gt=0.002, lt=0.1, description="Square size [m].")
+    xyz_m: Vec3 = Field((0.55, 0.0, 0.001), description="Where the target is laid on the table in the base frame [m].")
+
+
+class SceneConfig(Section):
+    seed: int = Field(0, description="Seed of the simulated placement, speckle and noise; the same seed gives the same world.")
+    table_height_m: float = Field(0.0, description="Table top height in the base frame [m].")
+    workpiece: WorkpieceConfig = Field(default_factory=WorkpieceConfig, description="The speckled sheet.")
+    peg: PegConfig = Field(default_factory=PegConfig, description="The peg held in the gripper.")
+    placement: PlacementConfig = Field(default_factory=PlacementConfig, description="Where the workpiece lies.")
+    target: TargetConfig = Field(default_factory=TargetConfig, description="Planar calibration target.")
+
+
+class CameraConfig(Section):
+    width_px: int = Field(1280, ge=64, le=4096, description="Image width [px].")
+    height_px: int = Field(720, ge=48, le=4096, description="Image height [px].")
+    fx_px: float = Field(640.0, gt=10.0, description="Focal length x [px].")
+    fy_px: float = Field(640.0, gt=10.0, description="Focal length y [px].")
+    baseline_m: float = Field(0.050, gt=0.005, lt=0.5, description="Stereo baseline, left (master) to right [m].")
+    noise_sigma_gl: float = Field(2.0, ge=0.0, le=20.0, description="Gaussian sensor noise [grey levels].")
+    exposure: float = Field(1.0, gt=0.05, lt=5.0, description="Relative exposure (gain on the rendered radiance).")
+    mount_xyz_m: Vec3 = Field((0.05, 0.0, 0.03), description="Nominal position of the left imager in the flange frame [m].")
+    mount_rpy_deg: Vec3 = Field((0.0, 0.0, -90.0), description="Nominal orientation (roll, pitch, yaw) of the left imager's optical frame in the flange frame [deg].")
+
+
+class RobotConfig(Section):
+    q_home_rad: Vec7 = Field(
+        (0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398),
+        description="Start/home joint configuration [rad].",
+    )
+    load_mass_kg: float = Field(0.9, gt=0.0, lt=3.0, description="Gripper + camera support + peg mass on the flange [kg].")
+    load_com_m: Vec3 = Field((0.0, 0.0, 0.06), description="Centre of mass of the load in the flange frame [m].")
+
+
+# ============================================================================ stages
+
+
+class CalibrateConfig(Section):
+    n_views: int = Field(30, ge=3, le=200, description="Robot poses viewing the target (Zhang's method, paper: 30).")
+    stand_off_m: float = Field(0.30, gt=0.1, lt=1.0, description="Distance camera-target [m].")
+    max_tilt_deg: float = Field(30.0, ge=0.0, le=60.0, description="Largest view tilt relative to the target normal [deg].")
+
+
+class ScanConfig(Section):
+    n_views: int = Field(4, ge=2, le=32, description="Viewpoints on the semi-sphere over the nominal workpiece.")
+    stand_off_m: float = Field(0.30, gt=0.1, lt=1.0, description="Camera distance from the nominal workpiece centre [m].")
+    min_overlap: float = Field(0.5, ge=0.0, le=1.0, description="Least overlap of contiguous views.")
+    settle_s: float = Field(0.2, ge=0.0, le=5.0, description="Time to wait still before each capture [s].")
+
+
+class DetectConfig(Section):
+    model: str = Field("builtin", description="ONNX detector file, or 'builtin' for the shipped model.")
+    score_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="Operating score threshold.")
+    nms_iou: float = Field(0.45, gt=0.0, lt=1.0, description="IoU of non-maximum suppression.")
+
+
+class ReconstructConfig(Section):
+    grid_step_px: int = Field(5, ge=1, le=50, description="DIC grid pitch on the left image [px].")
+    subset_px: int = Field(21, ge=7, le=101, description="DIC subset size [px] (odd).")
+    shape: Literal["affine", "quadratic"] = Field("affine", description="Subset shape function.")
+    min_zncc: float = Field(0.9, gt=0.0, lt=1.0, description="Points below this ZNCC are invalid.")
+
+
+class LocalizeConfig(Section):
+    target_hole: int | Literal["best"] = Field("best", description="Hole to insert into: an index, or 'best' (best-conditioned).")
+    annulus_m: tuple[float, float] = Field((0.009, 0.018), description="Inner/outer radius of the surface annulus for the hole axis fit [m].")
+
+
+class ApproachConfig(Section):
+    delta1_m: float = Field(0.03, gt=0.0, lt=0.3, description="Δ1: height of P1 above the hole along its axis [m].")
+    k_alignment: float = Field(1.0, gt=0.0, description="k of eq. (8).")
+    K_position: Vec3 = Field((150.0, 150.0, 150.0), description="K of eq. (8) (diagonal).")
+    duration_s: float = Field(4.0, gt=0.1, lt=60.0, description="Duration of the trajectory to P1 [s].")
+
+
+class InsertConfig(Section):
+    delta2_m: float = Field(0.035, gt=0.0, lt=0.2, description="Δ2: depth of P2 below the hole along -a_h [m] (δ plus a further push).")
+    duration_s: float = Field(8.0, gt=0.1, lt=120.0, description="Duration of the quintic trajectory P1 → P2 [s].")
+    K_o: Vec7 = Field((10, 10, 10, 10, 15, 15, 15), description="Observer gains K_o of eq. (10) (diagonal).")
+    K_p: Vec6 = Field((45, 45, 150, 0.15, 0.15, 0.15), description="Admittance stiffness K_p of eq. (13) (diagonal).")
+    D_p: Vec6 = Field((500, 500, 1000, 25, 25, 25), description="Admittance damping D_p of eq. (13) (diagonal).")
+    M_p: Vec6 = Field((10, 10, 10, 0.5, 0.5, 0.5), description="Admittance inertia M_p of eq. (13) (diagonal).")
+    Lambda: Vec6 = Field((150, 150, 150, 20, 20, 20), description="Λ of eq. (15) (diagonal).")
+    dead_zone_force_N: float = Field(3.0, ge=0.0, description="Force dead zone (threshold subtracted above it) [N].")
+    dead_zone_moment_Nm: float = Field(1.0, ge=0.0, description="Moment dead zone (threshold subtracted above it) [N m].")
+    lowpass_cutoff_Hz: float = Field(20.0, gt=0.0, lt=500.0, description="Cut-off of the low-pass filter on the estimated wrench [Hz].")
+    max_force_N: float = Field(40.0, gt=0.0, description="Reflex: stop the insertion above this estimated force [N].")
+    max_moment_Nm: float = Field(4.0, gt=0.0, description="Reflex: stop the insertion above this estimated moment [N m].")
+
+
+class RecordingConfig(Section):
+    enabled: bool = Field(True, description="Write RUN_DIR/recording.mcap.")
+    chunk_size_bytes: int = Field(4 * 1024 * 1024, ge=1024, description="MCAP chunk size [bytes].")
+
+
+class Config(Section):
+    """The whole configuration of a run."""
+
+    backend: BackendConfig = Field(default_factory=MujocoBackendConfig, description="Which backend runs the pipeline.")
+    scene: SceneConfig = Field(default_factory=SceneConfig, description="The simulated world (ignored on hardware but for its nominal placement).")
+    camera: CameraConfig = Field(default_factory=CameraConfig, description="Stereo camera model and mount.")
+    robot: RobotConfig = Field(default_factory=RobotConfig, description="Robot description and load.")
+    calibrate: CalibrateConfig = Field(default_factory=CalibrateConfig, description="Stage calibrate.")
+    scan: ScanConfig = Field(default_factory=ScanConfig, description="Stage scan.")
+    detect: DetectConfig = Field(default_factory=DetectConfig, description="Stage detect.")
+    reconstruct: ReconstructConfig = Field(default_factory=ReconstructConfig, description="Stage reconstruct.")
+    localize: LocalizeConfig = Field(default_factory=LocalizeConfig, description="Stage localize.")
+    approach: ApproachConfig = Field(default_factory=ApproachConfig, description="Stage approach.")
+    insert: InsertConfig = Field(default_factory=InsertConfig, description="Stage insert.")
+    recording: RecordingConfig = Field(default_factory=RecordingConfig, description="MCAP recording.")
+
+    def section(self, name: str) -> Any:
+        return getattr(self, name)
+
+    def section_json(self, name: str) -> str:
+        """Canonical JSON of one section (sorted keys), used in stage keys."""
+        return json.dumps(getattr(self, name).model_dump(mode="json"), sort_keys=True)
+
+
+# ============================================================================ loading
+
+
+def _set_path(data: dict, dotted: str, value: Any, origin: str) -> None:
+    parts = dotted.split(".")
+    if not all(parts):
+        raise ConfigError(f"{origin}: bad key path {dotted!r}")
+    node = data
+    for i, part in enumerate(parts[:-1]):
+        child = node.get(part)
+        if child is None:
+            child = node[part] = {}
+        elif not isinstance(child, dict):
+            where = ".".join(parts[: i + 1])
+            raise ConfigError(f"{origin}: {where} is a value, not a section; cannot set {dotted}")
+        node = child
+    node[parts[-1]] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"a.b=3"`` → ``("a.b", 3)``; the value is parsed as a YAML scalar/flow value."""
+    if "=" not in text:
+        raise ConfigError(f"--set {text!r}: expected KEY.PATH=VALUE")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--set {key}: the value {raw!r} is not valid YAML ({exc.problem})") from None
+    return key, value
+
+
+def _format_validation_error(exc: ValidationError, origin: str) -> str:
+    lines = []
+    for err in exc.errors():
+        loc = [str(p) for p in err["loc"]]
+        # Drop the discriminated-union tag pydantic inserts ("backend.mujoco.x" -> "backend.x").
+        if len(loc) >= 2 and loc[0] == "backend" and loc[1] in {"mujoco", "pybullet", "libfranka_stub", "replay"}:
+            loc = [loc[0], *loc[2:]]
+        path = ".".join(loc) or "(top level)"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key"
+        inp = err.get("input")
+        if err["type"] not in {"extra_forbidden", "missing"} and not isinstance(inp, dict):
+            msg += f" (got {inp!r})"
+        lines.append(f"{origin}: {path}: {msg}")
+    return "\n".join(lines)
+
+
+def load_config(path: str | Path | None, overrides: tuple[str, ...] | list[str] = ()) -> Config:
+    """Load a YAML config, apply ``--set`` overrides, validate. Raises `ConfigError`."""
+    data: dict = {}
+    origin = "<defaults>"
+    if path is not None:
+        p = Path(path)
+        origin = str(p)
+        if not p.exists():
+            raise ConfigError(f"{p}: config file not found")
+        if p.is_dir():
+            raise ConfigError(f"{p}: is a directory, not a config file")
+        try:
+            text = p.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise ConfigError(f"{p}: cannot read ({exc})") from None
+        try:
+            loaded = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            mark = getattr(exc, "problem_mark", None)
+            where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+            problem = getattr(exc, "problem", None) or str(exc)
+            raise ConfigError(f"{p}: malformed YAML{where}: {problem}") from None
+        if loaded is None:
+            loaded = {}
+        if not isinstance(loaded, dict):
+            raise ConfigError(f"{p}: the top level must be a mapping of sections, got {type(loaded).__name__}")
+        data = loaded
+    for ov in overrides:
+        key, value = parse_override(ov)
+        _set_path(data, key, value, "--set")
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        src = origin if not overrides else f"{origin} (with --set {' '.join(overrides)})"
+        raise ConfigError(_format_validation_error(exc, src)) from None
+
+
+def dump_config(cfg: Config) -> str:
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+
+
+def config_schema() -> dict:
+    return Config.model_json_schema()
