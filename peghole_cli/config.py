@@ -94,6 +94,7 @@ class PegConfig(Section):
     length_m: float = Field(0.030, gt=0.005, lt=0.2, description="Cylindrical part δ of the peg (paper Fig. 2) [m].")
     chamfer_m: float = Field(0.001, ge=0.0, lt=0.005, description="45° tip chamfer [m].")
     mass_kg: float = Field(0.05, gt=0.0, lt=2.0, description="Peg mass [m].")
+    grasp_depth_m: float = Field(0.015, gt=0.0, lt=0.05, description="Length of the peg held between the closed fingers, above the cylindrical part δ [m].")
 
 
 class PlacementConfig(Section):
@@ -128,8 +129,8 @@ class CameraConfig(Section):
     baseline_m: float = Field(0.050, gt=0.005, lt=0.5, description="Stereo baseline, left (master) to right [m].")
     noise_sigma_gl: float = Field(2.0, ge=0.0, le=20.0, description="Gaussian sensor noise [grey levels].")
     exposure: float = Field(1.0, gt=0.05, lt=5.0, description="Relative exposure (gain on the rendered radiance).")
-    mount_xyz_m: Vec3 = Field((0.05, 0.0, 0.03), description="Nominal position of the left imager in the flange frame [m].")
-    mount_rpy_deg: Vec3 = Field((0.0, 0.0, -90.0), description="Nominal orientation (roll, pitch, yaw) of the left imager's optical frame in the flange frame [deg].")
+    mount_xyz_m: Vec3 = Field((0.035355, -0.035355, 0.07), description="Nominal position of the left imager in the flange frame [m] (beside the hand, 50 mm off the peg axis across the finger direction, lens 70 mm below the flange so fingers and peg stay out of view).")
+    mount_rpy_deg: Vec3 = Field((0.0, 0.0, 45.0), description="Nominal orientation (roll, pitch, yaw; URDF fixed-axis XYZ) of the left imager's optical frame in the flange frame [deg]; default: looking along the peg (flange z), baseline along the finger direction.")
 
 
 class RobotConfig(Section):
@@ -139,6 +140,7 @@ class RobotConfig(Section):
     )
     load_mass_kg: float = Field(0.9, gt=0.0, lt=3.0, description="Gripper + camera support + peg mass on the flange [kg].")
     load_com_m: Vec3 = Field((0.0, 0.0, 0.06), description="Centre of mass of the load in the flange frame [m].")
+    load_inertia_kgm2: Vec3 = Field((0.004, 0.004, 0.002), description="Principal barycentric inertia of the load along the flange axes (Ixx, Iyy, Izz) [kg m^2].")
 
 
 # ============================================================================ stages

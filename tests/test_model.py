@@ -1,0 +1,97 @@
+"""PandaModel (pinocchio) against MuJoCo loading the same description, and against itself."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from peghole_cli.config import Config
+from peghole_cli.control.model import PandaModel
+from peghole_cli.scene.tool import nominal_T_flange_pegtip
+
+
+@pytest.fixture(scope="module")
+def model() -> PandaModel:
+    return PandaModel.from_config(Config())
+
+
+@pytest.fixture(scope="module")
+def mj(model):
+    mujoco = pytest.importorskip("mujoco")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = mujoco.MjSpec.from_string(model.urdf).compile()
+    return mujoco, m, mujoco.MjData(m)
+
+
+def _random_q(model, rng):
+    return rng.uniform(model.q_min_rad, model.q_max_rad)
+
+
+def test_dynamics_match_mujoco_on_same_description(model, mj):
+    mujoco, m, d = mj
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        q, dq = _random_q(model, rng), rng.normal(size=7)
+        d.qpos[:], d.qvel[:] = q, 0.0
+        mujoco.mj_forward(m, d)
+        M = np.zeros((7, 7))
+        mujoco.mj_fullM(m, d, M)
+        np.testing.assert_allclose(model.mass_matrix(q), M, atol=1e-10)
+        np.testing.assert_allclose(model.gravity(q), d.qfrc_bias, atol=1e-10)
+        d.qvel[:] = dq
+        mujoco.mj_forward(m, d)
+        c = model.gravity(q) + model.coriolis_matrix(q, dq) @ dq
+        np.testing.assert_allclose(c, d.qfrc_bias, atol=1e-10)
+
+
+def test_fk_flange_matches_mujoco_link8(model, mj):
+    mujoco, m, d = mj
+    bid = m.body("panda_link8").id
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        q = _random_q(model, rng)
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        T = model.fk_flange(q)
+        np.testing.assert_allclose(T[:3, 3], d.xpos[bid], atol=1e-12)
+        np.testing.assert_allclose(T[:3, :3], d.xmat[bid].reshape(3, 3), atol=1e-12)
+
+
+def test_gaz_load_is_in_the_model(model):
+    total = model.dynamics.mass_kg.sum() + model.dynamics.load_mass_kg
+    masses = [model.model.inertias[i].mass for i in range(1, 8)]
+    assert sum(masses) == pytest.approx(total)
+
+
+def test_jacobian_of_pegtip_matches_finite_differences(model):
+    rng = np.random.default_rng(3)
+    T_fp = nominal_T_flange_pegtip(Config().scene.peg)
+    q = _random_q(model, rng)
+    J = model.jacobian(q, T_fp)
+    h = 1e-6
+    for j in range(7):
+        dq = np.zeros(7)
+        dq[j] = h
+        Tp, Tm = model.fk(q + dq, T_fp), model.fk(q - dq, T_fp)
+        np.testing.assert_allclose((Tp[:3, 3] - Tm[:3, 3]) / (2 * h), J[:3, j], atol=1e-6)
+        dR = Tp[:3, :3] @ Tm[:3, :3].T
+        w = np.array([dR[2, 1] - dR[1, 2], dR[0, 2] - dR[2, 0], dR[1, 0] - dR[0, 1]]) / 2
+        np.testing.assert_allclose(w / (2 * h), J[3:, j], atol=1e-6)
+
+
+def test_coriolis_skew_property(model):
+    """dM/dt - 2C is skew-symmetric (equivalently dM/dt = C + C^T), used by eq. (10)."""
+    rng = np.random.default_rng(4)
+    q, dq, h = _random_q(model, rng), rng.normal(size=7), 1e-6
+    dM = (model.mass_matrix(q + h * dq) - model.mass_matrix(q - h * dq)) / (2 * h)
+    C = model.coriolis_matrix(q, dq)
+    np.testing.assert_allclose(dM, C + C.T, atol=1e-6)
+
+
+def test_friction_zero_at_rest_and_dissipative(model):
+    np.testing.assert_allclose(model.friction(np.zeros(7)), 0.0, atol=1e-15)
+    assert np.all(model.friction(np.full(7, 1.0)) > 0)
+    assert np.all(model.friction(np.full(7, -1.0)) < 0)
