@@ -1,0 +1,1 @@
+"""The libfranka_stub backend (see backend.py)."""

@@ -1,0 +1,1 @@
+"""The mujoco backend (see backend.py)."""

@@ -1,0 +1,1 @@
+"""The pybullet backend (see backend.py)."""

@@ -1,0 +1,1 @@
+"""The replay backend (see backend.py)."""

@@ -1,0 +1,1 @@
+"""The CLI's subcommands, one module per group of verbs (imported lazily by cli.py)."""

@@ -1,0 +1,55 @@
+"""``peghole backends`` and ``peghole config show|schema``."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+from peghole_cli.commands.common import config_options, load
+
+
+@click.command("backends")
+def backends_cmd():
+    """List the backends and whether their dependencies are installed."""
+    import backends
+
+    rows = []
+    for entry, missing, implemented in backends.status():
+        if missing:
+            state = f"missing {', '.join(missing)} (pip install 'peghole[{entry.extra}]')"
+        elif not implemented:
+            state = "not implemented yet"
+        else:
+            state = "ok"
+        rows.append((entry.name, state, entry.description))
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows)
+    for name, state, desc in rows:
+        click.echo(f"{name:<{w0}}  {state:<{w1}}  {desc}")
+    return 0
+
+
+@click.group("config")
+def config_group():
+    """Show the resolved config or its JSON schema."""
+
+
+@config_group.command("show")
+@config_options
+def config_show(config_path, overrides):
+    """Print the resolved config (file + --set overrides + defaults) as YAML."""
+    from peghole_cli.config import dump_config
+
+    _, cfg = load(config_path, overrides)
+    click.echo(dump_config(cfg), nl=False)
+    return 0
+
+
+@config_group.command("schema")
+def config_schema_cmd():
+    """Print the JSON schema of the config."""
+    from peghole_cli.config import config_schema
+
+    click.echo(json.dumps(config_schema(), indent=2))
+    return 0

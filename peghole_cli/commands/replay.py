@@ -1,0 +1,28 @@
+"""``peghole replay RECORDING``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+
+@click.command("replay")
+@click.argument("recording", type=click.Path(path_type=Path))
+@click.option("--run-dir", type=click.Path(path_type=Path), default=None,
+              help="Where the re-executed run is written (default: a fresh folder under runs/).")
+@click.option("--atol", type=float, default=0.0, show_default=True,
+              help="Tolerance for commands when replaying on another platform (0 = bit-exact).")
+@click.option("--info", is_flag=True, help="Only list what the recording holds (works on a cut file).")
+def replay_cmd(recording, run_dir, atol, info):
+    """Re-execute a recorded run against its recording and report the first divergence."""
+    from peghole_cli.recording.inspect import describe
+
+    if info:
+        click.echo(describe(recording))
+        return 0
+    from peghole_cli.errors import StageNotImplemented
+
+    describe(recording)  # validates the file: a broken recording is a clear error (exit 2)
+    raise StageNotImplemented("deterministic re-execution (the replay backend) is not implemented "
+                              "in this version yet; `peghole replay --info` lists a recording")

@@ -1,0 +1,57 @@
+"""The stage verbs: ``run``, ``scan``, ``reconstruct``, ``insert``."""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from peghole_cli.commands.common import load, stage_options
+from peghole_cli.pipeline.graph import STAGE_NAMES, VERBS
+
+
+def _verb(name: str, help_: str):
+    @click.command(name=name, help=help_)
+    @stage_options
+    def command(config_path, overrides, run_dir, force, from_stage, only):
+        from peghole_cli.errors import UserError
+        from peghole_cli.pipeline.session import (
+            Invocation,
+            default_run_dir,
+            execute,
+            print_summary,
+            resume_command,
+        )
+
+        for opt, value in (("--from", from_stage), ("--only", only)):
+            if value is not None and value not in STAGE_NAMES:
+                raise UserError(f"{opt} {value}: unknown stage; stages: {', '.join(STAGE_NAMES)}")
+        if only is not None and only not in VERBS[name]:
+            raise UserError(f"--only {only}: not a stage of `peghole {name}` "
+                            f"({', '.join(VERBS[name])})")
+        path, cfg = load(config_path, overrides)
+        inv = Invocation(verb=name, targets=VERBS[name], config=cfg, config_path=path,
+                         run_dir=run_dir or default_run_dir(path), overrides=tuple(overrides),
+                         force=force, from_stage=from_stage, only=only)
+        try:
+            result = execute(inv)
+        except BaseException as exc:
+            if not isinstance(exc, UserError) or "not implemented" not in str(exc):
+                print(f"resume with: {resume_command(inv)}", file=sys.stderr)
+            raise
+        print_summary(result)
+        if result.task_failed:
+            print(f"resume with: {resume_command(inv)} --force", file=sys.stderr)
+            return 1
+        return 0
+
+    return command
+
+
+run_cmd = _verb("run", "Run the whole pipeline: " + " → ".join(VERBS["run"]) + ".")
+scan_cmd = _verb("scan", "Calibrate the stereo camera and the hand-eye transform, then scan the "
+                         "workpiece (stages calibrate, scan).")
+reconstruct_cmd = _verb("reconstruct", "Detect the holes, reconstruct the surface by stereo "
+                                       "3D-DIC and localize the holes (detect, reconstruct, localize).")
+insert_cmd = _verb("insert", "Approach the target hole and insert the peg under admittance "
+                             "control (approach, insert).")

@@ -1,0 +1,154 @@
+"""One invocation of a stage verb: config → run directory → recording → runner → summary."""
+
+from __future__ import annotations
+
+import os
+import platform
+import shlex
+import subprocess
+import sys
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+
+from peghole_cli.config import Config, dump_config
+from peghole_cli.pipeline.runner import Runner, RunResult
+from peghole_cli.recording import codec
+from peghole_cli.recording.mcap_io import RecordingWriter
+
+RECORDING = "recording.mcap"
+_VERSIONED = ("numpy", "scipy", "mujoco", "pin", "pybullet", "opencv-python-headless",
+              "onnxruntime", "mcap", "numba", "pydantic")
+
+
+@dataclass
+class Invocation:
+    verb: str
+    targets: tuple[str, ...]
+    config: Config
+    config_path: Path | None
+    run_dir: Path
+    overrides: tuple[str, ...] = ()
+    force: bool = False
+    from_stage: str | None = None
+    only: str | None = None
+
+
+def default_run_dir(config_path: Path | None) -> Path:
+    name = config_path.stem if config_path is not None else "default"
+    return Path("runs") / name
+
+
+def resume_command(inv: Invocation) -> str:
+    args = ["peghole", inv.verb]
+    if inv.config_path is not None:
+        args += ["-c", str(inv.config_path)]
+    args += ["--run-dir", str(inv.run_dir)]
+    for ov in inv.overrides:
+        args += ["--set", ov]
+    if inv.only:
+        args += ["--only", inv.only]
+    return shlex.join(args)
+
+
+def library_versions() -> dict[str, str]:
+    out = {"python": platform.python_version(), "platform": platform.platform(),
+           "machine": platform.machine()}
+    for dist in ("peghole", *_VERSIONED):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "absent"
+    return out
+
+
+def git_revision() -> str:
+    here = Path(__file__).resolve().parents[2]
+    try:
+        rev = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=5, check=False)
+        return rev.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _keep_previous_recording(run_dir: Path) -> None:
+    """A new invocation records afresh; earlier recordings move to history/ (nothing is lost)."""
+    for name in (RECORDING, RECORDING + ".partial"):
+        p = run_dir / name
+        if p.exists():
+            hist = run_dir / "history"
+            hist.mkdir(exist_ok=True)
+            k = len(list(hist.glob("recording-*.mcap*")))
+            suffix = ".mcap.partial" if name.endswith(".partial") else ".mcap"
+            os.replace(p, hist / f"recording-{k:03d}{suffix}")
+
+
+def execute(inv: Invocation, backend_factory=None) -> RunResult:
+    """Run the invocation's stages; the recording is finalised even when a stage fails."""
+    from backends import create_backend
+    from peghole_cli.recording.recorder import RecordingBackend
+
+    inv.run_dir.mkdir(parents=True, exist_ok=True)
+    (inv.run_dir / "config.yaml").write_text(dump_config(inv.config))
+    factory = backend_factory or create_backend
+    writer: RecordingWriter | None = None
+    if inv.config.recording.enabled:
+        _keep_previous_recording(inv.run_dir)
+        writer = RecordingWriter(inv.run_dir / (RECORDING + ".partial"),
+                                 chunk_size=inv.config.recording.chunk_size_bytes)
+        writer.metadata("peghole", {
+            "config": dump_config(inv.config),
+            "verb": inv.verb,
+            "targets": ",".join(inv.targets),
+            "git_revision": git_revision(),
+            **{f"version.{k}": v for k, v in library_versions().items()},
+        })
+    clock = {"t": 0}
+
+    def open_backend(config):
+        backend = factory(config)
+        if writer is None:
+            return backend
+        wrapped = RecordingBackend(backend, writer)
+        clock["backend"] = wrapped
+        return wrapped
+
+    def now() -> int:
+        b = clock.get("backend")
+        return b.clock.time_ns if b is not None else 0
+
+    def on_event(event: dict) -> None:
+        if writer is not None:
+            writer.write("/pipeline/stage", codec.to_jsonable(event), now())
+
+    def on_record(topic: str, message: dict) -> None:
+        if writer is not None:
+            writer.write(topic, codec.to_jsonable(message), now())
+
+    runner = Runner(inv.config, inv.run_dir, backend_factory=open_backend,
+                    resume_command=resume_command(inv), events=on_event, record=on_record)
+    try:
+        return runner.run(inv.targets, force=inv.force, from_stage=inv.from_stage, only=inv.only)
+    finally:
+        try:
+            runner.close()
+        finally:
+            if writer is not None:
+                writer.close()
+                os.replace(inv.run_dir / (RECORDING + ".partial"), inv.run_dir / RECORDING)
+
+
+def print_summary(result: RunResult, stream=sys.stdout) -> None:
+    rows = [("stage", "action", "time [s]", "key metrics")]
+    for o in result.outcomes:
+        from peghole_cli.pipeline.runner import _short_metrics
+
+        rows.append((o.name, o.action, f"{o.duration_s:.1f}", _short_metrics(o.metrics, 5)))
+    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    for r in rows:
+        print(f"{r[0]:<{widths[0]}}  {r[1]:<{widths[1]}}  {r[2]:>{widths[2]}}  {r[3]}", file=stream)
+    if result.task_failed:
+        print("result: the task FAILED", file=stream)
+    else:
+        print(f"result: done ({result.run_dir})", file=stream)

@@ -1,0 +1,158 @@
+"""A Backend wrapper that writes everything crossing the backend boundary to a recording.
+
+Per control period: the `RobotState` handed to the controller and the command it returned.  Per
+capture: both images (PNG in foxglove.CompressedImage) and the flange pose as a /tf message.
+Once: the device calibration and, in simulation, the ground truth (again whenever the
+calibration target moves).  Time stamps are robot/sim time, never the wall clock.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from peghole_cli.interfaces import (
+    BackendBase,
+    ControlCallback,
+    ControlException,
+    JointVelocities,
+    RobotState,
+    StereoCalibration,
+    StereoFrame,
+)
+from peghole_cli.recording import codec
+from peghole_cli.recording.mcap_io import RecordingWriter
+
+
+class _Clock:
+    """Robot time of the last message that crossed the boundary."""
+
+    def __init__(self) -> None:
+        self.time_ns = 0
+
+
+class RecordingRobot:
+    def __init__(self, inner, writer: RecordingWriter, clock: _Clock):
+        self._inner = inner
+        self._w = writer
+        self._clock = clock
+
+    def _state(self, s: RobotState, source: str) -> None:
+        self._clock.time_ns = int(s.time_ns)
+        self._w.write("/robot/state", codec.encode_state(s, source), s.time_ns)
+
+    def _event(self, event: str, reason: str = "", message: str = "") -> None:
+        t = self._clock.time_ns
+        self._w.write("/robot/event", {"time_ns": t, "event": event, "reason": reason,
+                                       "message": message}, t)
+
+    def read_once(self) -> RobotState:
+        s = self._inner.read_once()
+        self._state(s, "read_once")
+        return s
+
+    def control_joint_velocities(self, callback: ControlCallback) -> RobotState:
+        def recorded(state: RobotState, period_s: float) -> JointVelocities:
+            self._state(state, "control")
+            cmd = callback(state, period_s)
+            self._w.write("/robot/command", codec.encode_command(state.time_ns, cmd),
+                          state.time_ns)
+            return cmd
+
+        self._event("motion_start")
+        try:
+            final = self._inner.control_joint_velocities(recorded)
+        except ControlException as exc:
+            self._event("control_exception", exc.reason, exc.message)
+            raise
+        self._clock.time_ns = int(final.time_ns)
+        self._event("motion_end")
+        return final
+
+    def stop(self) -> None:
+        self._inner.stop()
+        self._event("stop")
+
+    def automatic_error_recovery(self) -> None:
+        self._inner.automatic_error_recovery()
+        self._event("error_recovery")
+
+    def __getattr__(self, name: str):  # backend-specific extras (sim helpers) pass through
+        return getattr(self._inner, name)
+
+
+class RecordingCamera:
+    def __init__(self, inner, writer: RecordingWriter, clock: _Clock, robot):
+        self._inner = inner
+        self._w = writer
+        self._clock = clock
+        self._robot = robot
+        self._calibration_written = False
+
+    def device_calibration(self) -> StereoCalibration:
+        cal = self._inner.device_calibration()
+        if not self._calibration_written:
+            self._calibration_written = True
+            t = self._clock.time_ns
+            self._w.write("/camera/device_calibration", codec.encode_stereo_calibration(cal), t)
+            K_r = cal.right.K
+            P_right = np.hstack([K_r, (K_r @ cal.right_from_left.t_to_from_m)[:, None]])
+            self._w.write("/camera/left/calibration",
+                          codec.foxglove_calibration(cal.left, t, "camera_left"), t)
+            self._w.write("/camera/right/calibration",
+                          codec.foxglove_calibration(cal.right, t, "camera_right", P_right), t)
+        return cal
+
+    def capture(self) -> StereoFrame:
+        frame = self._inner.capture()
+        t = int(frame.time_ns)
+        self._clock.time_ns = max(self._clock.time_ns, t)
+        for name, msg in codec.encode_frame(frame).items():
+            self._w.write(name, msg, t)
+        return frame
+
+    def __getattr__(self, name: str):
+        return getattr(self._inner, name)
+
+
+class RecordingBackend(BackendBase):
+    """Wraps ``inner`` so that its traffic is written to ``writer``."""
+
+    def __init__(self, inner, writer: RecordingWriter):
+        self.inner = inner
+        self.name = inner.name
+        self.writer = writer
+        self.clock = _Clock()
+        self._robot = RecordingRobot(inner.robot, writer, self.clock)
+        self._camera = RecordingCamera(inner.camera, writer, self.clock, self._robot)
+        self._write_ground_truth()
+
+    @property
+    def robot(self):
+        return self._robot
+
+    @property
+    def camera(self):
+        return self._camera
+
+    def _write_ground_truth(self) -> None:
+        gt = self.inner.ground_truth()
+        if gt is not None:
+            t = self.clock.time_ns
+            self.writer.write("/ground_truth", codec.encode_ground_truth(gt), t)
+
+    def ground_truth(self):
+        return self.inner.ground_truth()
+
+    def place_calibration_target(self, present: bool) -> None:
+        self.inner.place_calibration_target(present)
+        t = self.clock.time_ns
+        self.writer.write("/robot/event", {"time_ns": t, "event": "calibration_target",
+                                           "reason": "present" if present else "absent",
+                                           "message": ""}, t)
+        self._write_ground_truth()
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)

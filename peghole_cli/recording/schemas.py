@@ -1,0 +1,174 @@
+"""Topic and schema table of a peghole recording (DESIGN §6).
+
+Messages are JSON (MCAP message encoding ``json``, schema encoding ``jsonschema``).  Images,
+camera calibration and transforms use Foxglove's well-known schemas so that Foxglove opens a
+recording as it is; peghole's own types are ``peghole.*``.  Binary fields are base64 strings, as
+Foxglove's JSON encoding expects.  Floats are written with Python's shortest round-trip repr, so
+a float64 read back is bit-identical.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+_TIME = {
+    "type": "object",
+    "title": "time",
+    "properties": {"sec": {"type": "integer", "minimum": 0},
+                   "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}},
+}
+_NUMS = {"type": "array", "items": {"type": "number"}}
+_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+
+FOXGLOVE_COMPRESSED_IMAGE = {
+    "title": "foxglove.CompressedImage",
+    "description": "A compressed image",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "data": {"type": "string", "contentEncoding": "base64"},
+        "format": {"type": "string"},
+    },
+}
+
+FOXGLOVE_RAW_IMAGE = {
+    "title": "foxglove.RawImage",
+    "description": "A raw image",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "width": {"type": "integer", "minimum": 0},
+        "height": {"type": "integer", "minimum": 0},
+        "encoding": {"type": "string"},
+        "step": {"type": "integer", "minimum": 0},
+        "data": {"type": "string", "contentEncoding": "base64"},
+    },
+}
+
+FOXGLOVE_CAMERA_CALIBRATION = {
+    "title": "foxglove.CameraCalibration",
+    "description": "Camera calibration parameters",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "width": {"type": "integer", "minimum": 0},
+        "height": {"type": "integer", "minimum": 0},
+        "distortion_model": {"type": "string"},
+        "D": _NUMS,
+        "K": {**_NUMS, "minItems": 9, "maxItems": 9},
+        "R": {**_NUMS, "minItems": 9, "maxItems": 9},
+        "P": {**_NUMS, "minItems": 12, "maxItems": 12},
+    },
+}
+
+FOXGLOVE_FRAME_TRANSFORM = {
+    "title": "foxglove.FrameTransform",
+    "description": "A transform between two reference frames in 3D space",
+    "type": "object",
+    "properties": {
+        "timestamp": _TIME,
+        "parent_frame_id": {"type": "string"},
+        "child_frame_id": {"type": "string"},
+        "translation": _VEC3,
+        "rotation": _QUAT,
+    },
+}
+
+ROBOT_STATE = {
+    "title": "peghole.RobotState",
+    "description": "libfranka-0.9-shaped robot state; O_T_EE is column-major (16), as libfranka.",
+    "type": "object",
+    "properties": {
+        "time_ns": {"type": "integer"},
+        "source": {"type": "string", "enum": ["control", "read_once"]},
+        "q": _NUMS, "dq": _NUMS, "tau_J": _NUMS, "dq_d": _NUMS, "O_T_EE": _NUMS,
+        "robot_mode": {"type": "string"},
+    },
+}
+
+JOINT_VELOCITY_COMMAND = {
+    "title": "peghole.JointVelocityCommand",
+    "type": "object",
+    "properties": {"time_ns": {"type": "integer"}, "dq": _NUMS,
+                   "motion_finished": {"type": "boolean"}},
+}
+
+ROBOT_EVENT = {
+    "title": "peghole.RobotEvent",
+    "description": "motion_start / motion_end / control_exception / stop / error_recovery",
+    "type": "object",
+    "properties": {"time_ns": {"type": "integer"}, "event": {"type": "string"},
+                   "reason": {"type": "string"}, "message": {"type": "string"}},
+}
+
+STEREO_CALIBRATION = {
+    "title": "peghole.StereoCalibration",
+    "description": "Device (nominal) calibration of the IR pair, exact float64 values.",
+    "type": "object",
+    "properties": {"left": {"type": "object"}, "right": {"type": "object"},
+                   "R_right_left": _NUMS, "t_right_left_m": _NUMS},
+}
+
+STAGE_EVENT = {
+    "title": "peghole.StageEvent",
+    "type": "object",
+    "properties": {
+        "event": {"type": "string", "enum": ["start", "end", "skip", "fail"]},
+        "stage": {"type": "string"}, "key": {"type": "string"},
+        "outputs": {"type": "object", "additionalProperties": {"type": "string"}},
+        "metrics": {"type": "object"}, "error": {"type": "string"},
+    },
+}
+
+GROUND_TRUTH = {
+    "title": "peghole.GroundTruth",
+    "description": "Simulator ground truth (metrics only). Matrices are row-major 4x4 (16).",
+    "type": "object",
+    "properties": {
+        "T_base_workpiece": _NUMS,
+        "holes": {"type": "array", "items": {"type": "object"}},
+        "T_flange_camera": _NUMS, "T_flange_pegtip": _NUMS,
+        "T_base_target": {"anyOf": [_NUMS, {"type": "null"}]},
+        "extras": {"type": "object"},
+    },
+}
+
+GENERIC = {"title": "peghole.Json", "type": "object"}
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    schema: dict
+
+    @property
+    def schema_name(self) -> str:
+        return self.schema["title"]
+
+
+TOPICS: dict[str, Topic] = {
+    t.name: t
+    for t in (
+        Topic("/robot/state", ROBOT_STATE),
+        Topic("/robot/command", JOINT_VELOCITY_COMMAND),
+        Topic("/robot/event", ROBOT_EVENT),
+        Topic("/camera/left/image", FOXGLOVE_COMPRESSED_IMAGE),
+        Topic("/camera/right/image", FOXGLOVE_COMPRESSED_IMAGE),
+        Topic("/camera/left/calibration", FOXGLOVE_CAMERA_CALIBRATION),
+        Topic("/camera/right/calibration", FOXGLOVE_CAMERA_CALIBRATION),
+        Topic("/camera/device_calibration", STEREO_CALIBRATION),
+        Topic("/tf", FOXGLOVE_FRAME_TRANSFORM),
+        Topic("/pipeline/stage", STAGE_EVENT),
+        Topic("/ground_truth", GROUND_TRUTH),
+        Topic("/sim/contact_wrench", GENERIC),
+    )
+}
+
+
+def topic(name: str) -> Topic:
+    """The registered topic, or a generic JSON topic for extensions (e.g. ``/log/...``)."""
+    return TOPICS.get(name) or Topic(name, GENERIC)

@@ -1,0 +1,63 @@
+"""libfranka 0.9.2 limit check and the rate limiter."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from peghole_cli.control.limits import JointLimitChecker, RateLimiter, panda_limits
+from peghole_cli.interfaces import ControlException
+
+LIM = panda_limits()
+
+
+def test_limits_match_the_reference():
+    assert LIM.velocity_rad_s[0] == 2.175 and LIM.velocity_rad_s[6] == 2.61
+    assert LIM.acceleration_rad_s2[1] == 7.5 and LIM.jerk_rad_s3[6] == 10000
+
+
+def test_velocity_over_limit_raises():
+    c = JointLimitChecker()
+    c.reset(np.full(7, 2.17))
+    c._ddq_last = np.zeros(7)
+    dq = np.full(7, 2.17)
+    dq[0] = 2.2
+    with pytest.raises(ControlException) as exc:
+        c.check(dq)
+    assert exc.value.reason in {"joint_velocity_limits_violation",
+                                "joint_motion_generator_acceleration_discontinuity",
+                                "joint_motion_generator_jerk_discontinuity"}
+
+
+def test_velocity_step_from_rest_raises_acceleration_or_jerk():
+    c = JointLimitChecker()
+    with pytest.raises(ControlException, match="discontinuity"):
+        c.check(np.array([0.1, 0, 0, 0, 0, 0, 0]))
+
+
+def test_tiny_smooth_command_passes():
+    c = JointLimitChecker()
+    c.check(np.full(7, 1e-6))
+
+
+def test_nan_command_raises():
+    with pytest.raises(ControlException, match="invalid_command"):
+        JointLimitChecker().check(np.full(7, np.nan))
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.floats(-10, 10), min_size=7, max_size=7), st.integers(1, 400))
+def test_rate_limited_commands_always_pass_the_check(target, hold):
+    r, c = RateLimiter(), JointLimitChecker()
+    for i in range(600):
+        goal = np.array(target) if i < hold else np.zeros(7)
+        c.check(r(goal))
+    assert np.all(np.abs(r.dq_last) <= LIM.velocity_rad_s)
+
+
+def test_rate_limiter_converges_to_a_feasible_target():
+    r = RateLimiter()
+    goal = np.full(7, 0.5)
+    for _ in range(2000):
+        out = r(goal)
+    assert np.allclose(out, goal, atol=1e-6)
