@@ -87,6 +87,10 @@ class WorkpieceConfig(Section):
     speckle_radius_px: float = Field(2.0, gt=0.5, lt=10.0, description="Mean speckle radius in the image at the scan stand-off [px].")
     speckle_coverage: float = Field(0.5, gt=0.1, lt=0.9, description="Fraction of the surface covered by black speckles.")
     texture_px: int = Field(4096, ge=512, le=16384, description="Speckle texture resolution along the sheet length [px].")
+    base_height_m: float = Field(0.05, gt=0.0, lt=0.3, description="Height of the flat region's top surface above the table; the sheet stands on its bent-down end flanges [m].")
+    flat_length_m: float = Field(0.10, gt=0.03, lt=0.5, description="Length of the flat region (developed) [m].")
+    bend_radius_m: float = Field(0.12, gt=0.03, lt=1.0, description="Radius of the cylindrical bend between the flat and the tilted region [m].")
+    bend_angle_deg: float = Field(30.0, ge=0.0, le=60.0, description="Bend angle: tilt of the last flat region [deg].")
 
 
 class PegConfig(Section):
@@ -109,7 +113,8 @@ class TargetConfig(Section):
     rows: int = Field(7, ge=3, le=30, description="Inner corners along the target's y axis.")
     cols: int = Field(10, ge=3, le=30, description="Inner corners along the target's x axis.")
     square_m: float = Field(0.012, gt=0.002, lt=0.1, description="Square size [m].")
-    xyz_m: Vec3 = Field((0.55, 0.0, 0.001), description="Where the target is laid on the table in the base frame [m].")
+    xyz_m: Vec3 = Field((0.50, -0.30, 0.003), description="Centre of the target's printed face when placed, in the base frame [m] (default: on the table beside the workpiece, clear of its placement uncertainty).")
+    yaw_deg: float = Field(0.0, description="Yaw of the placed target about the base z axis [deg].")
 
 
 class SceneConfig(Section):
