@@ -13,8 +13,9 @@ maps coordinates in frame b to frame a.
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable, Protocol, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -23,7 +24,7 @@ CONTROL_PERIOD_S = 1e-3
 CONTROL_PERIOD_NS = 1_000_000
 
 
-class RobotMode(str, enum.Enum):
+class RobotMode(enum.StrEnum):
     """libfranka's ``franka::RobotMode``."""
 
     OTHER = "other"
@@ -67,7 +68,7 @@ class JointVelocities:
     motion_finished: bool = False
 
     @staticmethod
-    def finished(dq: np.ndarray) -> "JointVelocities":
+    def finished(dq: np.ndarray) -> JointVelocities:
         return JointVelocities(np.asarray(dq, dtype=float), motion_finished=True)
 
 
@@ -271,7 +272,7 @@ class Backend(Protocol):
 
     def close(self) -> None: ...
 
-    def __enter__(self) -> "Backend": ...
+    def __enter__(self) -> Backend: ...
 
     def __exit__(self, *exc: object) -> None: ...
 

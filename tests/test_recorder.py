@@ -104,8 +104,8 @@ def test_every_period_and_frame_is_recorded(tmp_path):
     msgs = list(iter_messages(path))
     states = [codec.decode_state(m.json()) for m in msgs if m.topic == "/robot/state"]
     cmds = [m.json() for m in msgs if m.topic == "/robot/command"]
-    assert len(states) == 1 + 51 and len(cmds) == 51
-    assert [s.time_ns for s in states[1:]] == [k * 1_000_000 for k in range(51)]
+    assert len(states) == 1 + 51 + 1 and len(cmds) == 51
+    assert [s.time_ns for s in states[1:-1]] == [k * 1_000_000 for k in range(51)]
     assert cmds[-1]["motion_finished"] is True
     assert all(m.log_time_ns == int(m.json()["time_ns"]) for m in msgs if m.topic == "/robot/command")
     left = [m for m in msgs if m.topic == "/camera/left/image"]

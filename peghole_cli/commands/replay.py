@@ -21,8 +21,8 @@ def replay_cmd(recording, run_dir, atol, info):
     if info:
         click.echo(describe(recording))
         return 0
-    from peghole_cli.errors import StageNotImplemented
+    from peghole_cli.recording.replay import replay
 
-    describe(recording)  # validates the file: a broken recording is a clear error (exit 2)
-    raise StageNotImplemented("deterministic re-execution (the replay backend) is not implemented "
-                              "in this version yet; `peghole replay --info` lists a recording")
+    report = replay(recording, run_dir=run_dir, atol=atol)
+    click.echo(report.text())
+    return 0

@@ -72,7 +72,7 @@ class RecordingWriter:
             self._writer.finish()
             self._fh.close()
 
-    def __enter__(self) -> "RecordingWriter":
+    def __enter__(self) -> RecordingWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:

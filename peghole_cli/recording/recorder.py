@@ -64,7 +64,7 @@ class RecordingRobot:
         except ControlException as exc:
             self._event("control_exception", exc.reason, exc.message)
             raise
-        self._clock.time_ns = int(final.time_ns)
+        self._state(final, "final")
         self._event("motion_end")
         return final
 

@@ -84,7 +84,7 @@ ROBOT_STATE = {
     "type": "object",
     "properties": {
         "time_ns": {"type": "integer"},
-        "source": {"type": "string", "enum": ["control", "read_once"]},
+        "source": {"type": "string", "enum": ["control", "read_once", "final"]},
         "q": _NUMS, "dq": _NUMS, "tau_J": _NUMS, "dq_d": _NUMS, "O_T_EE": _NUMS,
         "robot_mode": {"type": "string"},
     },

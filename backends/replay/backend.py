@@ -1,0 +1,233 @@
+"""The replay backend: serves a recording's states and frames in order and checks every command.
+
+The pipeline runs against it exactly as against a live backend.  Each call must match the next
+recorded boundary event: ``read_once`` a recorded ``read_once`` state, ``capture`` a recorded
+frame pair, ``control_joint_velocities`` a recorded motion, period by period, where the command
+the controller produces now is compared with the recorded one (bit-exact by default, ``atol``
+across platforms).  The first mismatch raises `ReplayDivergence` naming the robot time, the stage,
+the topic and both values.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from peghole_cli.errors import RecordingError, TaskFailed
+from peghole_cli.interfaces import (
+    BackendBase,
+    ControlException,
+    GroundTruth,
+    RobotState,
+    StereoCalibration,
+    StereoFrame,
+)
+from peghole_cli.recording import codec
+from peghole_cli.recording.mcap_io import RecordedMessage, iter_messages
+
+# Topics that are calls across the backend boundary, in the order they happened.
+_BOUNDARY = {"/robot/state", "/robot/command", "/robot/event", "/camera/left/image",
+             "/camera/right/image"}
+
+
+class ReplayDivergence(TaskFailed):
+    """The re-executed pipeline did something other than what was recorded."""
+
+    def __init__(self, time_ns: int, stage: str, topic: str, recorded: object, replayed: object,
+                 detail: str = ""):
+        self.time_ns, self.stage, self.topic = time_ns, stage, topic
+        self.recorded, self.replayed = recorded, replayed
+        msg = (f"replay diverged at t={time_ns / 1e9:.3f} s in stage {stage or '?'} on {topic}"
+               f"{': ' + detail if detail else ''}\n  recorded: {_short(recorded)}\n"
+               f"  replayed: {_short(replayed)}")
+        super().__init__(msg)
+
+
+def _short(v: object) -> str:
+    if isinstance(v, np.ndarray):
+        return np.array2string(v, precision=17, max_line_width=200)
+    return repr(v)
+
+
+@dataclass
+class _Cursor:
+    messages: list[RecordedMessage]
+    i: int = 0
+    stage: str = ""
+    ground_truth: dict | None = None
+
+    def next(self, expected: str) -> RecordedMessage:
+        """The next boundary message; stage events and ground truth update the context."""
+        while self.i < len(self.messages):
+            m = self.messages[self.i]
+            self.i += 1
+            if m.topic == "/pipeline/stage":
+                e = m.json()
+                if e.get("event") == "start":
+                    self.stage = e.get("stage", "")
+                continue
+            if m.topic == "/ground_truth":
+                self.ground_truth = m.json()
+                continue
+            if m.topic in _BOUNDARY:
+                return m
+        raise ReplayDivergence(self.last_time(), self.stage, expected, "end of recording",
+                               expected, "the pipeline asked for more than was recorded")
+
+    def last_time(self) -> int:
+        return self.messages[self.i - 1].log_time_ns if self.i else 0
+
+
+class ReplayRobot:
+    def __init__(self, cursor: _Cursor, atol: float):
+        self._c = cursor
+        self.atol = atol
+        self.commands_checked = 0
+        self._last: RobotState | None = None
+
+    def _expect(self, topic: str, what: str) -> RecordedMessage:
+        m = self._c.next(topic)
+        if m.topic != topic:
+            raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, m.topic, what,
+                                   f"the recording has {m.topic} next, the pipeline did {what}")
+        return m
+
+    def _expect_event(self, event: str, what: str) -> dict:
+        m = self._expect("/robot/event", what)
+        e = m.json()
+        if e["event"] != event:
+            raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, e["event"], event,
+                                   f"recorded robot event {e['event']!r}, the pipeline did {what}")
+        return e
+
+    def read_once(self) -> RobotState:
+        m = self._expect("/robot/state", "read_once()")
+        msg = m.json()
+        if msg.get("source") != "read_once":
+            raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, "a control period",
+                                   "read_once()")
+        self._last = codec.decode_state(msg)
+        return self._last
+
+    def control_joint_velocities(self, callback) -> RobotState:
+        self._expect_event("motion_start", "control_joint_velocities()")
+        period = 0.0
+        while True:
+            m = self._c.next("/robot/state")
+            if m.topic == "/robot/event":
+                e = m.json()
+                if e["event"] == "control_exception":
+                    raise ControlException(e["reason"], e["message"] + " (replayed)")
+                raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, e["event"],
+                                       "a control period")
+            if m.topic != "/robot/state":
+                raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, m.topic,
+                                       "a control period")
+            state = codec.decode_state(m.json())
+            cmd = callback(state, period)
+            period = 1e-3
+            rec_msg = self._expect("/robot/command", "a command")
+            rec = codec.decode_command(rec_msg.json())
+            self._compare(rec_msg.log_time_ns, rec, cmd)
+            self.commands_checked += 1
+            self._last = state
+            if rec.motion_finished:
+                break
+        # After the finishing command: the final state, then motion_end (or a reflex).
+        m = self._c.next("/robot/state")
+        if m.topic == "/robot/event" and m.json()["event"] == "control_exception":
+            e = m.json()
+            raise ControlException(e["reason"], e["message"] + " (replayed)")
+        if m.topic != "/robot/state" or m.json().get("source") != "final":
+            raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, m.topic, "final state")
+        final = codec.decode_state(m.json())
+        self._expect_event("motion_end", "end of motion")
+        self._last = final
+        return final
+
+    def _compare(self, t: int, rec, cmd) -> None:
+        dq = np.asarray(cmd.dq, dtype=float)
+        same = (np.array_equal(dq, rec.dq) if self.atol == 0.0
+                else dq.shape == rec.dq.shape and bool(np.all(np.abs(dq - rec.dq) <= self.atol)))
+        if not same:
+            raise ReplayDivergence(t, self._c.stage, "/robot/command", rec.dq, dq,
+                                   "joint velocity command differs")
+        if bool(cmd.motion_finished) != rec.motion_finished:
+            raise ReplayDivergence(t, self._c.stage, "/robot/command",
+                                   f"motion_finished={rec.motion_finished}",
+                                   f"motion_finished={bool(cmd.motion_finished)}")
+
+    def stop(self) -> None:
+        self._expect_event("stop", "stop()")
+
+    def automatic_error_recovery(self) -> None:
+        self._expect_event("error_recovery", "automatic_error_recovery()")
+
+
+class ReplayCamera:
+    def __init__(self, cursor: _Cursor, calibration: StereoCalibration | None):
+        self._c = cursor
+        self._cal = calibration
+
+    def device_calibration(self) -> StereoCalibration:
+        if self._cal is None:
+            raise ReplayDivergence(self._c.last_time(), self._c.stage,
+                                   "/camera/device_calibration", "none recorded",
+                                   "device_calibration()")
+        return self._cal
+
+    def capture(self) -> StereoFrame:
+        images = []
+        for side in ("left", "right"):
+            m = self._c.next(f"/camera/{side}/image")
+            if m.topic != f"/camera/{side}/image":
+                raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, m.topic, "capture()")
+            images.append((m.log_time_ns, codec.decode_image(m.json())))
+        return StereoFrame(images[0][1], images[1][1], images[0][0])
+
+
+class ReplayBackend(BackendBase):
+    name = "replay"
+
+    def __init__(self, config):
+        bc = config.backend
+        if not bc.recording:
+            raise RecordingError("backend.recording: the replay backend needs a recording path")
+        path = Path(bc.recording)
+        self.path = path
+        self.messages = list(iter_messages(path))
+        cal = None
+        for m in self.messages:
+            if m.topic == "/camera/device_calibration":
+                cal = codec.decode_stereo_calibration(m.json())
+                break
+        self.cursor = _Cursor(self.messages)
+        self._robot = ReplayRobot(self.cursor, bc.atol)
+        self._camera = ReplayCamera(self.cursor, cal)
+
+    @property
+    def robot(self) -> ReplayRobot:
+        return self._robot
+
+    @property
+    def camera(self) -> ReplayCamera:
+        return self._camera
+
+    def ground_truth(self) -> GroundTruth | None:
+        gt = self.cursor.ground_truth
+        if gt is None:  # before the cursor reached it: the first one recorded
+            gt = next((m.json() for m in self.messages if m.topic == "/ground_truth"), None)
+        return None if gt is None else codec.decode_ground_truth(gt)
+
+    def place_calibration_target(self, present: bool) -> None:
+        e = self._robot._expect_event("calibration_target", f"place_calibration_target({present})")
+        want = "present" if present else "absent"
+        if e["reason"] != want:
+            raise ReplayDivergence(self.cursor.last_time(), self.cursor.stage, "/robot/event",
+                                   e["reason"], want)
+
+    def remaining(self) -> list[str]:
+        """Boundary messages the replay has not consumed (a run that did less than recorded)."""
+        return [m.topic for m in self.messages[self.cursor.i:] if m.topic in _BOUNDARY]
