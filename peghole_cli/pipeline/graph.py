@@ -8,6 +8,13 @@ A stage module (``peghole_cli.stages.<name>``) provides::
 
 A stage reads only the artefacts of its ``inputs`` (``ctx.input_dir(name)``) and the config
 sections in ``sections``; those, its version and its inputs' keys make its key.
+
+Rules that keep every run replayable bit-exactly (``peghole replay``):
+- never branch on ``config.backend.kind``; ``ctx.ground_truth() is not None`` says whether
+  ground-truth metrics can be computed;
+- no wall-clock values in output files (timings belong in the metrics dict, which is not hashed);
+- every random number comes from a generator seeded from the config;
+- the same inputs and the same recorded data give the same sequence of robot and camera calls.
 """
 
 from __future__ import annotations
