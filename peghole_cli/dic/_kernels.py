@@ -1,0 +1,752 @@
+"""numba kernels of the subset DIC engine: reference precompute, IC-GN, integer search, chains.
+
+Parameter vector ``p`` (length 12, the affine case uses the first six slots of each half only
+through `_idx`): ``[u, ux, uy, uxx, uxy, uyy, v, vx, vy, vxx, vxy, vyy]``; the warp of a
+subset point at local offset (xi, eta) around the reference centre (x0, y0) is
+
+    x' = x0 + xi  + u + ux xi + uy eta + uxx xi^2 / 2 + uxy xi eta + uyy eta^2 / 2
+    y' = y0 + eta + v + vx xi + vy eta + vxx xi^2 / 2 + vxy xi eta + vyy eta^2 / 2
+
+The inverse-compositional Gauss-Newton update (Baker & Matthews 2004; Pan et al. 2013 for
+ZNSSD) minimises  sum_i ( f^(W(xi_i; dp)) - (df/dg) g^(W(xi_i; p)) )^2  where ^ means
+"minus the subset mean" and df, dg are the subsets' norms; the Hessian only involves the
+reference subset and is computed and factorised once per point.  The warp is updated by
+W(p) <- W(p) o W(dp)^-1, with the 3x3 affine matrix or the 6x6 lifted quadratic matrix
+(Gao et al. 2015).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from peghole_cli.dic.bspline import interp, interp_grad
+
+# reason codes (see correlate.Reason)
+OK = 0
+OUTSIDE = 1
+LOW_TEXTURE = 2
+MASKED = 3
+NOT_CONVERGED = 4
+LOW_ZNCC = 5
+NO_INITIAL = 6
+
+# no "nnan"/"ninf": NaN marks a missing initial guess and must survive
+FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
+_JIT = dict(cache=True, fastmath=FAST, nogil=True)
+
+
+@nb.njit(**_JIT)
+def _cholesky(H, L, n):
+    """Cholesky factor of the n x n leading block of H into L; False if not positive."""
+    for j in range(n):
+        s = H[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if s <= 1e-12 * max(H[j, j], 1e-300):
+            return False
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            t = H[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    return True
+
+
+@nb.njit(**_JIT)
+def _chol_solve(L, b, x, n):
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+
+
+@nb.njit(**_JIT)
+def _expand(q, p, quad):
+    """Compact solver vector q (6 or 12) -> full parameter vector p (12)."""
+    if quad:
+        for k in range(12):
+            p[k] = q[k]
+    else:
+        p[0] = q[0]
+        p[1] = q[1]
+        p[2] = q[2]
+        p[3] = 0.0
+        p[4] = 0.0
+        p[5] = 0.0
+        p[6] = q[3]
+        p[7] = q[4]
+        p[8] = q[5]
+        p[9] = 0.0
+        p[10] = 0.0
+        p[11] = 0.0
+
+
+@nb.njit(**_JIT)
+def _jac_row(gx, gy, xi, eta, quad, J):
+    """Steepest-descent row  grad f . dW/dp  of one subset pixel (compact order)."""
+    if quad:
+        a = 0.5 * xi * xi
+        b = xi * eta
+        c = 0.5 * eta * eta
+        J[0] = gx
+        J[1] = gx * xi
+        J[2] = gx * eta
+        J[3] = gx * a
+        J[4] = gx * b
+        J[5] = gx * c
+        J[6] = gy
+        J[7] = gy * xi
+        J[8] = gy * eta
+        J[9] = gy * a
+        J[10] = gy * b
+        J[11] = gy * c
+    else:
+        J[0] = gx
+        J[1] = gx * xi
+        J[2] = gx * eta
+        J[3] = gy
+        J[4] = gy * xi
+        J[5] = gy * eta
+
+
+@nb.njit(**_JIT)
+def _affine_moments(fh, fxb, fyb, M, Jsum, Jf, H):
+    """Affine Hessian, sum J and sum J f^ from moments: every entry is a gradient product
+    (gx gx, gx gy, gy gy) summed with a weight in {1, xi, eta, xi^2, xi eta, eta^2}."""
+    side = 2 * M + 1
+    # m[c, w]: c = gxx, gxy, gyy ; w = 1, xi, eta, xi2, xieta, eta2
+    m = np.zeros((3, 6))
+    sj = np.zeros((2, 3))  # gx / gy  x  {1, xi, eta}
+    sf = np.zeros((2, 3))
+    k = 0
+    for j in range(side):
+        eta = float(j - M)
+        r = np.zeros(9)
+        rs = np.zeros(4)
+        rf = np.zeros(4)
+        for i in range(side):
+            xi = float(i - M)
+            gx = fxb[k]
+            gy = fyb[k]
+            f = fh[k]
+            a = gx * gx
+            b = gx * gy
+            c = gy * gy
+            r[0] += a
+            r[1] += a * xi
+            r[2] += a * xi * xi
+            r[3] += b
+            r[4] += b * xi
+            r[5] += b * xi * xi
+            r[6] += c
+            r[7] += c * xi
+            r[8] += c * xi * xi
+            rs[0] += gx
+            rs[1] += gx * xi
+            rs[2] += gy
+            rs[3] += gy * xi
+            rf[0] += f * gx
+            rf[1] += f * gx * xi
+            rf[2] += f * gy
+            rf[3] += f * gy * xi
+            k += 1
+        for cc in range(3):
+            s0 = r[3 * cc]
+            s1 = r[3 * cc + 1]
+            s2 = r[3 * cc + 2]
+            m[cc, 0] += s0
+            m[cc, 1] += s1
+            m[cc, 2] += s0 * eta
+            m[cc, 3] += s2
+            m[cc, 4] += s1 * eta
+            m[cc, 5] += s0 * eta * eta
+        for g in range(2):
+            sj[g, 0] += rs[2 * g]
+            sj[g, 1] += rs[2 * g + 1]
+            sj[g, 2] += rs[2 * g] * eta
+            sf[g, 0] += rf[2 * g]
+            sf[g, 1] += rf[2 * g + 1]
+            sf[g, 2] += rf[2 * g] * eta
+    for g in range(2):
+        for w in range(3):
+            Jsum[3 * g + w] = sj[g, w]
+            Jf[3 * g + w] = sf[g, w]
+    # weight index of the product of monomials (1, xi, eta)_a x (1, xi, eta)_b
+    widx = ((0, 1, 2), (1, 3, 4), (2, 4, 5))
+    for ga in range(2):
+        for gb in range(2):
+            cc = ga + gb  # 0: gx gx, 1: gx gy, 2: gy gy
+            for wa in range(3):
+                for wb in range(3):
+                    H[3 * ga + wa, 3 * gb + wb] = m[cc, widx[wa][wb]]
+
+
+@nb.njit(**_JIT)
+def prepare_reference(
+    fimg, fgx, fgy, fcoef, x0, y0, M, quad, min_std, fh, fxb, fyb, Jsum, Jf, H, L, J
+):
+    """Reference subset around (x0, y0): zero-mean values, gradients, Hessian and its
+    Cholesky factor.  Integer centres read the pixels, others the interpolant.
+    Returns (ok, norm of the zero-mean subset)."""
+    n_par = 12 if quad else 6
+    side = 2 * M + 1
+    npx = side * side
+    ix = int(math.floor(x0))
+    iy = int(math.floor(y0))
+    s = 0.0
+    k = 0
+    if ix == x0 and iy == y0:
+        for j in range(side):
+            for i in range(side):
+                v = fimg[iy - M + j, ix - M + i]
+                fh[k] = v
+                fxb[k] = fgx[iy - M + j, ix - M + i]
+                fyb[k] = fgy[iy - M + j, ix - M + i]
+                s += v
+                k += 1
+    else:
+        for j in range(side):
+            for i in range(side):
+                v, gx, gy = interp_grad(fcoef, x0 + (i - M), y0 + (j - M))
+                fh[k] = v
+                fxb[k] = gx
+                fyb[k] = gy
+                s += v
+                k += 1
+    fm = s / npx
+    ss = 0.0
+    for k in range(npx):
+        fh[k] -= fm
+        ss += fh[k] * fh[k]
+    if ss < npx * min_std * min_std:
+        return False, 0.0
+    if not quad:
+        _affine_moments(fh, fxb, fyb, M, Jsum, Jf, H)
+        if not _cholesky(H, L, 6):
+            return False, 0.0
+        return True, math.sqrt(ss)
+    for a in range(n_par):
+        Jsum[a] = 0.0
+        Jf[a] = 0.0
+        for b in range(n_par):
+            H[a, b] = 0.0
+    k = 0
+    for j in range(side):
+        eta = float(j - M)
+        for i in range(side):
+            xi = float(i - M)
+            _jac_row(fxb[k], fyb[k], xi, eta, quad, J)
+            fk = fh[k]
+            for a in range(n_par):
+                ja = J[a]
+                Jsum[a] += ja
+                Jf[a] += ja * fk
+                for b in range(a + 1):
+                    H[a, b] += ja * J[b]
+            k += 1
+    for a in range(n_par):
+        for b in range(a):
+            H[b, a] = H[a, b]
+    if not _cholesky(H, L, n_par):
+        return False, 0.0
+    return True, math.sqrt(ss)
+
+
+@nb.njit(**_JIT)
+def _warp_point(p, x0, y0, xi, eta):
+    x = x0 + xi + p[0] + p[1] * xi + p[2] * eta
+    y = y0 + eta + p[6] + p[7] * xi + p[8] * eta
+    if p[3] != 0.0 or p[4] != 0.0 or p[5] != 0.0 or p[9] != 0.0 or p[10] != 0.0 or p[11] != 0:
+        x += 0.5 * p[3] * xi * xi + p[4] * xi * eta + 0.5 * p[5] * eta * eta
+        y += 0.5 * p[9] * xi * xi + p[10] * xi * eta + 0.5 * p[11] * eta * eta
+    return x, y
+
+
+@nb.njit(**_JIT)
+def _inside(p, x0, y0, M, quad, W, H):
+    """Whether the warped subset stays where the interpolant is defined (corners, and for
+    the quadratic warp also the edge midpoints)."""
+    m = float(M)
+    lim_x = W - 1.0
+    lim_y = H - 1.0
+    n = 3 if quad else 2
+    for a in range(n):
+        for b in range(n):
+            xi = -m + a * (2.0 * m / (n - 1))
+            eta = -m + b * (2.0 * m / (n - 1))
+            x, y = _warp_point(p, x0, y0, xi, eta)
+            if not (x >= 0.0 and x <= lim_x and y >= 0.0 and y <= lim_y):
+                return False
+    return True
+
+
+@nb.njit(**_JIT)
+def _lift(p, A):
+    """6x6 matrix of the quadratic warp acting on (xi^2, xi eta, eta^2, xi, eta, 1)."""
+    a1 = 0.5 * p[3]
+    a2 = p[4]
+    a3 = 0.5 * p[5]
+    a4 = 1.0 + p[1]
+    a5 = p[2]
+    a6 = p[0]
+    b1 = 0.5 * p[9]
+    b2 = p[10]
+    b3 = 0.5 * p[11]
+    b4 = p[7]
+    b5 = 1.0 + p[8]
+    b6 = p[6]
+    # x'^2, x'y', y'^2 truncated to second order in (xi, eta)
+    A[0, 0] = a4 * a4 + 2 * a1 * a6
+    A[0, 1] = 2 * a4 * a5 + 2 * a2 * a6
+    A[0, 2] = a5 * a5 + 2 * a3 * a6
+    A[0, 3] = 2 * a4 * a6
+    A[0, 4] = 2 * a5 * a6
+    A[0, 5] = a6 * a6
+    A[1, 0] = a4 * b4 + a1 * b6 + b1 * a6
+    A[1, 1] = a4 * b5 + a5 * b4 + a2 * b6 + b2 * a6
+    A[1, 2] = a5 * b5 + a3 * b6 + b3 * a6
+    A[1, 3] = a4 * b6 + b4 * a6
+    A[1, 4] = a5 * b6 + b5 * a6
+    A[1, 5] = a6 * b6
+    A[2, 0] = b4 * b4 + 2 * b1 * b6
+    A[2, 1] = 2 * b4 * b5 + 2 * b2 * b6
+    A[2, 2] = b5 * b5 + 2 * b3 * b6
+    A[2, 3] = 2 * b4 * b6
+    A[2, 4] = 2 * b5 * b6
+    A[2, 5] = b6 * b6
+    A[3, 0] = a1
+    A[3, 1] = a2
+    A[3, 2] = a3
+    A[3, 3] = a4
+    A[3, 4] = a5
+    A[3, 5] = a6
+    A[4, 0] = b1
+    A[4, 1] = b2
+    A[4, 2] = b3
+    A[4, 3] = b4
+    A[4, 4] = b5
+    A[4, 5] = b6
+    for k in range(5):
+        A[5, k] = 0.0
+    A[5, 5] = 1.0
+
+
+@nb.njit(**_JIT)
+def _inv6(A, Ainv):
+    """Gauss-Jordan inverse of a 6x6 matrix with partial pivoting; False if singular."""
+    n = 6
+    T = np.empty((6, 12))
+    for i in range(n):
+        for j in range(n):
+            T[i, j] = A[i, j]
+            T[i, j + 6] = 1.0 if i == j else 0.0
+    for c in range(n):
+        piv = c
+        best = abs(T[c, c])
+        for r in range(c + 1, n):
+            if abs(T[r, c]) > best:
+                best = abs(T[r, c])
+                piv = r
+        if best < 1e-14:
+            return False
+        if piv != c:
+            for j in range(12):
+                tmp = T[c, j]
+                T[c, j] = T[piv, j]
+                T[piv, j] = tmp
+        d = 1.0 / T[c, c]
+        for j in range(12):
+            T[c, j] *= d
+        for r in range(n):
+            if r != c:
+                f = T[r, c]
+                if f != 0.0:
+                    for j in range(12):
+                        T[r, j] -= f * T[c, j]
+    for i in range(n):
+        for j in range(n):
+            Ainv[i, j] = T[i, j + 6]
+    return True
+
+
+@nb.njit(**_JIT)
+def _compose_inverse(p, dp, quad):
+    """p <- p o dp^-1 (in place).  Returns False if the increment warp is singular."""
+    if not quad:
+        # A(p) = [[1+ux, uy, u], [vx, 1+vy, v], [0, 0, 1]]
+        a11 = 1.0 + dp[1]
+        a12 = dp[2]
+        a13 = dp[0]
+        a21 = dp[7]
+        a22 = 1.0 + dp[8]
+        a23 = dp[6]
+        det = a11 * a22 - a12 * a21
+        if abs(det) < 1e-12:
+            return False
+        i11 = a22 / det
+        i12 = -a12 / det
+        i21 = -a21 / det
+        i22 = a11 / det
+        i13 = -(i11 * a13 + i12 * a23)
+        i23 = -(i21 * a13 + i22 * a23)
+        b11 = 1.0 + p[1]
+        b12 = p[2]
+        b13 = p[0]
+        b21 = p[7]
+        b22 = 1.0 + p[8]
+        b23 = p[6]
+        p[1] = b11 * i11 + b12 * i21 - 1.0
+        p[2] = b11 * i12 + b12 * i22
+        p[0] = b11 * i13 + b12 * i23 + b13
+        p[7] = b21 * i11 + b22 * i21
+        p[8] = b21 * i12 + b22 * i22 - 1.0
+        p[6] = b21 * i13 + b22 * i23 + b23
+        return True
+    A = np.empty((6, 6))
+    D = np.empty((6, 6))
+    Dinv = np.empty((6, 6))
+    _lift(p, A)
+    _lift(dp, D)
+    if not _inv6(D, Dinv):
+        return False
+    # rows 3 and 4 of A @ Dinv hold the new (x', y') polynomials
+    r3 = np.zeros(6)
+    r4 = np.zeros(6)
+    for j in range(6):
+        for k in range(6):
+            r3[j] += A[3, k] * Dinv[k, j]
+            r4[j] += A[4, k] * Dinv[k, j]
+    p[3] = 2.0 * r3[0]
+    p[4] = r3[1]
+    p[5] = 2.0 * r3[2]
+    p[1] = r3[3] - 1.0
+    p[2] = r3[4]
+    p[0] = r3[5]
+    p[9] = 2.0 * r4[0]
+    p[10] = r4[1]
+    p[11] = 2.0 * r4[2]
+    p[7] = r4[3]
+    p[8] = r4[4] - 1.0
+    p[6] = r4[5]
+    return True
+
+
+@nb.njit(**_JIT)
+def icgn(
+    gcoef, Wt, Ht, x0, y0, M, quad, fh, fxb, fyb, fnorm, Jsum, Jf, L, J, p, max_iter, tol,
+    tol_first,
+):  # fmt: skip
+    """Run IC-GN from the full parameter vector ``p`` (updated in place).
+
+    ``tol_first`` may accept the first step with a looser bound: a start predicted from a
+    converged neighbour is already within noise of the optimum, so one Gauss-Newton step
+    lands on it (the remaining error is the convergence factor times the step).
+
+    Returns (reason, zncc, iterations); reason is OK, OUTSIDE, LOW_TEXTURE or NOT_CONVERGED.
+    """
+    n_par = 12 if quad else 6
+    side = 2 * M + 1
+    npx = side * side
+    SJg = np.empty(12)
+    b = np.empty(12)
+    q = np.empty(12)
+    dp = np.empty(12)
+    m = float(M)
+    zncc = -1.0
+    for it in range(1, max_iter + 1):
+        if not _inside(p, x0, y0, M, quad, Wt, Ht):
+            return OUTSIDE, zncc, it
+        for a in range(n_par):
+            SJg[a] = 0.0
+        sg = 0.0
+        sgg = 0.0
+        sfg = 0.0
+        k = 0
+        for j in range(side):
+            eta = float(j - M)
+            # row start and per-column increments of the warp (exact for the affine part)
+            xr = x0 + p[0] + (-m) * (1.0 + p[1]) + eta * p[2]
+            yr = y0 + eta + p[6] + (-m) * p[7] + eta * p[8]
+            dxr = 1.0 + p[1]
+            dyr = p[7]
+            rx = 0.0
+            rxx = 0.0
+            ry = 0.0
+            ryx = 0.0
+            rxq = 0.0
+            ryq = 0.0
+            for i in range(side):
+                xi = float(i - M)
+                xw = xr + i * dxr
+                yw = yr + i * dyr
+                if quad:
+                    xw += 0.5 * p[3] * xi * xi + p[4] * xi * eta + 0.5 * p[5] * eta * eta
+                    yw += 0.5 * p[9] * xi * xi + p[10] * xi * eta + 0.5 * p[11] * eta * eta
+                g = interp(gcoef, xw, yw)
+                sg += g
+                sgg += g * g
+                sfg += fh[k] * g
+                gx = fxb[k] * g
+                gy = fyb[k] * g
+                rx += gx
+                rxx += gx * xi
+                ry += gy
+                ryx += gy * xi
+                if quad:
+                    rxq += gx * xi * xi
+                    ryq += gy * xi * xi
+                k += 1
+            if quad:
+                # compact order: gx*[1, xi, eta, xi^2/2, xi eta, eta^2/2], gy*[...]
+                SJg[0] += rx
+                SJg[1] += rxx
+                SJg[2] += rx * eta
+                SJg[3] += 0.5 * rxq
+                SJg[4] += rxx * eta
+                SJg[5] += 0.5 * rx * eta * eta
+                SJg[6] += ry
+                SJg[7] += ryx
+                SJg[8] += ry * eta
+                SJg[9] += 0.5 * ryq
+                SJg[10] += ryx * eta
+                SJg[11] += 0.5 * ry * eta * eta
+            else:
+                SJg[0] += rx
+                SJg[1] += rxx
+                SJg[2] += rx * eta
+                SJg[3] += ry
+                SJg[4] += ryx
+                SJg[5] += ry * eta
+        gm = sg / npx
+        var = sgg - sg * gm
+        if var <= 1e-9 * npx:
+            return LOW_TEXTURE, zncc, it
+        gnorm = math.sqrt(var)
+        zncc = sfg / (fnorm * gnorm)
+        s = fnorm / gnorm
+        for a in range(n_par):
+            b[a] = Jf[a] - s * (SJg[a] - gm * Jsum[a])
+        _chol_solve(L, b, q, n_par)
+        for a in range(n_par):
+            q[a] = -q[a]
+        _expand(q, dp, quad)
+        if not _compose_inverse(p, dp, quad):
+            return NOT_CONVERGED, zncc, it
+        nrm = dp[0] * dp[0] + dp[6] * dp[6]
+        nrm += m * m * (dp[1] * dp[1] + dp[2] * dp[2] + dp[7] * dp[7] + dp[8] * dp[8])
+        if quad:
+            h = 0.5 * m * m
+            nrm += h * h * (
+                dp[3] * dp[3] + dp[4] * dp[4] + dp[5] * dp[5]
+                + dp[9] * dp[9] + dp[10] * dp[10] + dp[11] * dp[11]
+            )  # fmt: skip
+        if nrm < tol * tol or (it == 1 and nrm < tol_first * tol_first):
+            return OK, zncc, it
+    return NOT_CONVERGED, zncc, max_iter
+
+
+@nb.njit(**_JIT)
+def _zncc_at(fr, fn, ns, M, gimg, tx, ty):
+    side = 2 * M + 1
+    sg = 0.0
+    sgg = 0.0
+    sfg = 0.0
+    k = 0
+    for j in range(0, side, 2):
+        for i in range(0, side, 2):
+            g = gimg[ty + j, tx + i]
+            sg += g
+            sgg += g * g
+            sfg += fr[k] * g
+            k += 1
+    var = sgg - sg * sg / ns
+    if var <= 1e-9:
+        return -2.0
+    return sfg / (fn * math.sqrt(var))
+
+
+@nb.njit(**_JIT)
+def integer_search(fh, M, gimg, x0, y0, cu, cv, S):
+    """Best integer displacement of the subset at integer (x0, y0) by ZNCC over the window
+    (cu +- S, cv +- S): the subset subsampled by 2, offsets first on a step-2 lattice (the
+    correlation peak of a speckle is several pixels wide), then +-1 around the best.
+    Returns (du, dv, zncc); zncc = -2 if no offset keeps the subset inside the image."""
+    Ht = gimg.shape[0]
+    Wt = gimg.shape[1]
+    side = 2 * M + 1
+    ns = ((side + 1) // 2) ** 2
+    fr = np.empty(ns)
+    k = 0
+    fs = 0.0
+    for j in range(0, side, 2):
+        for i in range(0, side, 2):
+            fr[k] = fh[j * side + i]
+            fs += fr[k]
+            k += 1
+    fm = fs / ns
+    fn = 0.0
+    for k in range(ns):
+        fr[k] -= fm
+        fn += fr[k] * fr[k]
+    fn = math.sqrt(fn)
+    best = -2.0
+    bu = cu
+    bv = cv
+    if fn <= 0.0:
+        return bu, bv, best
+    for stage in range(2):
+        if stage == 0:
+            u0, u1, v0, v1, step = cu - S, cu + S, cv - S, cv + S, 2
+        else:
+            if best <= -2.0:
+                break
+            u0, u1, v0, v1, step = bu - 1, bu + 1, bv - 1, bv + 1, 1
+        for dv in range(v0, v1 + 1, step):
+            ty = y0 + dv - M
+            if ty < 0 or ty + side > Ht:
+                continue
+            for du in range(u0, u1 + 1, step):
+                tx = x0 + du - M
+                if tx < 0 or tx + side > Wt:
+                    continue
+                z = _zncc_at(fr, fn, ns, M, gimg, tx, ty)
+                if z > best:
+                    best = z
+                    bu = du
+                    bv = dv
+    return bu, bv, best
+
+
+@nb.njit(**_JIT)
+def _extrapolate(prev, dx, dy, p):
+    """Neighbour's converged warp re-expanded about a point offset by (dx, dy)."""
+    for k in range(12):
+        p[k] = prev[k]
+    for o in (0, 6):
+        u = prev[o]
+        ux = prev[o + 1]
+        uy = prev[o + 2]
+        uxx = prev[o + 3]
+        uxy = prev[o + 4]
+        uyy = prev[o + 5]
+        p[o] = u + ux * dx + uy * dy + 0.5 * uxx * dx * dx + uxy * dx * dy + 0.5 * uyy * dy * dy
+        p[o + 1] = ux + uxx * dx + uxy * dy
+        p[o + 2] = uy + uxy * dx + uyy * dy
+
+
+@nb.njit(cache=True, fastmath=FAST, nogil=True, parallel=True)
+def correlate_chains(
+    fimg, fgx, fgy, fcoef, gimg, gcoef, pts, order, chain_start, init, pre_reason,
+    M, quad, max_iter, tol, warm_tol, zncc_min, min_std, search_px, max_gap, init_tol,
+    out_p, out_zncc, out_reason, out_iter,
+):  # fmt: skip
+    """Correlate every point; chains (grid rows) run in parallel, each point of a chain
+    starts from its predecessor's converged warp (reliability-guided along the chain)."""
+    Ht = gimg.shape[0]
+    Wt = gimg.shape[1]
+    side = 2 * M + 1
+    npx = side * side
+    n_chain = chain_start.shape[0] - 1
+    for c in nb.prange(n_chain):
+        fh = np.empty(npx)
+        fxb = np.empty(npx)
+        fyb = np.empty(npx)
+        Jsum = np.empty(12)
+        Jf = np.empty(12)
+        H = np.empty((12, 12))
+        L = np.zeros((12, 12))
+        J = np.empty(12)
+        p = np.zeros(12)
+        prev = np.zeros(12)
+        have_prev = False
+        px = 0.0
+        py = 0.0
+        for kk in range(chain_start[c], chain_start[c + 1]):
+            i = order[kk]
+            x0 = pts[i, 0]
+            y0 = pts[i, 1]
+            for a in range(12):
+                out_p[i, a] = 0.0
+            out_zncc[i] = 0.0
+            out_iter[i] = 0
+            if pre_reason[i] != OK:
+                out_reason[i] = pre_reason[i]
+                continue
+            ok, fnorm = prepare_reference(
+                fimg, fgx, fgy, fcoef, x0, y0, M, quad, min_std, fh, fxb, fyb, Jsum, Jf, H, L, J
+            )
+            if not ok:
+                out_reason[i] = LOW_TEXTURE
+                have_prev = False
+                continue
+            has_init = math.isfinite(init[i, 0]) and math.isfinite(init[i, 1])
+            reason = NO_INITIAL
+            zncc = -1.0
+            iters = 0
+            done = False
+            # 1) the neighbour's warp, if it is close and agrees with any given guess
+            if have_prev and abs(x0 - px) <= max_gap and abs(y0 - py) <= max_gap:
+                _extrapolate(prev, x0 - px, y0 - py, p)
+                if not has_init or (
+                    abs(p[0] - init[i, 0]) <= init_tol and abs(p[6] - init[i, 1]) <= init_tol
+                ):
+                    reason, zncc, it = icgn(
+                        gcoef, Wt, Ht, x0, y0, M, quad, fh, fxb, fyb, fnorm, Jsum, Jf, L, J,
+                        p, max_iter, tol, max(tol, warm_tol),
+                    )  # fmt: skip
+                    iters += it
+                    if reason == OK and zncc < zncc_min:
+                        reason = LOW_ZNCC
+                    done = reason == OK
+            # 2) the given guess, else 3) an integer ZNCC search
+            if not done:
+                for a in range(12):
+                    p[a] = 0.0
+                if has_init:
+                    p[0] = init[i, 0]
+                    p[6] = init[i, 1]
+                    go = True
+                else:
+                    cu = 0
+                    cv = 0
+                    if have_prev:
+                        cu = int(round(prev[0]))
+                        cv = int(round(prev[6]))
+                    du, dv, zs = integer_search(
+                        fh, M, gimg, int(round(x0)), int(round(y0)), cu, cv, search_px
+                    )
+                    go = zs > -2.0
+                    p[0] = du
+                    p[6] = dv
+                if go:
+                    reason, zncc, it = icgn(
+                        gcoef, Wt, Ht, x0, y0, M, quad, fh, fxb, fyb, fnorm, Jsum, Jf, L, J,
+                        p, max_iter, tol, tol,
+                    )  # fmt: skip
+                    iters += it
+                    if reason == OK and zncc < zncc_min:
+                        reason = LOW_ZNCC
+                else:
+                    reason = NO_INITIAL
+            for a in range(12):
+                out_p[i, a] = p[a]
+            out_zncc[i] = zncc
+            out_reason[i] = reason
+            out_iter[i] = iters
+            if reason == OK:
+                for a in range(12):
+                    prev[a] = p[a]
+                have_prev = True
+                px = x0
+                py = y0
+            # a failed point keeps the last good neighbour (within max_gap)
