@@ -47,6 +47,16 @@ class MujocoBackendConfig(Section):
         (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0),
         description="Gains of the emulated internal joint-velocity loop of the Panda [N m s/rad].",
     )
+    position_gain_Nm_per_rad: Vec7 = Field(
+        (3000.0, 3000.0, 3000.0, 3000.0, 1250.0, 750.0, 250.0),
+        description="Gains on the integral of the joint-velocity error (the commanded velocity integrated from the motion start) of the emulated internal loop [N m/rad]; 0 gives a pure velocity loop.",
+    )
+    armature_kgm2: Vec7 = Field(
+        (0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05),
+        description="Reflected rotor inertia of each joint in the plant (motor side of the torque sensor) [kg m^2].",
+    )
+    tau_J_includes_friction: bool = Field(False, description="Report tau_J with the Gaz joint friction inside it (friction on the link side of the torque sensor); default: friction is on the motor side, so tau_J = M ddq + C dq + g - J^T h.")
+    reflex_contact_force_N: float = Field(150.0, ge=0.0, description="Cartesian reflex: abort a motion when the true contact force on the tool exceeds this (0 = off) [N].")
     perturbation: Perturbation = Field(default_factory=Perturbation, description="Plant/model mismatch.")
     render_gl: Literal["egl", "osmesa", "glfw"] = Field("egl", description="MuJoCo OpenGL backend for offscreen rendering (MUJOCO_GL).")
 

@@ -1,0 +1,113 @@
+"""`MujocoBackend`: the simulated Panda + D435 + speckled workpiece of one seed.
+
+Construct with the whole `peghole_cli.config.Config`.  Time advances only inside
+``robot.control_joint_velocities`` (exactly 1 ms per period).  Sim-only extras for metrics and
+tests: `ground_truth`, `contact_wrench` (the true wrench on the peg), `_set_joint_positions`
+(teleport, tests only).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+from . import __name__ as _pkg  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from peghole_cli.config import Config  # noqa: E402
+from peghole_cli.interfaces import BackendBase, GroundTruth  # noqa: E402
+from peghole_cli.scene.robot_description import panda_urdf  # noqa: E402
+from peghole_cli.scene.tool import finger_half_opening_m  # noqa: E402
+from peghole_cli.scene.world import Scene, build_scene, stream  # noqa: E402
+
+from .camera import MujocoStereoCamera  # noqa: E402
+from .robot import MujocoRobot  # noqa: E402
+from .world import PEG, TARGET_AWAY_M, TARGET_BODY, build_model, quat  # noqa: E402
+
+
+def peg_contact_wrench(m: mujoco.MjModel, d: mujoco.MjData, peg_geom: int,
+                       p_tip_base: np.ndarray) -> np.ndarray:
+    """Sum of the contact forces the environment exerts on the peg, as [f; mu] at the tip (base)."""
+    h = np.zeros(6)
+    f6 = np.zeros(6)
+    for i in range(d.ncon):
+        c = d.contact[i]
+        if peg_geom not in (c.geom1, c.geom2):
+            continue
+        mujoco.mj_contactForce(m, d, i, f6)
+        frame = c.frame.reshape(3, 3)  # rows: normal (geom1 → geom2), tangents
+        f = frame.T @ f6[:3]
+        tau = frame.T @ f6[3:]
+        if c.geom1 == peg_geom:  # the force in the contact frame acts on geom2
+            f, tau = -f, -tau
+        h[:3] += f
+        h[3:] += tau + np.cross(c.pos - p_tip_base, f)
+    return h
+
+
+class MujocoBackend(BackendBase):
+    name = "mujoco"
+
+    def __init__(self, config: Config):
+        if config.backend.kind != "mujoco":
+            raise ValueError(f"MujocoBackend needs backend.kind=mujoco, got {config.backend.kind}")
+        if os.environ.get("MUJOCO_GL") != config.backend.render_gl:
+            warnings.warn(f"MUJOCO_GL={os.environ.get('MUJOCO_GL')} (set before mujoco was "
+                          f"imported) wins over backend.render_gl={config.backend.render_gl}",
+                          stacklevel=2)
+        self.config = config
+        self.scene: Scene = build_scene(config)
+        urdf = panda_urdf(self.scene.plant_dynamics, finger_half_opening_m(config.scene.peg))
+        self.model = build_model(config, self.scene, urdf)
+        self.data = mujoco.MjData(self.model)
+        self.data.qpos[:7] = config.robot.q_home_rad
+        self._peg = self.model.geom(PEG).id
+        self._target_mocap = self.model.body_mocapid[self.model.body(TARGET_BODY).id]
+        self._target_present = False
+        self._robot = MujocoRobot(self.model, self.data, config, self.scene.plant_dynamics,
+                                  contact_force_N=self._contact_force_norm)
+        self._camera = MujocoStereoCamera(self.model, self.data, config.camera,
+                                          stream(config.scene.seed, "noise"),
+                                          clock=lambda: self._robot.time_ns)
+
+    @property
+    def robot(self) -> MujocoRobot:
+        return self._robot
+
+    @property
+    def camera(self) -> MujocoStereoCamera:
+        return self._camera
+
+    def ground_truth(self) -> GroundTruth:
+        return self.scene.ground_truth(self._target_present)
+
+    def place_calibration_target(self, present: bool) -> None:
+        """Move the target (a mocap body) to its place, or back below the table. No time passes."""
+        T = self.scene.T_base_target_placed
+        self.data.mocap_pos[self._target_mocap] = T[:3, 3] if present else TARGET_AWAY_M
+        self.data.mocap_quat[self._target_mocap] = quat(T[:3, :3]) if present else (1, 0, 0, 0)
+        self._target_present = bool(present)
+        mujoco.mj_forward(self.model, self.data)
+
+    def T_base_pegtip(self) -> np.ndarray:
+        """True peg tip pose in the base frame (sim only)."""
+        return self._robot.read_once().O_T_EE @ self.scene.T_flange_pegtip
+
+    def contact_wrench(self) -> np.ndarray:
+        """True wrench [f (N); mu (N m)] of the environment on the peg, at the tip, base frame.
+
+        Sim only (metrics/tests). Contacts are those of the last physics step.
+        """
+        return peg_contact_wrench(self.model, self.data, self._peg, self.T_base_pegtip()[:3, 3])
+
+    def _contact_force_norm(self) -> float:
+        return float(np.linalg.norm(self.contact_wrench()[:3])) if self.data.ncon else 0.0
+
+    def _set_joint_positions(self, q: np.ndarray) -> None:
+        """Teleport the arm, at rest (TESTS ONLY: no time passes, no motion is simulated)."""
+        self._robot.set_joint_positions(q)
+
+    def close(self) -> None:
+        self._camera.close()

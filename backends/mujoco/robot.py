@@ -1,0 +1,183 @@
+"""The simulated Panda: libfranka's joint-velocity interface on a MuJoCo plant.
+
+The emulated internal controller of the Panda (what runs inside the control box when FCI gets a
+joint-velocity command) is, per joint,
+
+    tau_motor = g(q) + K_v (dq_d - dq) + K_p (q_d - q),   q_d = q_start + integral of dq_d,
+
+with gravity compensation through the actuators (``actgravcomp``), the velocity term as MuJoCo
+velocity actuators (integrated implicitly, so stiff gains are stable at 1 ms) and the K_p term (the
+integral of the velocity error) added to their command.  The Gaz friction acts on the joints as a
+generalised force.  The arm's rotor inertia (armature) and the friction sit on the motor side of
+the joint torque sensor, so the reported link-side torque is
+
+    tau_J = M(q) ddq + C(q, dq) dq + g(q) - J^T h        (eq. 3; contact torques included)
+
+computed from the plant's own discrete step (M, bias and constraint forces of the step, ddq the
+velocity change of the step), averaged over the physics sub-steps of a control period so that it is
+consistent with the generalised momentum.  ``tau_J_includes_friction`` moves the friction to the
+link side instead (tau_J then also contains tau_f(dq)).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import mujoco
+import numpy as np
+
+from peghole_cli.config import Config
+from peghole_cli.control.limits import JointLimitChecker
+from peghole_cli.control.model import gaz_friction
+from peghole_cli.interfaces import (
+    CONTROL_PERIOD_NS,
+    CONTROL_PERIOD_S,
+    CommandException,
+    ControlCallback,
+    ControlException,
+    RobotMode,
+    RobotState,
+)
+from peghole_cli.scene.robot_description import FLANGE_LINK, PandaDynamics
+
+LOG_LENGTH = 50
+
+
+class MujocoRobot:
+    """`peghole_cli.interfaces.Robot` on a MuJoCo model/data pair owned by the backend."""
+
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, config: Config,
+                 dynamics: PandaDynamics, contact_force_N=None):
+        self.m, self.d = model, data
+        bcfg = config.backend
+        self.n_sub = int(round(CONTROL_PERIOD_S / model.opt.timestep))
+        if abs(self.n_sub * model.opt.timestep - CONTROL_PERIOD_S) > 1e-12:
+            raise ValueError("backend.timestep_s must divide the 1 ms control period")
+        self.kv = np.array(bcfg.velocity_gain_Nm_s_per_rad)
+        self.kp = np.array(bcfg.position_gain_Nm_per_rad)
+        self.armature = np.array(bcfg.armature_kgm2)
+        self.friction_in_tau_J = bcfg.tau_J_includes_friction
+        self.reflex_force_N = bcfg.reflex_contact_force_N
+        self._contact_force_N = contact_force_N
+        self.phi = (dynamics.phi1_Nm, dynamics.phi2_s_per_rad, dynamics.phi3_rad_per_s)
+        self.flange_id = model.body(FLANGE_LINK).id
+        self.checker = JointLimitChecker()
+        self.time_ns = 0
+        self.mode = RobotMode.IDLE
+        self.dq_d = np.zeros(7)
+        self.q_d = data.qpos[:7].copy()
+        self.tau_J = np.zeros(7)
+        self._log: deque[RobotState] = deque(maxlen=LOG_LENGTH)
+        self._stop_requested = False
+        self._Mddq = np.zeros(model.nv)
+        self._refresh_static_torque()
+
+    # ------------------------------------------------------------------ state
+
+    def _O_T_EE(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, :3] = self.d.xmat[self.flange_id].reshape(3, 3)
+        T[:3, 3] = self.d.xpos[self.flange_id]
+        return T
+
+    def read_once(self) -> RobotState:
+        return RobotState(time_ns=self.time_ns, q=self.d.qpos[:7].copy(), dq=self.d.qvel[:7].copy(),
+                          tau_J=self.tau_J.copy(), dq_d=self.dq_d.copy(), O_T_EE=self._O_T_EE(),
+                          robot_mode=self.mode)
+
+    def _refresh_static_torque(self) -> None:
+        """tau_J at rest (q, dq as they are, ddq = 0) after a teleport: g - J^T h."""
+        mujoco.mj_forward(self.m, self.d)
+        self.tau_J = (self.d.qfrc_bias - self.d.qfrc_constraint)[:7].copy()
+
+    # ------------------------------------------------------------------ physics
+
+    def _substep(self, ctrl: np.ndarray) -> np.ndarray:
+        m, d = self.m, self.d
+        dq0 = d.qvel[:7].copy()
+        tau_f = gaz_friction(dq0, *self.phi)
+        d.qfrc_applied[:7] = -tau_f
+        d.ctrl[:7] = ctrl
+        mujoco.mj_step(m, d)
+        # After mj_step, d.M / qfrc_bias / qfrc_constraint are those of the step just taken.
+        ddq = (d.qvel - np.concatenate([dq0, d.qvel[7:]])) / m.opt.timestep
+        mujoco.mj_mulM(m, d, self._Mddq, ddq)
+        tau = self._Mddq[:7] - self.armature * ddq[:7] + d.qfrc_bias[:7] - d.qfrc_constraint[:7]
+        return tau + tau_f if self.friction_in_tau_J else tau
+
+    def _advance(self, dq_d: np.ndarray) -> None:
+        """One 1 ms control period: the internal joint loop tracks dq_d."""
+        self.q_d = self.q_d + dq_d * CONTROL_PERIOD_S
+        tau_sum = np.zeros(7)
+        for _ in range(self.n_sub):
+            ctrl = dq_d + self.kp / self.kv * (self.q_d - self.d.qpos[:7])
+            tau_sum += self._substep(ctrl)
+        self.tau_J = tau_sum / self.n_sub
+        mujoco.mj_kinematics(self.m, self.d)
+        self.time_ns += CONTROL_PERIOD_NS
+
+    # ------------------------------------------------------------------ control
+
+    def _abort(self, reason: str, message: str) -> ControlException:
+        self.mode = RobotMode.REFLEX
+        self.d.qvel[:] = 0.0  # the brakes engage
+        self.dq_d = np.zeros(7)
+        return ControlException(reason, message, tuple(self._log))
+
+    def _check_reflex(self) -> None:
+        if self._contact_force_N is None or self.reflex_force_N <= 0:
+            return
+        f = self._contact_force_N()
+        if f > self.reflex_force_N:
+            raise self._abort("cartesian_reflex",
+                              f"contact force {f:.1f} N above the reflex threshold {self.reflex_force_N:.1f} N")
+
+    def control_joint_velocities(self, callback: ControlCallback) -> RobotState:
+        if self.mode == RobotMode.REFLEX:
+            raise CommandException("the robot is in reflex mode: call automatic_error_recovery()")
+        self._stop_requested = False
+        self.checker.reset(self.dq_d)
+        self.q_d = self.d.qpos[:7].copy()
+        self.mode = RobotMode.MOVE
+        state, period = self.read_once(), 0.0
+        while True:
+            self._log.append(state)
+            cmd = callback(state, period)
+            if self._stop_requested:
+                raise self._abort("motion_aborted_by_stop", "stop() was called during the motion")
+            try:
+                self.checker.check(cmd.dq)
+            except ControlException as exc:
+                raise self._abort(exc.reason, exc.message) from None
+            self.dq_d = np.asarray(cmd.dq, dtype=float).copy()
+            self._advance(self.dq_d)
+            self._check_reflex()
+            state, period = self.read_once(), CONTROL_PERIOD_S
+            if cmd.motion_finished:
+                break
+        self.mode = RobotMode.IDLE
+        state = self.read_once()
+        self._log.append(state)
+        return state
+
+    def stop(self) -> None:
+        """Preempt a running motion (it ends with a `ControlException`); no-op when idle."""
+        if self.mode == RobotMode.MOVE:
+            self._stop_requested = True
+
+    def automatic_error_recovery(self) -> None:
+        if self.mode == RobotMode.REFLEX:
+            self.mode = RobotMode.IDLE
+            self.dq_d = np.zeros(7)
+            self.checker.reset(self.dq_d)
+
+    # ------------------------------------------------------------------ test helpers
+
+    def set_joint_positions(self, q: np.ndarray) -> None:
+        """Teleport the arm at rest (tests only: a real robot cannot do this). No time passes."""
+        self.d.qpos[:7] = np.asarray(q, dtype=float)
+        self.d.qvel[:] = 0.0
+        self.dq_d = np.zeros(7)
+        self.q_d = self.d.qpos[:7].copy()
+        self.checker.reset(self.dq_d)
+        self._refresh_static_torque()
