@@ -97,3 +97,23 @@ def test_friction_zero_at_rest_and_dissipative(model):
     np.testing.assert_allclose(model.friction(np.zeros(7)), 0.0, atol=1e-15)
     assert np.all(model.friction(np.full(7, 1.0)) > 0)
     assert np.all(model.friction(np.full(7, -1.0)) < 0)
+
+
+def test_ik_reaches_scan_and_insertion_poses(model):
+    """Camera 300 mm above the workpiece looking down; peg pointing down at table height."""
+    from peghole_cli.control.ik import ik
+    from peghole_cli.scene.tool import nominal_T_flange_camera
+
+    cfg = Config()
+    q0 = np.array(cfg.robot.q_home_rad)
+    down = np.diag([1.0, -1.0, -1.0])
+    for T_ff, p, yaw in ((nominal_T_flange_camera(cfg.camera), (0.55, 0.04, 0.40), 0.3),
+                         (nominal_T_flange_pegtip(cfg.scene.peg), (0.58, -0.04, 0.06), -0.3)):
+        T = np.eye(4)
+        c, s = np.cos(yaw), np.sin(yaw)
+        T[:3, :3] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]) @ down
+        T[:3, 3] = p
+        res = ik(model, T, q0, T_ff)
+        assert res.converged
+        np.testing.assert_allclose(model.fk(res.q, T_ff), T, atol=1e-4)
+        assert np.all(res.q >= model.q_min_rad) and np.all(res.q <= model.q_max_rad)
