@@ -1,0 +1,87 @@
+"""Task-priority CLIK of the approach (eqs. 6-8) on a kinematic model simulation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from peghole_cli.config import Config
+from peghole_cli.control.clik import alignment_error, alignment_jacobian, task_priority_velocity
+from peghole_cli.control.model import PandaModel
+from peghole_cli.control.peg import approach_axis, peg_tip_pose
+from peghole_cli.control.trajectory import Quintic
+from peghole_cli.scene.tool import nominal_T_flange_pegtip
+
+CFG = Config()
+Q_HOME = np.array(CFG.robot.q_home_rad)
+T_FP = nominal_T_flange_pegtip(CFG.scene.peg)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return PandaModel.from_config(CFG)
+
+
+def unit(v):
+    v = np.asarray(v, float)
+    return v / np.linalg.norm(v)
+
+
+@given(st.lists(st.floats(-1, 1), min_size=3, max_size=3).filter(lambda v: np.linalg.norm(v) > 0.1),
+       st.lists(st.floats(-1, 1), min_size=3, max_size=3).filter(lambda v: np.linalg.norm(v) > 0.1))
+@settings(max_examples=50, deadline=None)
+def test_alignment_error_properties(a, b):
+    a, b = unit(a), unit(b)
+    s = alignment_error(a, b)
+    assert 0.0 <= s <= 4.0 + 1e-12
+    np.testing.assert_allclose(s, 2.0 - 2.0 * a @ b, atol=1e-12)
+    assert alignment_error(a, a) == 0.0
+
+
+def test_alignment_jacobian_is_the_derivative_of_sigma1(model):
+    rng = np.random.default_rng(3)
+    a_h = unit([0.3, -0.2, -1.0])
+    for _ in range(5):
+        q = Q_HOME + rng.normal(scale=0.3, size=7)
+        dq = rng.normal(size=7)
+        J = model.jacobian(q, T_FP)
+        a_p = approach_axis(model.fk(q, T_FP))
+        J1 = alignment_jacobian(a_h, a_p, J[3:])
+        h = 1e-6
+        s_plus = alignment_error(a_h, approach_axis(model.fk(q + h * dq, T_FP)))
+        s_minus = alignment_error(a_h, approach_axis(model.fk(q - h * dq, T_FP)))
+        np.testing.assert_allclose(J1 @ dq, (s_plus - s_minus) / (2 * h), rtol=1e-5, atol=1e-9)
+
+
+def test_clik_aligns_below_1e6_while_tracking_p1(model):
+    """Kinematic simulation at 1 kHz of eq. (8) with Table I gains (k = 1, K = 150)."""
+    dt, k, K = 1e-3, CFG.approach.k_alignment, np.array(CFG.approach.K_position)
+    q = Q_HOME.copy()
+    T0 = peg_tip_pose(model.fk_flange(q), T_FP)
+    a_hole = unit([np.sin(np.deg2rad(25)), 0.1, np.cos(np.deg2rad(25))])   # outward hole axis
+    a_target = -a_hole                     # the peg's a_p points into the hole when aligned
+    p_hole = np.array([0.55, 0.08, 0.06])
+    P1 = p_hole + 0.03 * a_hole
+    traj = Quintic(T0[:3, 3], P1, 4.0)
+    sig = []
+    for i in range(15000):
+        T_fl = model.fk_flange(q)
+        Tp = peg_tip_pose(T_fl, T_FP)
+        J = model.jacobian(q, T_FP)
+        a_p = Tp[:3, 2]
+        s1 = alignment_error(a_target, a_p)
+        sig.append(s1)
+        p_d, dp_d, _ = traj.evaluate(i * dt)
+        dq = task_priority_velocity(s1, alignment_jacobian(a_target, a_p, J[3:]), J[:3], p_d, dp_d,
+                                    Tp[:3, 3], k, K)
+        q = q + dt * dq
+    sig = np.array(sig)
+    Tp = peg_tip_pose(model.fk_flange(q), T_FP)
+    assert sig[0] > 0.1
+    assert sig[-1] < 1e-6
+    assert np.linalg.norm(Tp[:3, 3] - P1) < 1e-5
+    # The primary task behaves as d(sigma1)/dt = -k sigma1 (eq. 8 with J1 J1^+ = 1).
+    np.testing.assert_allclose(sig[2000] / sig[0], np.exp(-k * 2.0), rtol=0.02)
+    assert np.all(np.diff(sig[:12000]) <= 1e-12)
