@@ -4,16 +4,44 @@ Public API::
 
     correlate(reference, target, points, *, subset=21, shape="affine", initial=None,
               search_px=16, mask=None, ...) -> CorrelationResult
+    reconstruct_pair(left, right, calib, *, step=5, subset=21, shape="quadratic", ...)
+        -> PointCloud
+    merge_views(lefts, clouds) -> MergeResult
+    build_mesh(cloud) -> Mesh ;  surface_normal_at(points, p, radius) -> (n, c, rms)
 """
 
 from peghole_cli.dic.bspline import SplineImage, spline_image
-from peghole_cli.dic.correlate import CorrelationResult, Reason, correlate, grid_points
+from peghole_cli.dic.correlate import (
+    AFFINE_PARAMS,
+    QUADRATIC_PARAMS,
+    CorrelationResult,
+    Reason,
+    correlate,
+    grid_points,
+)
+from peghole_cli.dic.merge import (
+    MergeResult,
+    PairRegistration,
+    kabsch,
+    merge_views,
+    register_views,
+    rigid_fit,
+)
+from peghole_cli.dic.mesh import Mesh, build_mesh, surface_normal_at, write_mesh_ply
+from peghole_cli.dic.ply import read_ply, write_ply
+from peghole_cli.dic.stereo import (
+    PointCloud,
+    StereoRig,
+    read_cloud_ply,
+    reconstruct_pair,
+    triangulate,
+    write_cloud_ply,
+)
 
 __all__ = [
-    "CorrelationResult",
-    "Reason",
-    "SplineImage",
-    "correlate",
-    "grid_points",
-    "spline_image",
-]
+    "AFFINE_PARAMS", "QUADRATIC_PARAMS", "CorrelationResult", "Mesh", "MergeResult",
+    "PairRegistration", "PointCloud", "Reason", "SplineImage", "StereoRig", "build_mesh",
+    "correlate", "grid_points", "kabsch", "merge_views", "read_cloud_ply", "read_ply",
+    "reconstruct_pair", "register_views", "rigid_fit", "spline_image", "surface_normal_at",
+    "triangulate", "write_cloud_ply", "write_mesh_ply", "write_ply",
+]  # fmt: skip

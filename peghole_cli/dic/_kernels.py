@@ -648,6 +648,7 @@ def _extrapolate(prev, dx, dy, p):
 def correlate_chains(
     fimg, fgx, fgy, fcoef, gimg, gcoef, pts, order, chain_start, init, pre_reason,
     M, quad, max_iter, tol, warm_tol, zncc_min, min_std, search_px, max_gap, init_tol,
+    init_search_px,
     out_p, out_zncc, out_reason, out_iter,
 ):  # fmt: skip
     """Correlate every point; chains (grid rows) run in parallel, each point of a chain
@@ -689,7 +690,7 @@ def correlate_chains(
                 out_reason[i] = LOW_TEXTURE
                 have_prev = False
                 continue
-            has_init = math.isfinite(init[i, 0]) and math.isfinite(init[i, 1])
+            has_init = math.isfinite(init[i, 0]) and math.isfinite(init[i, 6])
             reason = NO_INITIAL
             zncc = -1.0
             iters = 0
@@ -698,7 +699,7 @@ def correlate_chains(
             if have_prev and abs(x0 - px) <= max_gap and abs(y0 - py) <= max_gap:
                 _extrapolate(prev, x0 - px, y0 - py, p)
                 if not has_init or (
-                    abs(p[0] - init[i, 0]) <= init_tol and abs(p[6] - init[i, 1]) <= init_tol
+                    abs(p[0] - init[i, 0]) <= init_tol and abs(p[6] - init[i, 6]) <= init_tol
                 ):
                     reason, zncc, it = icgn(
                         gcoef, Wt, Ht, x0, y0, M, quad, fh, fxb, fyb, fnorm, Jsum, Jf, L, J,
@@ -708,27 +709,40 @@ def correlate_chains(
                     if reason == OK and zncc < zncc_min:
                         reason = LOW_ZNCC
                     done = reason == OK
-            # 2) the given guess, else 3) an integer ZNCC search
-            if not done:
+            # 2) the given guess as it is, then 3) an integer ZNCC search around it (or
+            # around the last good neighbour / zero)
+            if not done and has_init:
                 for a in range(12):
-                    p[a] = 0.0
+                    p[a] = init[i, a]
+                reason, zncc, it = icgn(
+                    gcoef, Wt, Ht, x0, y0, M, quad, fh, fxb, fyb, fnorm, Jsum, Jf, L, J,
+                    p, max_iter, tol, tol,
+                )  # fmt: skip
+                iters += it
+                if reason == OK and zncc < zncc_min:
+                    reason = LOW_ZNCC
+                done = reason == OK
+            if not done:
                 if has_init:
-                    p[0] = init[i, 0]
-                    p[6] = init[i, 1]
-                    go = True
+                    cu = int(round(init[i, 0]))
+                    cv = int(round(init[i, 6]))
+                    radius = init_search_px
+                elif have_prev:
+                    cu = int(round(prev[0]))
+                    cv = int(round(prev[6]))
+                    radius = search_px
                 else:
                     cu = 0
                     cv = 0
-                    if have_prev:
-                        cu = int(round(prev[0]))
-                        cv = int(round(prev[6]))
-                    du, dv, zs = integer_search(
-                        fh, M, gimg, int(round(x0)), int(round(y0)), cu, cv, search_px
-                    )
-                    go = zs > -2.0
+                    radius = search_px
+                du, dv, zs = integer_search(
+                    fh, M, gimg, int(round(x0)), int(round(y0)), cu, cv, radius
+                )
+                if zs > -2.0:
+                    for a in range(12):
+                        p[a] = 0.0
                     p[0] = du
                     p[6] = dv
-                if go:
                     reason, zncc, it = icgn(
                         gcoef, Wt, Ht, x0, y0, M, quad, fh, fxb, fyb, fnorm, Jsum, Jf, L, J,
                         p, max_iter, tol, tol,
@@ -736,7 +750,7 @@ def correlate_chains(
                     iters += it
                     if reason == OK and zncc < zncc_min:
                         reason = LOW_ZNCC
-                else:
+                elif reason == NO_INITIAL or not has_init:
                     reason = NO_INITIAL
             for a in range(12):
                 out_p[i, a] = p[a]

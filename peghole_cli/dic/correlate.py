@@ -142,6 +142,29 @@ def _pre_reasons(pts, M, shape_hw, mask) -> np.ndarray:
     return reason
 
 
+def _initial_params(initial, n: int) -> np.ndarray:
+    """(N, 12) full parameter vectors from None, (N, 2) displacements or (N, 6) affine."""
+    init = np.full((n, 12), np.nan)
+    if initial is None:
+        return init
+    a = np.asarray(initial, dtype=np.float64)
+    if a.ndim != 2 or a.shape[0] != n or a.shape[1] not in (2, 6):
+        raise ValueError(
+            f"initial must have shape ({n}, 2) (displacements) or ({n}, 6) (affine "
+            f"parameters) like points, got {a.shape}"
+        )
+    init[:, 1:6] = 0.0
+    init[:, 7:12] = 0.0
+    if a.shape[1] == 2:
+        init[:, 0] = a[:, 0]
+        init[:, 6] = a[:, 1]
+    else:
+        init[:, [0, 1, 2, 6, 7, 8]] = a
+    bad = ~np.all(np.isfinite(a), axis=1)
+    init[bad] = np.nan
+    return init
+
+
 def correlate(
     reference,
     target,
@@ -151,6 +174,8 @@ def correlate(
     shape: str = "affine",
     initial=None,
     search_px: int = 16,
+    init_tol_px: float = 3.0,
+    init_search_px: int = 3,
     mask: np.ndarray | None = None,
     zncc_min: float = 0.9,
     min_std: float = 3.0,
@@ -169,9 +194,14 @@ def correlate(
       subset: subset side in pixels (odd, >= 5).
       shape: "affine" (first-order) or "quadratic" (second-order) shape function.
       initial: None to let the engine find the displacement, or (N, 2) initial displacements
-        (x/y pixels, integer accuracy is enough; rows with NaN are searched for).
+        (x/y pixels, integer accuracy is enough), or (N, 6) initial affine parameters in
+        `AFFINE_PARAMS` order; rows with NaN are found by the engine.
       search_px: half-size of the integer ZNCC search window (around zero, or around the
         chain neighbour's displacement) used where no initial guess is given.
+      init_tol_px: a neighbour-predicted start is preferred to the given initial guess when
+        they agree within this many pixels (it is sub-pixel and carries the gradients).
+      init_search_px: half-size of the integer search around a given initial guess from which
+        IC-GN failed to converge.
       mask: optional bool (H, W) image of the reference, True where the surface is usable;
         a subset covering any False pixel (e.g. a hole) is rejected with Reason.MASKED.
       zncc_min: matches below this ZNCC are rejected (Reason.LOW_ZNCC).
@@ -203,13 +233,7 @@ def correlate(
         )
     pts = _check_points(points)
     n = len(pts)
-    if initial is None:
-        init = np.full((n, 2), np.nan)
-    else:
-        init = np.asarray(initial, dtype=np.float64)
-        if init.shape != (n, 2):
-            raise ValueError(f"initial must have shape ({n}, 2) like points, got {init.shape}")
-        init = np.ascontiguousarray(init)
+    init = _initial_params(initial, n)
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != ref.shape:
@@ -229,7 +253,7 @@ def correlate(
         K.correlate_chains(
             ref.image, ref.grad_x, ref.grad_y, ref.coeffs, tgt.image, tgt.coeffs, pts, order,
             starts, init, pre, M, quad, int(max_iter), float(tol), float(warm_tol), float(zncc_min),
-            float(min_std), int(search_px), float(2 * M), 2.0, out_p, out_z, out_r, out_it,
+            float(min_std), int(search_px), float(2 * M), float(init_tol_px), int(init_search_px), out_p, out_z, out_r, out_it,
         )  # fmt: skip
     finally:
         nb.set_num_threads(old)

@@ -188,14 +188,18 @@ class Plane:
     point: np.ndarray
     normal: np.ndarray
     e1: np.ndarray
+    half_extent: tuple[float, float] = (np.inf, np.inf)
 
     def intersect(self, o, d):
         n = self.normal
-        t = ((self.point - o) @ n) / (d @ n)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((self.point - o) @ n) / (d @ n)
         hit = o + t[..., None] * d
         rel = hit - self.point
         e2 = np.cross(n, self.e1)
-        return t, rel @ self.e1, rel @ e2
+        s1, s2 = rel @ self.e1, rel @ e2
+        out = (np.abs(s1) > self.half_extent[0]) | (np.abs(s2) > self.half_extent[1])
+        return np.where(out, np.nan, t), s1, s2
 
     def distance(self, p):
         return (np.asarray(p) - self.point) @ self.normal
@@ -213,6 +217,7 @@ class Cylinder:
     axis: np.ndarray
     radius: float
     ref: np.ndarray
+    half_extent: tuple[float, float] = (np.inf, np.inf)
 
     def intersect(self, o, d):
         a = self.axis
@@ -232,7 +237,9 @@ class Cylinder:
         radial = rel - h[..., None] * a
         ref2 = np.cross(a, self.ref)
         ang = np.arctan2(radial @ ref2, radial @ self.ref)
-        return t, self.radius * ang, h
+        s1 = self.radius * ang
+        out = (np.abs(s1) > self.half_extent[0]) | (np.abs(h) > self.half_extent[1])
+        return np.where(out, np.nan, t), s1, h
 
     def distance(self, p):
         rel = np.asarray(p) - self.point
@@ -250,8 +257,11 @@ def render_view(
     noise_sigma: float = 2.0,
     seed: int = 0,
     texture_scale: float = 1000.0,
-) -> np.ndarray:
+    return_mask: bool = False,
+):
     """Render one undistorted pinhole camera (uint8 (H, W)); background (no hit) is black.
+
+    With ``return_mask`` also returns the bool (H, W) image of pixels fully on the surface.
 
     ``texture_scale`` converts the surface's texture coordinates (metres) into pattern units
     (default: millimetres).
@@ -260,6 +270,7 @@ def render_view(
     s = supersample
     offs = (np.arange(s) + 0.5) / s - 0.5
     acc = np.zeros((h, w))
+    hits = np.zeros((h, w), np.int32)
     R = T_world_cam[:3, :3]
     o = T_world_cam[:3, 3]
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
@@ -271,6 +282,8 @@ def render_view(
             d = d_cam @ R.T
             t, s1, s2 = surface.intersect(o, d)
             val = evaluate(pattern, s1 * texture_scale, s2 * texture_scale)
-            acc += np.where(np.isfinite(t) & (t > 0), val, 0.0)
-    img = acc / (s * s)
-    return to_uint8(img, noise_sigma, np.random.default_rng(seed))
+            hit = np.isfinite(t) & (t > 0)
+            acc += np.where(hit, val, 0.0)
+            hits += hit
+    img = to_uint8(acc / (s * s), noise_sigma, np.random.default_rng(seed))
+    return (img, hits == s * s) if return_mask else img
