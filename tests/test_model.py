@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 import backends.mujoco  # noqa: F401  (MUJOCO_GL before mujoco is imported)
-
 from peghole_cli.config import Config
 from peghole_cli.control.model import PandaModel
 from peghole_cli.scene.tool import nominal_T_flange_pegtip

@@ -28,7 +28,7 @@ def _inside_box(p_w, box) -> bool:
 def test_hole_frames_are_on_the_surface_with_normal_axes(workpiece):
     prof = workpiece.profile
     tilts = []
-    for (s, y), T in zip(workpiece.hole_s_y_m, workpiece.T_workpiece_hole):
+    for (s, _y), T in zip(workpiece.hole_s_y_m, workpiece.T_workpiece_hole):
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
         np.testing.assert_allclose(T[[0, 2], 3], prof.point(s), atol=1e-12)
         # Normal: perpendicular to the profile tangent (finite difference).

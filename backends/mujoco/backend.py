@@ -11,20 +11,18 @@ from __future__ import annotations
 import os
 import warnings
 
-from . import __name__ as _pkg  # noqa: F401  (sets MUJOCO_GL before mujoco is imported)
+import mujoco  # after backends/mujoco/__init__.py has chosen MUJOCO_GL
+import numpy as np
 
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
+from peghole_cli.config import Config
+from peghole_cli.interfaces import BackendBase, GroundTruth
+from peghole_cli.scene.robot_description import panda_urdf
+from peghole_cli.scene.tool import finger_half_opening_m
+from peghole_cli.scene.world import Scene, build_scene, stream
 
-from peghole_cli.config import Config  # noqa: E402
-from peghole_cli.interfaces import BackendBase, GroundTruth  # noqa: E402
-from peghole_cli.scene.robot_description import panda_urdf  # noqa: E402
-from peghole_cli.scene.tool import finger_half_opening_m  # noqa: E402
-from peghole_cli.scene.world import Scene, build_scene, stream  # noqa: E402
-
-from .camera import MujocoStereoCamera  # noqa: E402
-from .robot import MujocoRobot  # noqa: E402
-from .world import PEG, TARGET_AWAY_M, TARGET_BODY, build_model, quat  # noqa: E402
+from .camera import MujocoStereoCamera
+from .robot import MujocoRobot
+from .world import PEG, TARGET_AWAY_M, TARGET_BODY, build_model, quat
 
 
 def peg_contact_wrench(m: mujoco.MjModel, d: mujoco.MjData, peg_geom: int,

@@ -28,7 +28,6 @@ import numpy as np
 
 from peghole_cli.config import Config
 from peghole_cli.control.limits import JointLimitChecker
-from peghole_cli.control.model import gaz_friction
 from peghole_cli.interfaces import (
     CONTROL_PERIOD_NS,
     CONTROL_PERIOD_S,
@@ -39,6 +38,8 @@ from peghole_cli.interfaces import (
     RobotState,
 )
 from peghole_cli.scene.robot_description import FLANGE_LINK, PandaDynamics
+
+from . import kernels
 
 LOG_LENGTH = 50
 
@@ -59,7 +60,8 @@ class MujocoRobot:
         self.friction_in_tau_J = bcfg.tau_J_includes_friction
         self.reflex_force_N = bcfg.reflex_contact_force_N
         self._contact_force_N = contact_force_N
-        self.phi = (dynamics.phi1_Nm, dynamics.phi2_s_per_rad, dynamics.phi3_rad_per_s)
+        self.phi = tuple(np.ascontiguousarray(p, dtype=float) for p in
+                         (dynamics.phi1_Nm, dynamics.phi2_s_per_rad, dynamics.phi3_rad_per_s))
         self.flange_id = model.body(FLANGE_LINK).id
         self.checker = JointLimitChecker()
         self.time_ns = 0
@@ -69,15 +71,22 @@ class MujocoRobot:
         self.tau_J = np.zeros(7)
         self._log: deque[RobotState] = deque(maxlen=LOG_LENGTH)
         self._stop_requested = False
-        self._Mddq = np.zeros(model.nv)
+        if model.nv != 7 or model.nu != 7:
+            raise ValueError("the plant must have exactly the 7 arm joints and actuators")
+        self._kp_over_kv = self.kp / self.kv
+        self._inv_dt = 1.0 / model.opt.timestep
+        self._dq0, self._ddq, self._Mddq, self._tau_f, self._tau_acc, self._ctrl = (
+            np.zeros(7) for _ in range(6))
+        kernels.warm_up()
         self._refresh_static_torque()
 
     # ------------------------------------------------------------------ state
 
     def _O_T_EE(self) -> np.ndarray:
-        T = np.eye(4)
+        T = np.empty((4, 4))
         T[:3, :3] = self.d.xmat[self.flange_id].reshape(3, 3)
         T[:3, 3] = self.d.xpos[self.flange_id]
+        T[3] = (0.0, 0.0, 0.0, 1.0)
         return T
 
     def read_once(self) -> RobotState:
@@ -92,27 +101,29 @@ class MujocoRobot:
 
     # ------------------------------------------------------------------ physics
 
-    def _substep(self, ctrl: np.ndarray) -> np.ndarray:
+    def _substep(self, ctrl: np.ndarray) -> None:
+        """One physics step; adds its link-side torque to ``self._tau_acc``."""
         m, d = self.m, self.d
-        dq0 = d.qvel[:7].copy()
-        tau_f = gaz_friction(dq0, *self.phi)
-        d.qfrc_applied[:7] = -tau_f
-        d.ctrl[:7] = ctrl
+        self._dq0[:] = d.qvel
+        kernels.friction_torque(self._dq0, *self.phi, self._tau_f)
+        kernels.negate_into(self._tau_f, d.qfrc_applied)
+        d.ctrl[:] = ctrl
         mujoco.mj_step(m, d)
         # After mj_step, d.M / qfrc_bias / qfrc_constraint are those of the step just taken.
-        ddq = (d.qvel - np.concatenate([dq0, d.qvel[7:]])) / m.opt.timestep
-        mujoco.mj_mulM(m, d, self._Mddq, ddq)
-        tau = self._Mddq[:7] - self.armature * ddq[:7] + d.qfrc_bias[:7] - d.qfrc_constraint[:7]
-        return tau + tau_f if self.friction_in_tau_J else tau
+        kernels.velocity_change(d.qvel, self._dq0, self._inv_dt, self._ddq)
+        mujoco.mj_mulM(m, d, self._Mddq, self._ddq)
+        kernels.accumulate_link_torque(self._Mddq, self.armature, self._ddq, d.qfrc_bias,
+                                       d.qfrc_constraint, self._tau_f, self.friction_in_tau_J,
+                                       self._tau_acc)
 
     def _advance(self, dq_d: np.ndarray) -> None:
         """One 1 ms control period: the internal joint loop tracks dq_d."""
-        self.q_d = self.q_d + dq_d * CONTROL_PERIOD_S
-        tau_sum = np.zeros(7)
+        self.q_d += dq_d * CONTROL_PERIOD_S
+        self._tau_acc[:] = 0.0
         for _ in range(self.n_sub):
-            ctrl = dq_d + self.kp / self.kv * (self.q_d - self.d.qpos[:7])
-            tau_sum += self._substep(ctrl)
-        self.tau_J = tau_sum / self.n_sub
+            kernels.velocity_command(dq_d, self._kp_over_kv, self.q_d, self.d.qpos, self._ctrl)
+            self._substep(self._ctrl)
+        self.tau_J = self._tau_acc / self.n_sub
         mujoco.mj_kinematics(self.m, self.d)
         self.time_ns += CONTROL_PERIOD_NS
 

@@ -55,7 +55,7 @@ def ik(model: PandaModel, T_base_target: np.ndarray, q0: np.ndarray,
     q = model.clamp_to_limits(q0.copy(), limit_margin_rad)
     e = pose_error(T_base_target, model.fk(q, T_ff))
     it = 0
-    for it in range(1, max_iterations + 1):
+    for it in range(1, max_iterations + 1):  # noqa: B007  (the count is reported)
         if np.linalg.norm(e[:3]) < tol_m and np.linalg.norm(e[3:]) < tol_rad:
             break
         J = model.jacobian(q, T_ff)

@@ -57,7 +57,7 @@ class PandaModel:
         self.tau_max_Nm = self.model.effortLimit.copy()
 
     @classmethod
-    def from_config(cls, cfg: Config | RobotConfig, scene: SceneConfig | None = None) -> "PandaModel":
+    def from_config(cls, cfg: Config | RobotConfig, scene: SceneConfig | None = None) -> PandaModel:
         """The nominal model: Gaz links + configured load, fingers closed on the configured peg."""
         if isinstance(cfg, Config):
             robot, scene = cfg.robot, cfg.scene
