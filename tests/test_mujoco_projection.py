@@ -64,3 +64,32 @@ def test_images_are_ir_like(view):
     for img in (frame.left, frame.right):
         assert img.shape == (720, 1280) and img.dtype == np.uint8
         assert 0 < np.percentile(img, 1) and np.percentile(img, 99.9) < 255  # no clipping
+
+
+def test_calibration_target_renders_with_detectable_exact_corners(view):
+    """OpenCV finds every inner corner within a fraction of a pixel of its true projection."""
+    import cv2
+
+    b, model, T_fc, _ = view
+    b.place_calibration_target(True)
+    try:
+        tg, T_bt = b.scene.target, b.ground_truth().T_base_target
+        T_bc = np.eye(4)
+        T_bc[:3, :3] = T_bt[:3, :3] @ np.diag([1.0, -1.0, -1.0])
+        T_bc[:3, 3] = (T_bt @ np.r_[tg.centre_target_m, 1.0])[:3] + [0.0, 0.0, 0.30]
+        res = ik(model, T_bc, b.config.robot.q_home_rad, T_fc)
+        assert res.converged
+        b._set_joint_positions(res.q)
+        left = b.camera.capture().left
+    finally:
+        b.place_calibration_target(False)
+    cfg = b.config.scene.target
+    ok, corners = cv2.findChessboardCorners(left, (cfg.cols, cfg.rows))
+    assert ok
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
+    found = cv2.cornerSubPix(left, corners, (5, 5), (-1, -1), crit).reshape(-1, 2)
+    K = b.camera.device_calibration().left.K
+    P = np.linalg.inv(model.fk(res.q, T_fc)) @ T_bt @ np.c_[tg.corners_target_m, np.ones(len(found))].T
+    uv = (K @ (P[:3] / P[2]))[:2].T
+    err = np.linalg.norm(found[:, None] - uv[None], axis=2).min(axis=1)
+    assert err.max() < 0.3
