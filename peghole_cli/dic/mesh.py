@@ -75,7 +75,7 @@ def build_mesh(
     e = np.stack([P[tri[:, 1]] - P[tri[:, 0]], P[tri[:, 2]] - P[tri[:, 1]],
                   P[tri[:, 0]] - P[tri[:, 2]]], axis=1)  # fmt: skip
     longest = np.linalg.norm(e, axis=2).max(1)
-    area2 = np.abs(np.cross(e[:, 0], e[:, 1]))
+    area2 = np.abs(e[:, 0, 0] * e[:, 1, 1] - e[:, 0, 1] * e[:, 1, 0])
     keep = (longest <= max_edge_factor * pitch) & (area2 > 1e-6 * pitch * pitch)
     F, fn, vn = _normals(V, tri[keep], np.asarray(viewpoint, float))
     return Mesh(V, F.astype(np.int32), fn, vn)
