@@ -1,6 +1,6 @@
 # `make run` and `make test` set everything up themselves on a fresh machine:
 # the virtual environment at .venv, the package with its dependencies, and the Debian packages
-# MuJoCo's offscreen renderer needs (Mesa EGL).
+# MuJoCo's offscreen renderer (Mesa EGL) and the viz test (Chromium) need.
 SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -18,11 +18,14 @@ $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# Mesa EGL for MuJoCo's offscreen renderer; Chromium renders the viz page in its test.
+SYSPKGS := libegl1 libegl-mesa0 libopengl0 libgl1-mesa-dri libgbm1 chromium
+
 sysdeps:
-	@if ! ldconfig -p | grep -q 'libEGL_mesa.so.0' || ! ls /usr/lib/*/dri/swrast_dri.so >/dev/null 2>&1; then \
-	  echo "installing Mesa EGL for offscreen rendering (libegl1 libegl-mesa0 libgl1-mesa-dri)"; \
-	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
-	    libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 >/dev/null; \
+	@missing=$$(for p in $(SYSPKGS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:" $$missing; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $$missing >/dev/null; \
 	fi
 
 setup: sysdeps $(STAMP)
