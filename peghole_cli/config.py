@@ -165,6 +165,12 @@ class CalibrateConfig(Section):
     n_views: int = Field(30, ge=3, le=200, description="Robot poses viewing the target (Zhang's method, paper: 30).")
     stand_off_m: float = Field(0.30, gt=0.1, lt=1.0, description="Distance camera-target [m].")
     max_tilt_deg: float = Field(30.0, ge=0.0, le=60.0, description="Largest view tilt relative to the target normal [deg].")
+    max_roll_deg: float = Field(35.0, ge=0.0, le=90.0, description="Largest turn of the camera about its optical axis between views [deg] (rotations about varied axes condition the hand-eye problem).")
+    min_views: int = Field(10, ge=3, le=200, description="Fewest views with the whole target found in both images; fewer is an error.")
+    settle_s: float = Field(0.1, ge=0.0, le=5.0, description="Time to wait still before each capture [s].")
+    speed_scale: float = Field(0.5, gt=0.0, le=1.0, description="Fraction of the libfranka joint velocity/acceleration/jerk limits the moves between views may use.")
+    distortion_model: Literal["none", "k1k2", "k1k2p1p2", "k1k2p1p2k3"] = Field("k1k2p1p2", description="Lens distortion coefficients estimated (OpenCV's Brown-Conrady order; the others are held at 0).")
+    refine_hand_eye: bool = Field(True, description="Refine the best cv2.calibrateHandEye result by nonlinear least squares on the reprojection error of both imagers.")
 
 
 class ScanConfig(Section):
@@ -172,6 +178,10 @@ class ScanConfig(Section):
     stand_off_m: float = Field(0.30, gt=0.1, lt=1.0, description="Camera distance from the nominal workpiece centre [m].")
     min_overlap: float = Field(0.5, ge=0.0, le=1.0, description="Least overlap of contiguous views.")
     settle_s: float = Field(0.2, ge=0.0, le=5.0, description="Time to wait still before each capture [s].")
+    tilt_deg: float = Field(15.0, ge=0.0, le=60.0, description="Polar angle of the viewpoints on the semi-sphere, from the vertical through the nominal workpiece centre [deg].")
+    start_azimuth_deg: float = Field(180.0, description="Azimuth of the first viewpoint about the vertical, from the base x axis [deg] (180: on the robot's side).")
+    speed_scale: float = Field(0.5, gt=0.0, le=1.0, description="Fraction of the libfranka joint velocity/acceleration/jerk limits the moves between views may use.")
+    image_margin_px: float = Field(30.0, ge=0.0, le=300.0, description="A point counts as seen only this far inside the image border [px].")
 
 
 class DetectConfig(Section):
