@@ -109,11 +109,11 @@ def plan_scan(config, model: PandaModel, view: PinholeView, T_flange_cam: np.nda
     overlaps = [footprint_overlap(view, T_cams[i], T_cams[i + 1], float(aim[2]))
                 for i in range(len(T_cams) - 1)]
     if seen.min() < 1:
-        frac = float((seen >= 1).mean())
         raise ScanPlanError(
             f"scan: the plan misses part of the workpiece for some placements inside the "
-            f"uncertainty ({frac:.0%} of the worst-case surface points seen); raise "
-            f"scan.stand_off_m or scan.n_views")
+            f"uncertainty ({int((seen < 1).sum())} of {seen.size} worst-case surface points "
+            f"unseen with a {sec.image_margin_px} px image margin); raise scan.stand_off_m or "
+            f"scan.n_views")
     if overlaps and min(overlaps) < sec.min_overlap:
         raise ScanPlanError(
             f"scan: contiguous views overlap by only {min(overlaps):.0%} (< scan.min_overlap "
