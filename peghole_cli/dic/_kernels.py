@@ -33,6 +33,8 @@ NOT_CONVERGED = 4
 LOW_ZNCC = 5
 NO_INITIAL = 6
 
+MAX_DRIFT_PX = 3.0
+
 # no "nnan"/"ninf": NaN marks a missing initial guess and must survive
 FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 _JIT = dict(cache=True, fastmath=FAST, nogil=True)
@@ -277,15 +279,17 @@ def _inside(p, x0, y0, M, quad, W, H):
     """Whether the warped subset stays where the interpolant is defined (corners, and for
     the quadratic warp also the edge midpoints)."""
     m = float(M)
-    lim_x = W - 1.0
-    lim_y = H - 1.0
+    # the pixel footprints reach half a pixel past the outer centres; the mirror-padded
+    # coefficients define the interpolant there
+    lim_x = W - 0.5
+    lim_y = H - 0.5
     n = 3 if quad else 2
     for a in range(n):
         for b in range(n):
             xi = -m + a * (2.0 * m / (n - 1))
             eta = -m + b * (2.0 * m / (n - 1))
             x, y = _warp_point(p, x0, y0, xi, eta)
-            if not (x >= 0.0 and x <= lim_x and y >= 0.0 and y <= lim_y):
+            if not (x >= -0.5 and x <= lim_x and y >= -0.5 and y <= lim_y):
                 return False
     return True
 
@@ -463,9 +467,17 @@ def icgn(
     dp = np.empty(12)
     m = float(M)
     zncc = -1.0
+    u_start = p[0]
+    v_start = p[6]
     for it in range(1, max_iter + 1):
         if not _inside(p, x0, y0, M, quad, Wt, Ht):
             return OUTSIDE, zncc, it
+        # a start inside the basin of convergence moves by about a pixel at most; drifting
+        # further (or matching nothing after a few steps) means a wrong start: give up early
+        if abs(p[0] - u_start) > MAX_DRIFT_PX or abs(p[6] - v_start) > MAX_DRIFT_PX:
+            return NOT_CONVERGED, zncc, it
+        if it > 3 and zncc < 0.5:
+            return LOW_ZNCC, zncc, it
         for a in range(n_par):
             SJg[a] = 0.0
         sg = 0.0

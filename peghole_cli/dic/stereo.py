@@ -205,6 +205,32 @@ def coarse_disparity_guess(left, right, uv_left, calib, *, depth_range_m=(0.15, 
     return out
 
 
+def _fill_along_rows(pts, guess):
+    """Fill SGBM holes by interpolating the guessed displacement along each grid row, so that
+    IC-GN starts near the answer instead of searching blindly."""
+    disp = guess - pts
+    out = disp.copy()
+    for y in np.unique(pts[:, 1]):
+        row = np.flatnonzero(pts[:, 1] == y)
+        ok = np.isfinite(disp[row, 0]) & np.isfinite(disp[row, 1])
+        if ok.sum() == 0 or ok.all():
+            continue
+        x = pts[row, 0]
+        xo = x[ok]
+        for c in range(2):
+            do = disp[row[ok], c]
+            filled = np.interp(x, xo, do)
+            # beyond the ends (SGBM leaves a band of numDisparities columns empty on the
+            # left) extrapolate the trend of the nearest valid points linearly
+            for end, sel in ((xo[0], x < xo[0]), (xo[-1], x > xo[-1])):
+                if sel.any() and ok.sum() >= 4:
+                    near = np.argsort(np.abs(xo - end))[: min(12, ok.sum())]
+                    a, b = np.polyfit(xo[near], do[near], 1)
+                    filled[sel] = a * x[sel] + b
+            out[row[~ok], c] = filled[~ok]
+    return pts + out
+
+
 def reconstruct_pair(
     left,
     right,
@@ -249,6 +275,7 @@ def reconstruct_pair(
         raise ValueError("the ROI holds no grid point whose subset fits in the image")
     u8 = [np.clip(im, 0, 255).astype(np.uint8) for im in (L, R)]
     guess = coarse_disparity_guess(u8[0], u8[1], pts, rig, depth_range_m=depth_range_m)
+    guess = _fill_along_rows(pts, guess)
     res = correlate(
         L, R, pts, subset=subset, shape=shape, initial=guess - pts, mask=mask,
         zncc_min=zncc_min, num_threads=num_threads, **correlate_kw,
