@@ -24,7 +24,10 @@ from peghole_cli.scene.tool import nominal_T_flange_camera  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 REDUCED = ("camera.width_px=640", "camera.height_px=360", "camera.fx_px=320", "camera.fy_px=320",
-           "calibrate.n_views=12", "calibrate.stand_off_m=0.22", "scan.image_margin_px=15")
+           "calibrate.n_views=12", "calibrate.stand_off_m=0.22", "scan.image_margin_px=15",
+           # The true mount is off the nominal one: the hand-eye calibration has to find it.
+           "backend.perturbation.enabled=true", "backend.perturbation.camera_mount_mm=3",
+           "backend.perturbation.camera_mount_deg=1")
 
 
 def peghole(*args: str) -> subprocess.CompletedProcess:
@@ -58,6 +61,10 @@ def test_calibration_recovers_the_true_camera(run_dir):
     assert m["hand_eye_error_mm"] <= 0.5
     assert m["hand_eye_error_deg"] <= 0.1
     assert m["target_error_mm_mean"] <= 0.3
+    gt = next(iter_messages(run_dir / "recording.mcap", ["/ground_truth"])).json()
+    X_true = codec.decode_ground_truth(gt).T_flange_camera
+    X_nominal = nominal_T_flange_camera(Config().camera)
+    assert np.linalg.norm(X_true[:3, 3] - X_nominal[:3, 3]) > 1e-3  # the test means something
     c = json.loads((run_dir / "calibrate" / "calibration.json").read_text())
     for side in ("left", "right"):
         K = np.array(c[side]["K"])
@@ -157,7 +164,8 @@ def test_undetectable_target_is_a_clear_error(tmp_path):
         def place_calibration_target(self, present: bool) -> None:
             pass
 
-    cfg = load_config(None, [*REDUCED, "calibrate.n_views=4", "calibrate.min_views=3"])
+    cfg = load_config(None, ["backend.kind=mujoco", *REDUCED, "calibrate.n_views=4",
+                             "calibrate.min_views=3"])
     inv = Invocation("scan", ("calibrate", "scan"), cfg, None, tmp_path)
     with pytest.raises(CalibrationError, match=r"only 0 of 4 views .*calibrate.min_views=3"):
         execute(inv, backend_factory=NoTarget)
