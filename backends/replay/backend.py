@@ -72,9 +72,17 @@ class _Cursor:
                 self.ground_truth = m.json()
                 continue
             if m.topic in _BOUNDARY:
+                self._absorb_ground_truth()
                 return m
         raise ReplayDivergence(self.last_time(), self.stage, expected, "end of recording",
                                expected, "the pipeline asked for more than was recorded")
+
+    def _absorb_ground_truth(self) -> None:
+        # The recorder writes ground truth right after the call that changed it (e.g. placing
+        # the calibration target): make it current as soon as that call is replayed.
+        while self.i < len(self.messages) and self.messages[self.i].topic == "/ground_truth":
+            self.ground_truth = self.messages[self.i].json()
+            self.i += 1
 
     def last_time(self) -> int:
         return self.messages[self.i - 1].log_time_ns if self.i else 0
