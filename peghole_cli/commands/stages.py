@@ -13,7 +13,9 @@ from peghole_cli.pipeline.graph import STAGE_NAMES, VERBS
 def _verb(name: str, help_: str):
     @click.command(name=name, help=help_)
     @stage_options
-    def command(config_path, overrides, run_dir, force, from_stage, only):
+    @click.option("--live", is_flag=True,
+                  help="Show the robot moving in meshcat while it runs (simulated backends).")
+    def command(config_path, overrides, run_dir, force, from_stage, only, live):
         from peghole_cli.errors import UserError
         from peghole_cli.pipeline.session import (
             Invocation,
@@ -32,7 +34,7 @@ def _verb(name: str, help_: str):
         path, cfg = load(config_path, overrides)
         inv = Invocation(verb=name, targets=VERBS[name], config=cfg, config_path=path,
                          run_dir=run_dir or default_run_dir(path), overrides=tuple(overrides),
-                         force=force, from_stage=from_stage, only=only)
+                         force=force, from_stage=from_stage, only=only, live=live)
         try:
             result = execute(inv)
         except BaseException as exc:

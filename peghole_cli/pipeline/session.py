@@ -12,6 +12,7 @@ from importlib import metadata
 from pathlib import Path
 
 from peghole_cli.config import Config, dump_config
+from peghole_cli.errors import UserError
 from peghole_cli.pipeline.runner import Runner, RunResult
 from peghole_cli.recording import codec
 from peghole_cli.recording.mcap_io import RecordingWriter
@@ -32,6 +33,7 @@ class Invocation:
     force: bool = False
     from_stage: str | None = None
     only: str | None = None
+    live: bool = False
 
 
 def default_run_dir(config_path: Path | None) -> Path:
@@ -104,13 +106,24 @@ def execute(inv: Invocation, backend_factory=None) -> RunResult:
             "git_revision": git_revision(),
             **{f"version.{k}": v for k, v in library_versions().items()},
         })
-    clock = {"t": 0}
+    clock: dict = {}
+    viewer = None
+    if inv.live:
+        from peghole_cli.viz.live import LiveViewer
+
+        if writer is None:
+            raise UserError("--live needs the recording (recording.enabled: true)")
+        viewer = LiveViewer(inv.config)
 
     def open_backend(config):
         backend = factory(config)
         if writer is None:
             return backend
         wrapped = RecordingBackend(backend, writer)
+        if viewer is not None:
+            if wrapped.ground_truth() is None:
+                raise UserError("--live is for simulated backends")
+            wrapped.robot.state_hooks.append(viewer.on_state)
         clock["backend"] = wrapped
         return wrapped
 
@@ -121,6 +134,8 @@ def execute(inv: Invocation, backend_factory=None) -> RunResult:
     def on_event(event: dict) -> None:
         if writer is not None:
             writer.write("/pipeline/stage", codec.to_jsonable(event), now())
+        if viewer is not None and event["event"] == "end":
+            viewer.show_run_dir(inv.run_dir)
 
     def on_record(topic: str, message: dict) -> None:
         if writer is not None:
@@ -133,6 +148,8 @@ def execute(inv: Invocation, backend_factory=None) -> RunResult:
     finally:
         try:
             runner.close()
+            if viewer is not None:
+                viewer.close()
         finally:
             if writer is not None:
                 writer.close()

@@ -35,10 +35,14 @@ class RecordingRobot:
         self._inner = inner
         self._w = writer
         self._clock = clock
+        self.state_hooks: list = []
+        """Callables ``hook(state)`` run on every state (e.g. the live viewer); must be cheap."""
 
     def _state(self, s: RobotState, source: str) -> None:
         self._clock.time_ns = int(s.time_ns)
         self._w.write("/robot/state", codec.encode_state(s, source), s.time_ns)
+        for hook in self.state_hooks:
+            hook(s)
 
     def _event(self, event: str, reason: str = "", message: str = "") -> None:
         t = self._clock.time_ns
