@@ -206,11 +206,16 @@ class ApproachConfig(Section):
     delta1_m: float = Field(0.03, gt=0.0, lt=0.3, description="Δ1: height of P1 above the hole along its axis [m].")
     k_alignment: float = Field(1.0, gt=0.0, description="k of eq. (8).")
     K_position: Vec3 = Field((150.0, 150.0, 150.0), description="K of eq. (8) (diagonal).")
-    duration_s: float = Field(4.0, gt=0.1, lt=60.0, description="Duration of the trajectory to P1 [s].")
+    duration_s: float = Field(4.0, gt=0.1, lt=60.0, description="Duration of the trajectory to P1 [s] (to the pre-approach point P0 when pre_approach_m > 0).")
+    pre_approach_m: float = Field(0.05, ge=0.0, lt=0.5, description="P0, the first waypoint, is this much farther out than P1 along the hole axis; the tip then moves down the axis to P1 (0: straight to P1) [m].")
+    final_duration_s: float = Field(2.0, gt=0.1, lt=60.0, description="Duration of the segment P0 → P1 along the hole axis [s].")
+    alignment_tolerance: float = Field(1e-6, gt=0.0, lt=0.1, description="The approach is done when sigma1 of eq. (6) is below this (dimensionless, squared norm of the axis error).")
+    position_tolerance_m: float = Field(2e-5, gt=0.0, lt=0.01, description="... and the peg tip is within this of P1 [m].")
+    settle_timeout_s: float = Field(20.0, gt=0.0, lt=120.0, description="Longest wait for convergence after the trajectory has ended [s].")
 
 
 class InsertConfig(Section):
-    delta2_m: float = Field(0.035, gt=0.0, lt=0.2, description="Δ2: depth of P2 below the hole along -a_h [m] (δ plus a further push).")
+    delta2_m: float = Field(0.031, gt=0.0, lt=0.2, description="Δ2: depth of P2 below the hole along -a_h [m] (δ plus a further push; the fingers land on the surface at depth δ, so the push is taken up by the admittance).")
     duration_s: float = Field(8.0, gt=0.1, lt=120.0, description="Duration of the quintic trajectory P1 → P2 [s].")
     K_o: Vec7 = Field((10, 10, 10, 10, 15, 15, 15), description="Observer gains K_o of eq. (10) (diagonal).")
     K_p: Vec6 = Field((45, 45, 150, 0.15, 0.15, 0.15), description="Admittance stiffness K_p of eq. (13) (diagonal).")
@@ -222,6 +227,19 @@ class InsertConfig(Section):
     lowpass_cutoff_Hz: float = Field(20.0, gt=0.0, lt=500.0, description="Cut-off of the low-pass filter on the estimated wrench [Hz].")
     max_force_N: float = Field(40.0, gt=0.0, description="Reflex: stop the insertion above this estimated force [N].")
     max_moment_Nm: float = Field(4.0, gt=0.0, description="Reflex: stop the insertion above this estimated moment [N m].")
+    hold_s: float = Field(0.5, ge=0.0, lt=10.0, description="Time spent at P2 after the trajectory before the motion ends [s].")
+    contact_speed_m_s: float = Field(0.002, ge=0.0, lt=0.05, description="Cap on the reference speed while the tip crosses the rim zone, where the chamfer meets the hole edge (0: no cap) [m/s].")
+    seat_speed_m_s: float = Field(0.0005, ge=0.0, lt=0.05, description="Cap on the reference speed in the seat zone, where the fingers land on the surface (0: no cap) [m/s].")
+    pause_force_N: tuple[float, float] = Field((5.0, 15.0), description="The reference slows down linearly from the first to the second filtered estimated force and waits above it, so that it never runs away from a blocked peg (equal values: off) [N].")
+    rim_zone_m: tuple[float, float] = Field((0.002, 0.0015), description="Capped-speed zone around the rim: from this far above the hole's top surface to this far below it, along the axis [m].")
+    seat_zone_m: float = Field(0.0015, ge=0.0, lt=0.05, description="Capped-speed zone before the seat: from depth δ − this down to P2 [m].")
+    workspace_lateral_m: float = Field(0.01, gt=0.0, lt=0.1, description="Safety: stop when the tip is farther than this from the (estimated) hole axis [m].")
+    workspace_margin_m: float = Field(0.01, gt=0.0, lt=0.1, description="Safety: stop when the tip is this far above the start or below P2 along the axis [m].")
+    max_tilt_deg: float = Field(10.0, gt=0.0, lt=90.0, description="Safety: stop when the peg has tilted more than this from its start orientation [deg].")
+    max_duration_s: float = Field(120.0, gt=1.0, lt=600.0, description="Safety: stop an insertion that takes longer than this [s].")
+    seat_tolerance_m: float = Field(0.0005, ge=0.0, lt=0.01, description="Success: the tip is at least δ − this below the hole's top surface, inside the hole [m].")
+    observer_subtract_friction: bool = Field(False, description="Subtract the model's Gaz friction in the observer (eq. 10's -F dq): only for torques measured on the MOTOR side. The Panda's tau_J is link-side: keep False.")
+    at_P1_tolerance_m: float = Field(0.001, gt=0.0, lt=0.1, description="If the tip is farther than this from P1 when the insertion starts (e.g. resumed in a new process), move to P1 first [m].")
 
 
 class RecordingConfig(Section):

@@ -71,3 +71,44 @@ class Quintic:
 
     def position(self, t_s: float) -> np.ndarray:
         return self.evaluate(t_s)[0]
+
+
+class SpeedCappedPath:
+    """A path ``x(tau)`` (a `Quintic`) whose progress slows down inside given zones.
+
+    The path time advances as ``dtau/dt = scale * min(1, v_cap / |dx/dtau|)`` while the
+    coordinate ``c`` lies in a zone ``(lo, hi, v_cap)``: the reference crosses that zone at no more
+    than ``v_cap`` and elsewhere follows the quintic unchanged.  ``c`` is the reference's own
+    ``x[axis]`` unless ``step`` is given the measured one (so that the reference stays slow while
+    the real tip is still in the zone); ``scale`` in [0, 1] pauses or slows the progress (e.g. while
+    a contact force is high).  ``step(dt)`` advances and returns position and velocity; ``done``
+    once the quintic's end is reached.
+    """
+
+    def __init__(self, path: Quintic, axis: int, zones: list[tuple[float, float, float]]):
+        self.path = path
+        self.axis = axis
+        self.zones = [(min(a, b), max(a, b), float(v)) for a, b, v in zones if v > 0.0]
+        self.tau = 0.0
+
+    def _rate(self, x: np.ndarray, v: np.ndarray, c: float | None = None) -> float:
+        c = x[self.axis] if c is None else c
+        rate = 1.0
+        for lo, hi, cap in self.zones:
+            if lo <= c <= hi:
+                speed = float(np.linalg.norm(v))
+                if speed > cap:
+                    rate = min(rate, cap / speed)
+        return rate
+
+    def step(self, dt_s: float, coordinate: float | None = None,
+             scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+        x, v, _ = self.path.evaluate(self.tau)
+        rate = scale * self._rate(x, v, coordinate)
+        self.tau = min(self.tau + dt_s * rate, self.path.duration_s)
+        x, v, _ = self.path.evaluate(self.tau)
+        return x, v * rate
+
+    @property
+    def done(self) -> bool:
+        return self.tau >= self.path.duration_s

@@ -1,0 +1,61 @@
+"""Per-period model terms for the 1 kHz controllers, computed with few pinocchio passes.
+
+`PandaModel`'s methods are convenient but each runs its own pass and copies; a controller needs
+M, C, g and the peg-tip Jacobian for the same (q, dq) every millisecond, so `ArmTerms` runs the
+passes once on its own pinocchio ``Data`` and exposes the results as arrays.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from peghole_cli.control.model import PandaModel
+
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+class ArmTerms:
+    """Kinematics (and optionally dynamics) of a flange-attached frame, refreshed by `update`.
+
+    Attributes after ``update(q, dq)``:
+      T_base_flange (4x4), T_base_frame (4x4), J (6x7, [linear; angular] at the frame origin,
+      base frame); with ``dynamics=True`` also M (7x7), C (7x7) and g (7,).
+    """
+
+    def __init__(self, model: PandaModel, T_flange_frame: np.ndarray):
+        self.pm = model.model
+        self.data = self.pm.createData()
+        self.fid = model.flange_id
+        self.T_ff = np.asarray(T_flange_frame, dtype=float).copy()
+        self.T_base_flange = np.eye(4)
+        self.T_base_frame = np.eye(4)
+        self.J = np.zeros((6, 7))
+        self.M = np.zeros((7, 7))
+        self.C = np.zeros((7, 7))
+        self.g = np.zeros(7)
+        self._lower = np.tril(np.ones((7, 7), dtype=bool), -1)
+
+    def update(self, q: np.ndarray, dq: np.ndarray | None = None, dynamics: bool = False) -> None:
+        pm, d = self.pm, self.data
+        pin.computeJointJacobians(pm, d, q)
+        pin.updateFramePlacement(pm, d, self.fid)
+        oMf = d.oMf[self.fid]
+        R = oMf.rotation
+        self.T_base_flange[:3, :3] = R
+        self.T_base_flange[:3, 3] = oMf.translation
+        np.matmul(self.T_base_flange, self.T_ff, out=self.T_base_frame)
+        J = pin.getFrameJacobian(pm, d, self.fid, _LWA)
+        # Shift the linear rows from the flange to the frame origin: v = v_f + w x r.
+        r = R @ self.T_ff[:3, 3]
+        Jw = J[3:]
+        self.J[3:] = Jw
+        self.J[0] = J[0] - (r[1] * Jw[2] - r[2] * Jw[1])
+        self.J[1] = J[1] - (r[2] * Jw[0] - r[0] * Jw[2])
+        self.J[2] = J[2] - (r[0] * Jw[1] - r[1] * Jw[0])
+        if dynamics:
+            M = pin.crba(pm, d, q)  # upper triangle filled
+            np.copyto(self.M, M.T, where=self._lower)
+            np.copyto(self.M, M, where=~self._lower)
+            self.C[:] = pin.computeCoriolisMatrix(pm, d, q, dq)
+            self.g[:] = pin.computeGeneralizedGravity(pm, d, q)
