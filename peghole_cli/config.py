@@ -188,6 +188,7 @@ class DetectConfig(Section):
     model: str = Field("builtin", description="ONNX detector file, or 'builtin' for the shipped model.")
     score_threshold: float = Field(0.5, gt=0.0, lt=1.0, description="Operating score threshold.")
     nms_iou: float = Field(0.45, gt=0.0, lt=1.0, description="IoU of non-maximum suppression.")
+    threads: int = Field(2, ge=1, le=64, description="onnxruntime intra-op threads of the detector.")
 
 
 class ReconstructConfig(Section):

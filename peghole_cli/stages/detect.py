@@ -1,0 +1,108 @@
+"""Stage detect (paper §III-A): the ONNX hole detector on every scan image, then per box a binary
+mask, an Otsu threshold and the sub-pixel hole centre.
+
+Reads ``scan/views.json`` when the scan stage wrote one (any list of views whose entries name
+``left``/``right`` image files), else globs ``scan/*_left.png`` / ``*_right.png``.  Writes
+``detections.json`` (per image: boxes xyxy, scores, centroids, centroid sigma), a mask PNG per
+detection (``masks/<image>_<k>.png``, the ROI the centroid came from, with its origin) and an
+overlay PNG per image (``overlays/<image>``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from peghole_cli.errors import StageInputMissing
+
+VERSION = "1"
+
+
+def key_extra(config) -> str:
+    from peghole_cli.vision.detector import resolve_model
+
+    return hashlib.sha256(resolve_model(config.detect.model).read_bytes()).hexdigest()
+
+
+def scan_images(scan_dir: Path) -> list[tuple[str, str, Path]]:
+    """(view name, 'left'|'right', path) of every scan image, in view order."""
+    out: list[tuple[str, str, Path]] = []
+    views_file = scan_dir / "views.json"
+    if views_file.is_file():
+        views = json.loads(views_file.read_text())
+        if isinstance(views, dict):
+            views = views.get("views", [])
+        for i, v in enumerate(views):
+            name = str(v.get("name", v.get("index", i))) if isinstance(v, dict) else str(i)
+            for side in ("left", "right"):
+                f = v.get(side) if isinstance(v, dict) else None
+                if f and (scan_dir / f).is_file():
+                    out.append((name, side, scan_dir / f))
+    if not out:
+        for side in ("left", "right"):
+            for p in sorted(scan_dir.glob(f"**/*_{side}.png")):
+                out.append((p.name[: -len(f"_{side}.png")], side, p))
+        out.sort(key=lambda t: (t[0], t[1]))
+    return out
+
+
+def overlay(gray: np.ndarray, dets) -> np.ndarray:
+    img = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
+    for k, d in enumerate(dets):
+        x0, y0, x1, y1 = (int(round(v)) for v in d.box_xyxy)
+        cv2.rectangle(img, (x0, y0), (x1, y1), (0, 200, 0), 1)
+        cv2.putText(img, f"{k} {d.score:.2f}", (x0, max(y0 - 3, 10)), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4, (0, 200, 0), 1, cv2.LINE_AA)
+        if d.centroid_xy is not None:
+            cx, cy = d.centroid_xy
+            s = 16  # 4 fractional bits: the marker sits on the sub-pixel centre
+            cv2.drawMarker(img, (int(round(cx)), int(round(cy))), (0, 0, 255), cv2.MARKER_CROSS, 9, 1)
+            cv2.circle(img, (int(round(cx * s)), int(round(cy * s))), 2 * s, (0, 0, 255), 1,
+                       cv2.LINE_AA, shift=4)
+    return img
+
+
+def run(ctx) -> dict:
+    from peghole_cli.vision.detector import HoleDetector, read_image
+
+    cfg = ctx.section
+    scan_dir = ctx.input_dir("scan")
+    images = scan_images(scan_dir)
+    if not images:
+        raise StageInputMissing(f"detect: no scan images in {scan_dir} (views.json or *_left.png)")
+    det = HoleDetector(cfg.model, score_threshold=cfg.score_threshold, nms_iou=cfg.nms_iou,
+                       threads=cfg.threads)
+    (ctx.out_dir / "masks").mkdir(exist_ok=True)
+    (ctx.out_dir / "overlays").mkdir(exist_ok=True)
+    records, n_det, ms = [], 0, []
+    for view, side, path in ctx.progress(images, "images"):
+        gray = read_image(path)
+        t0 = time.perf_counter()
+        dets = det.detect(gray)
+        ms.append((time.perf_counter() - t0) * 1e3)
+        rel = str(path.relative_to(scan_dir))
+        stem = Path(rel).stem
+        entries = []
+        for k, d in enumerate(dets):
+            e = d.to_json()
+            if d.mask is not None:
+                mfile = f"masks/{stem}_{k}.png"
+                cv2.imwrite(str(ctx.out_dir / mfile), d.mask)
+                e["mask"] = {"file": mfile, "origin_xy": list(d.mask_origin_xy)}
+            entries.append(e)
+        cv2.imwrite(str(ctx.out_dir / "overlays" / f"{stem}.png"), overlay(gray, dets))
+        records.append({"view": view, "side": side, "image": rel, "width": gray.shape[1],
+                        "height": gray.shape[0], "detections": entries})
+        n_det += len(dets)
+    ctx.write_json("detections.json", {
+        "model": str(det.model_path.name), "model_sha256": key_extra(ctx.config),
+        "score_threshold": cfg.score_threshold, "nms_iou": cfg.nms_iou,
+        "pixel_convention": "x right, y down, pixel centres at integer coordinates",
+        "images": records})
+    return {"n_detections": n_det, "n_images": len(images),
+            "ms_per_image": round(float(np.mean(ms)), 2) if ms else 0.0}
