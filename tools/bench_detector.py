@@ -1,0 +1,161 @@
+"""Benchmark the hole detector on the held-out test split; JSON to .bench/detector.json.
+
+    .venv/bin/python tools/bench_detector.py --data datasets/holes [--model builtin]
+
+Figures (holes whose rim is wholly in view and unoccluded are the positives; detections of
+holes partly out of view or occluded count neither way, as VOC's "difficult"):
+  - AP50: area under the precision-recall curve (all points), IoU >= 0.5;
+  - recall and precision at the operating score threshold;
+  - centre error [px] of the matched detections at the operating threshold: against the
+    projected true hole centre (the target) and against the centre of the projected rim ellipse
+    (perspective moves the two apart by up to a few tenths of a pixel at grazing views);
+  - latency per frame (onnxruntime, ``--threads`` intra-op threads): network + decode + NMS, and
+    with the centres; median and 95th percentile, per image size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from peghole_cli.vision.detector import HoleDetector, box_iou  # noqa: E402
+from peghole_cli.vision.hole_centre import hole_centre  # noqa: E402
+
+
+def average_precision(scores: np.ndarray, tp: np.ndarray, n_pos: int) -> float:
+    """VOC all-point AP: area under the monotone precision envelope."""
+    if n_pos == 0:
+        return float("nan")
+    order = np.argsort(-scores, kind="stable")
+    tp = tp[order].astype(float)
+    ctp, cfp = np.cumsum(tp), np.cumsum(1 - tp)
+    rec = ctp / n_pos
+    prec = ctp / np.maximum(ctp + cfp, 1e-12)
+    mrec = np.concatenate([[0.0], rec, [1.0]])
+    mpre = np.concatenate([[1.0], prec, [0.0]])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
+    i = np.nonzero(mrec[1:] != mrec[:-1])[0]
+    return float(np.sum((mrec[i + 1] - mrec[i]) * mpre[i + 1]))
+
+
+def match(boxes: np.ndarray, scores: np.ndarray, holes: list[dict], iou_thr: float = 0.5):
+    """Greedy by score: per detection, 1 = true positive, 0 = false, -1 = on an ignored hole."""
+    full = [h for h in holes if h["status"] == "full"]
+    other = [h for h in holes if h["status"] != "full"]
+    gt = np.array([h["box_xyxy"] for h in full]).reshape(-1, 4)
+    ig = np.array([h["box_xyxy"] for h in other]).reshape(-1, 4)
+    order = np.argsort(-scores, kind="stable")
+    used = np.zeros(len(gt), dtype=bool)
+    flag = np.zeros(len(boxes), dtype=int)
+    which = np.full(len(boxes), -1)
+    iou = box_iou(boxes, gt) if len(gt) else np.zeros((len(boxes), 0))
+    iou_ig = box_iou(boxes, ig) if len(ig) else np.zeros((len(boxes), 0))
+    for d in order:
+        j = int(np.argmax(iou[d])) if iou.shape[1] else -1
+        if j >= 0 and iou[d, j] >= iou_thr and not used[j]:
+            used[j], flag[d], which[d] = True, 1, j
+        elif iou_ig.shape[1] and iou_ig[d].max() >= 0.3:
+            flag[d] = -1
+    return flag, which, full
+
+
+def pct(v, q):
+    return float(np.percentile(v, q)) if len(v) else float("nan")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", type=Path, default=ROOT / "datasets" / "holes")
+    ap.add_argument("--model", default="builtin")
+    ap.add_argument("--threshold", type=float, default=None,
+                    help="Operating score threshold (default: DetectConfig's).")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--limit", type=int, default=0, help="Only the first N test images.")
+    ap.add_argument("--out", type=Path, default=ROOT / ".bench" / "detector.json")
+    a = ap.parse_args(argv)
+    from peghole_cli.config import DetectConfig
+
+    dc = DetectConfig()
+    thr = dc.score_threshold if a.threshold is None else a.threshold
+    det = HoleDetector(a.model, score_threshold=thr, nms_iou=dc.nms_iou, threads=a.threads)
+    index = json.loads((a.data / "test" / "index.json").read_text())
+    recs = index["images"][: a.limit or None]
+    all_scores, all_flags, n_pos = [], [], 0
+    n_pos_size: dict[str, int] = {}
+    hits_size: dict[str, int] = {}
+    err_c, err_e, n_cen_fail, sig = [], [], 0, []
+    lat: dict[str, list[float]] = {}
+    lat_full: dict[str, list[float]] = {}
+    n_fp_op = 0
+    for rec in recs:
+        img = cv2.imread(str(a.data / "test" / rec["file"]), cv2.IMREAD_GRAYSCALE)
+        size = f"{rec['width']}x{rec['height']}"
+        t0 = time.perf_counter()
+        boxes, scores, _ = det.raw_detect(img, min_score=0.01)
+        t1 = time.perf_counter()
+        flag, which, full = match(boxes, scores, rec["holes"])
+        n_pos += len(full)
+        n_pos_size[size] = n_pos_size.get(size, 0) + len(full)
+        keep = flag >= 0
+        all_scores.append(scores[keep])
+        all_flags.append(flag[keep])
+        op = scores >= thr
+        n_fp_op += int(np.sum(op & (flag == 0)))
+        hits_size[size] = hits_size.get(size, 0) + int(np.sum(op & (flag == 1)))
+        t2 = time.perf_counter()
+        for d in np.nonzero(op)[0]:
+            c = hole_centre(img, boxes[d])
+            if flag[d] != 1:
+                continue
+            h = full[which[d]]
+            if c is None:
+                n_cen_fail += 1
+                continue
+            err_c.append(float(np.hypot(*(c.centre_xy - h["centre_xy"]))))
+            err_e.append(float(np.hypot(*(c.centre_xy - h["ellipse_centre_xy"]))))
+            sig.append(c.sigma_px)
+        t3 = time.perf_counter()
+        lat.setdefault(size, []).append((t1 - t0) * 1e3)
+        lat_full.setdefault(size, []).append((t1 - t0 + t3 - t2) * 1e3)
+    scores = np.concatenate(all_scores)
+    flags = np.concatenate(all_flags)
+    n_tp_op = int(np.sum((scores >= thr) & (flags == 1)))
+    err_c, err_e = np.array(err_c), np.array(err_e)
+    out = {
+        "model": str(det.model_path), "dataset_sha256": det.meta.dataset_sha256,
+        "test_images": len(recs), "test_world_seeds": index["seeds"], "positives": n_pos,
+        "operating_threshold": thr, "nms_iou": dc.nms_iou,
+        "AP50": round(average_precision(scores, flags == 1, n_pos), 5),
+        "recall": round(n_tp_op / max(n_pos, 1), 5),
+        "precision": round(n_tp_op / max(n_tp_op + n_fp_op, 1), 5),
+        "false_positives": n_fp_op,
+        "recall_by_size": {k: round(hits_size[k] / max(v, 1), 5) for k, v in n_pos_size.items()},
+        "centre_error_px": {"mean": round(float(err_c.mean()), 4) if len(err_c) else None,
+                            "median": round(pct(err_c, 50), 4), "p95": round(pct(err_c, 95), 4),
+                            "max": round(float(err_c.max()), 4) if len(err_c) else None,
+                            "n": len(err_c), "failed": n_cen_fail},
+        "centre_error_vs_rim_ellipse_px": {"mean": round(float(err_e.mean()), 4) if len(err_e) else None,
+                                           "p95": round(pct(err_e, 95), 4)},
+        "centre_sigma_px_median": round(pct(sig, 50), 4),
+        "latency_ms": {k: {"detect_median": round(pct(v, 50), 2), "detect_p95": round(pct(v, 95), 2),
+                           "with_centres_median": round(pct(lat_full[k], 50), 2),
+                           "n": len(v)} for k, v in lat.items()},
+        "threads": a.threads,
+    }
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(out, indent=2) + "\n")
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
