@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from peghole_cli.dic import read_cloud_ply, reconstruct_pair, triangulate, write_cloud_ply
-from peghole_cli.dic import synth
+from peghole_cli.dic import read_cloud_ply, reconstruct_pair, synth, triangulate, write_cloud_ply
 from peghole_cli.dic.stereo import project
 from tests import dic_synth as S
 

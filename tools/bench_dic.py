@@ -35,8 +35,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from peghole_cli.dic import correlate, grid_points, merge_views, reconstruct_pair  # noqa: E402
-from peghole_cli.dic import synth  # noqa: E402
+from peghole_cli.dic import (  # noqa: E402
+    correlate,
+    grid_points,
+    merge_views,
+    reconstruct_pair,
+    synth,  # noqa: E402
+)
 
 H, W = 720, 1280
 PYVALE_VENV = ROOT / ".bench" / "pyvale-venv"

@@ -121,6 +121,76 @@ def _jac_row(gx, gy, xi, eta, quad, J):
         J[5] = gy * eta
 
 
+# monomials of the shape-function Jacobian: (power of xi, power of eta, coefficient)
+_MONO_P = np.array([0, 1, 0, 2, 1, 0], np.int64)
+_MONO_Q = np.array([0, 0, 1, 0, 1, 2], np.int64)
+_MONO_C = np.array([1.0, 1.0, 1.0, 0.5, 1.0, 0.5])
+
+
+@nb.njit(**_JIT)
+def _moments(fh, fxb, fyb, M, quad, Jsum, Jf, H):
+    """Hessian, sum J and sum J f^ from image moments.  Every Hessian entry is a gradient
+    product (gx gx, gx gy, gy gy) summed with a monomial xi^p eta^q (p + q <= 4), so one
+    pass accumulates 3 x 15 moments instead of n_par^2 / 2 products per pixel."""
+    side = 2 * M + 1
+    nm = 6 if quad else 3
+    deg = 4 if quad else 2
+    mom = np.zeros((3, 5, 5))  # [product, p, q]
+    gmo = np.zeros((2, 3, 3))  # sum g_c xi^p eta^q, p + q <= 2
+    fmo = np.zeros((2, 3, 3))  # sum f^ g_c xi^p eta^q
+    r = np.zeros((3, 5))
+    rg = np.zeros((2, 3))
+    rf = np.zeros((2, 3))
+    k = 0
+    for j in range(side):
+        eta = float(j - M)
+        r[:, :] = 0.0
+        rg[:, :] = 0.0
+        rf[:, :] = 0.0
+        for i in range(side):
+            xi = float(i - M)
+            gx = fxb[k]
+            gy = fyb[k]
+            f = fh[k]
+            a = gx * gx
+            b = gx * gy
+            c = gy * gy
+            w = 1.0
+            for pp in range(deg + 1):
+                r[0, pp] += a * w
+                r[1, pp] += b * w
+                r[2, pp] += c * w
+                if pp <= 2:
+                    rg[0, pp] += gx * w
+                    rg[1, pp] += gy * w
+                    rf[0, pp] += f * gx * w
+                    rf[1, pp] += f * gy * w
+                w *= xi
+            k += 1
+        e = 1.0
+        for q in range(deg + 1):
+            for pp in range(deg + 1 - q):
+                for cc in range(3):
+                    mom[cc, pp, q] += r[cc, pp] * e
+            if q <= 2:
+                for pp in range(3 - q):
+                    for g in range(2):
+                        gmo[g, pp, q] += rg[g, pp] * e
+                        fmo[g, pp, q] += rf[g, pp] * e
+            e *= eta
+    for ga in range(2):
+        for a in range(nm):
+            ia = ga * nm + a
+            Jsum[ia] = _MONO_C[a] * gmo[ga, _MONO_P[a], _MONO_Q[a]]
+            Jf[ia] = _MONO_C[a] * fmo[ga, _MONO_P[a], _MONO_Q[a]]
+            for gb in range(2):
+                for b in range(nm):
+                    H[ia, gb * nm + b] = (
+                        _MONO_C[a] * _MONO_C[b]
+                        * mom[ga + gb, _MONO_P[a] + _MONO_P[b], _MONO_Q[a] + _MONO_Q[b]]
+                    )  # fmt: skip
+
+
 @nb.njit(**_JIT)
 def _affine_moments(fh, fxb, fyb, M, Jsum, Jf, H):
     """Affine Hessian, sum J and sum J f^ from moments: every entry is a gradient product
@@ -234,9 +304,11 @@ def prepare_reference(
         return False, 0.0
     if not quad:
         _affine_moments(fh, fxb, fyb, M, Jsum, Jf, H)
-        if not _cholesky(H, L, 6):
-            return False, 0.0
-        return True, math.sqrt(ss)
+    else:
+        _moments(fh, fxb, fyb, M, quad, Jsum, Jf, H)
+    if not _cholesky(H, L, n_par):
+        return False, 0.0
+    return True, math.sqrt(ss)
     for a in range(n_par):
         Jsum[a] = 0.0
         Jf[a] = 0.0

@@ -181,7 +181,7 @@ def correlate(
     min_std: float = 3.0,
     max_iter: int = 25,
     tol: float = 1e-3,
-    warm_tol: float = 0.02,
+    warm_tol: float | None = None,
     prefilter_sigma: float = 0.6,
     num_threads: int | None = None,
 ) -> CorrelationResult:
@@ -210,7 +210,9 @@ def correlate(
       max_iter, tol: IC-GN stops when ``||dp|| < tol`` (displacement-equivalent norm, the
         gradients scaled by the subset half-width) or after ``max_iter`` iterations.
       warm_tol: a start predicted from a converged neighbour is accepted after one step
-        when that step is below ``warm_tol`` (it is then within noise of the optimum).
+        when that step is below ``warm_tol`` (it is then within noise of the optimum);
+        default 0.02 (affine) / 0.05 (quadratic, whose second-order terms are noisier): the
+        result differs from full convergence by < 4e-4 px RMS.
       prefilter_sigma: Gaussian low-pass (pixels) applied to both images before the spline
         (reduces interpolation bias and noise); 0 = none.  The 0.6 px default keeps the
         bias below 0.002 px on a 4-5 px speckle.  Ignored for `SplineImage` inputs.
@@ -240,6 +242,8 @@ def correlate(
             raise ValueError(f"mask {mask.shape} must have the reference's size {ref.shape}")
     M = subset // 2
     quad = shape == "quadratic"
+    if warm_tol is None:
+        warm_tol = 0.05 if quad else 0.02
     threads = nb.get_num_threads() if num_threads is None else int(num_threads)
     pre = _pre_reasons(pts, M, ref.shape, mask)
     order, starts = _chains(pts, threads)

@@ -29,7 +29,7 @@ class StereoRig:
     size: tuple[int, int]  # (width, height)
 
     @staticmethod
-    def from_calibration(calib: StereoCalibration) -> "StereoRig":
+    def from_calibration(calib: StereoCalibration) -> StereoRig:
         return StereoRig(
             calib.left.K, calib.left.dist, calib.right.K, calib.right.dist,
             np.asarray(calib.right_from_left.R_to_from, float),
@@ -74,7 +74,7 @@ class PointCloud:
     def __len__(self) -> int:
         return len(self.valid)
 
-    def transformed(self, T: np.ndarray) -> "PointCloud":
+    def transformed(self, T: np.ndarray) -> PointCloud:
         """The cloud with xyz mapped by the 4x4 ``T`` (e.g. into view 0's frame)."""
         xyz = self.xyz @ T[:3, :3].T + T[:3, 3]
         return PointCloud(xyz, self.grid_ij, self.uv_left, self.uv_right, self.zncc,
