@@ -74,16 +74,24 @@ def git_revision() -> str:
         return "unknown"
 
 
-def _keep_previous_recording(run_dir: Path) -> None:
-    """A new invocation records afresh; earlier recordings move to history/ (nothing is lost)."""
-    for name in (RECORDING, RECORDING + ".partial"):
-        p = run_dir / name
-        if p.exists():
-            hist = run_dir / "history"
-            hist.mkdir(exist_ok=True)
-            k = len(list(hist.glob("recording-*.mcap*")))
-            suffix = ".mcap.partial" if name.endswith(".partial") else ".mcap"
-            os.replace(p, hist / f"recording-{k:03d}{suffix}")
+def _to_history(run_dir: Path, p: Path) -> None:
+    hist = run_dir / "history"
+    hist.mkdir(exist_ok=True)
+    k = len(list(hist.glob("recording-*.mcap*")))
+    suffix = ".mcap.partial" if p.name.endswith(".partial") else ".mcap"
+    os.replace(p, hist / f"recording-{k:03d}{suffix}")
+
+
+def _finish_recording(run_dir: Path, partial: Path, ran_any: bool) -> None:
+    """An invocation that ran a stage replaces recording.mcap (the old one moves to history/);
+    one that only skipped stages leaves it alone, so a no-op run never hides the last recording."""
+    if not ran_any:
+        partial.unlink(missing_ok=True)
+        return
+    final = run_dir / RECORDING
+    if final.exists():
+        _to_history(run_dir, final)
+    os.replace(partial, final)
 
 
 def execute(inv: Invocation, backend_factory=None) -> RunResult:
@@ -96,8 +104,10 @@ def execute(inv: Invocation, backend_factory=None) -> RunResult:
     factory = backend_factory or create_backend
     writer: RecordingWriter | None = None
     if inv.config.recording.enabled:
-        _keep_previous_recording(inv.run_dir)
-        writer = RecordingWriter(inv.run_dir / (RECORDING + ".partial"),
+        partial = inv.run_dir / (RECORDING + ".partial")
+        if partial.exists():  # left by a crashed or killed run: keep it for inspection
+            _to_history(inv.run_dir, partial)
+        writer = RecordingWriter(partial,
                                  chunk_size=inv.config.recording.chunk_size_bytes)
         writer.metadata("peghole", {
             "config": dump_config(inv.config),
@@ -143,8 +153,12 @@ def execute(inv: Invocation, backend_factory=None) -> RunResult:
 
     runner = Runner(inv.config, inv.run_dir, backend_factory=open_backend,
                     resume_command=resume_command(inv), events=on_event, record=on_record)
+    ran_any = True
     try:
-        return runner.run(inv.targets, force=inv.force, from_stage=inv.from_stage, only=inv.only)
+        result = runner.run(inv.targets, force=inv.force, from_stage=inv.from_stage,
+                            only=inv.only)
+        ran_any = any(o.action == "ran" for o in result.outcomes)
+        return result
     finally:
         try:
             runner.close()
@@ -153,7 +167,7 @@ def execute(inv: Invocation, backend_factory=None) -> RunResult:
         finally:
             if writer is not None:
                 writer.close()
-                os.replace(inv.run_dir / (RECORDING + ".partial"), inv.run_dir / RECORDING)
+                _finish_recording(inv.run_dir, inv.run_dir / (RECORDING + ".partial"), ran_any)
 
 
 def print_summary(result: RunResult, stream=sys.stdout) -> None:
