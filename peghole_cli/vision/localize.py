@@ -1,0 +1,371 @@
+"""Hole localisation geometry (paper §III-B and eqs. 4-5): stereo matching of the detected hole
+centroids, their triangulation, the local surface around a hole, viewing rays cut with that
+surface, clustering over views and the move into the robot base frame.
+
+Frames: ``cam`` is a left (master) IR optical frame (OpenCV: x right, y down, z forward), ``cam0``
+the one of the first scan view, ``base`` the robot base.  Pixels are x right / y down with pixel
+centres at integer coordinates.  Lengths in metres.
+
+Why rays and a surface rather than triangulation alone: at 300 mm with a 50 mm baseline one pixel
+of disparity is 2.8 mm of depth, while one pixel across the image is 0.47 mm; cutting each viewing
+ray with the DIC surface (a dense, sub-pixel fit of many points) puts the centre on the top surface
+with the lateral accuracy of the centroid and the depth accuracy of the surface.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from peghole_cli.dic.stereo import StereoRig, triangulate
+
+# ---------------------------------------------------------------------------------- cameras
+
+
+def camera_rays(uv: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """(N, 3) unit viewing directions (camera frame) of distorted pixels ``uv`` (N, 2)."""
+    uv = np.asarray(uv, float).reshape(-1, 2)
+    xn = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+    d = np.column_stack([xn, np.ones(len(xn))])
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def rig_cameras(rig: StereoRig) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """Per imager: (K, dist, R_left_cam, centre in the left frame)."""
+    R_l_r = rig.R.T
+    return {"left": (rig.K_left, rig.dist_left, np.eye(3), np.zeros(3)),
+            "right": (rig.K_right, rig.dist_right, R_l_r, -R_l_r @ rig.t)}
+
+
+def rays_left_frame(uv: np.ndarray, rig: StereoRig, side: str) -> tuple[np.ndarray, np.ndarray]:
+    """Origins (N, 3) and unit directions (N, 3) in the LEFT camera frame of ``side``'s pixels."""
+    K, dist, R, c = rig_cameras(rig)[side]
+    d = camera_rays(uv, K, dist) @ R.T
+    return np.broadcast_to(c, d.shape).copy(), d
+
+
+def epipolar_distance_px(uv_left: np.ndarray, uv_right: np.ndarray, rig: StereoRig) -> np.ndarray:
+    """(Nl, Nr) distance [right px] of each right point from each left point's epipolar line
+    (undistorted; ``x_r^T E x_l = 0`` with ``E = [t]x R``)."""
+    xl = camera_rays(uv_left, rig.K_left, rig.dist_left)
+    xr = camera_rays(uv_right, rig.K_right, rig.dist_right)
+    xl = xl / xl[:, 2:3]
+    xr = xr / xr[:, 2:3]
+    t = rig.t
+    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ rig.R
+    lines = xl @ E.T  # (Nl, 3) lines in the right normalised image
+    num = np.abs(lines @ xr.T)
+    den = np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+    return num / den * rig.K_right[0, 0]
+
+
+def match_stereo(uv_left: np.ndarray, uv_right: np.ndarray, rig: StereoRig, *,
+                 max_epipolar_px: float, depth_range_m: tuple[float, float],
+                 expected_depth_m: np.ndarray | None = None,
+                 max_depth_error_m: float = np.inf) -> list[tuple[int, int]]:
+    """Pairs (i_left, j_right) of the same hole: on the epipolar line, in front of the rig within
+    ``depth_range_m``, and (where ``expected_depth_m[i]`` is finite, e.g. the DIC surface behind
+    left centroid i) at that depth; greedy one-to-one by ascending epipolar distance."""
+    nl, nr = len(uv_left), len(uv_right)
+    if nl == 0 or nr == 0:
+        return []
+    epi = epipolar_distance_px(uv_left, uv_right, rig)
+    cand = []
+    for i in range(nl):
+        for j in range(nr):
+            if epi[i, j] > max_epipolar_px:
+                continue
+            z = triangulate(uv_left[i : i + 1], uv_right[j : j + 1], rig)[0, 2]
+            if not (np.isfinite(z) and depth_range_m[0] <= z <= depth_range_m[1]):
+                continue
+            dz = 0.0
+            if expected_depth_m is not None and np.isfinite(expected_depth_m[i]):
+                dz = abs(z - expected_depth_m[i])
+                if dz > max_depth_error_m:
+                    continue
+            cand.append((epi[i, j] + dz * 1e3, i, j))  # px + mm: both small for a true pair
+    cand.sort()
+    used_l, used_r, pairs = set(), set(), []
+    for _, i, j in cand:
+        if i not in used_l and j not in used_r:
+            used_l.add(i)
+            used_r.add(j)
+            pairs.append((i, j))
+    return sorted(pairs)
+
+
+# ------------------------------------------------------------------ perspective of a circle
+
+
+def conic_centre(pts: np.ndarray) -> np.ndarray:
+    """Centre of the conic through (N >= 5, 2) points (algebraic fit, normalised)."""
+    m = pts.mean(0)
+    s = np.sqrt(((pts - m) ** 2).sum(1).mean())
+    x, y = ((pts - m) / s).T
+    A = np.column_stack([x * x, x * y, y * y, x, y, np.ones_like(x)])
+    a, b, c, d, e, _ = np.linalg.svd(A)[2][-1]
+    xc = np.linalg.solve([[2 * a, b], [b, 2 * c]], [-d, -e])
+    return xc * s + m
+
+
+def circle_centre_shift_px(c_cam: np.ndarray, n_cam: np.ndarray, radius_m: float,
+                           K: np.ndarray, R_cam: np.ndarray | None = None,
+                           o_cam: np.ndarray | None = None) -> np.ndarray:
+    """Image of the centre of a circle MINUS the centre of its image ellipse [px, undistorted].
+
+    A circle seen in perspective images to an ellipse whose centre is not the image of the
+    circle's centre: the nearer half looks bigger.  At 300 mm a 12.4 mm hole tilted by 30° is
+    shifted by about 0.15 px (0.07 mm).  The camera is at ``o_cam`` with orientation ``R_cam``
+    (columns = its axes) in the frame of ``c_cam``/``n_cam``.
+    """
+    R_cam = np.eye(3) if R_cam is None else R_cam
+    o_cam = np.zeros(3) if o_cam is None else o_cam
+    n = np.asarray(n_cam, float) / np.linalg.norm(n_cam)
+    u = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    th = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    P = c_cam + radius_m * (np.cos(th)[:, None] * u + np.sin(th)[:, None] * v)
+    P = np.vstack([P, c_cam]) - o_cam
+    Pc = P @ R_cam  # into the camera's own frame
+    uv = Pc[:, :2] / Pc[:, 2:3] @ K[:2, :2].T + K[:2, 2]
+    return uv[-1] - conic_centre(uv[:-1])
+
+
+def undistort_px(uv: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    xn = cv2.undistortPoints(np.asarray(uv, float).reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+    return xn @ K[:2, :2].T + K[:2, 2]
+
+
+def ray_from_undistorted_px(uv_u: np.ndarray, K: np.ndarray) -> np.ndarray:
+    d = np.column_stack([(np.asarray(uv_u, float).reshape(-1, 2) - K[:2, 2]) @ np.linalg.inv(K[:2, :2]).T,
+                         np.ones(len(np.atleast_2d(uv_u)))])
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+# ------------------------------------------------------------------------ the local surface
+
+
+def tangent_frame(n: np.ndarray) -> np.ndarray:
+    """3x3 rotation with columns (e1, e2, n), e1 the most x-like direction across n."""
+    n = np.asarray(n, float) / np.linalg.norm(n)
+    ref = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = ref - n * (ref @ n)
+    e1 /= np.linalg.norm(e1)
+    return np.column_stack([e1, np.cross(n, e1), n])
+
+
+@dataclass(frozen=True)
+class LocalSurface:
+    """Height field ``h(x, y) = c0 + c1 x + c2 y + c3 x² + c4 xy + c5 y²`` in the frame
+    (``origin``, columns of ``R`` = e1, e2, n) fitted to the surface around a hole.
+
+    Attributes:
+      coeffs: (6,); rms_m: rms of the inlier residuals; n_points / n_inliers: points in the
+      annulus and those the robust fit kept.
+    """
+
+    origin: np.ndarray
+    R: np.ndarray
+    coeffs: np.ndarray
+    rms_m: float
+    n_points: int
+    n_inliers: int
+
+    def to_local(self, p: np.ndarray) -> np.ndarray:
+        return (np.asarray(p, float) - self.origin) @ self.R
+
+    def to_frame(self, q: np.ndarray) -> np.ndarray:
+        return np.asarray(q, float) @ self.R.T + self.origin
+
+    def height(self, x, y):
+        c = self.coeffs
+        return c[0] + c[1] * x + c[2] * y + c[3] * x * x + c[4] * x * y + c[5] * y * y
+
+    def normal_at(self, p: np.ndarray) -> np.ndarray:
+        """Unit normal (on the side of +n) at the surface point under ``p``."""
+        x, y, _ = self.to_local(p)
+        c = self.coeffs
+        g = np.array([-(c[1] + 2 * c[3] * x + c[4] * y), -(c[2] + c[4] * x + 2 * c[5] * y), 1.0])
+        return self.R @ (g / np.linalg.norm(g))
+
+    def project(self, p: np.ndarray) -> np.ndarray:
+        """The surface point under ``p`` along n (the height field's vertical)."""
+        x, y, _ = self.to_local(p)
+        return self.to_frame(np.array([x, y, self.height(x, y)]))
+
+    def intersect(self, o: np.ndarray, d: np.ndarray, iterations: int = 8) -> np.ndarray:
+        """Where the ray ``o + t d`` meets the surface (Newton from the tangent plane)."""
+        ol, dl = self.to_local(o), np.asarray(d, float) @ self.R
+        c = self.coeffs
+
+        def f(t):
+            x, y, z = ol + t * dl
+            fx = c[1] + 2 * c[3] * x + c[4] * y
+            fy = c[2] + c[4] * x + 2 * c[5] * y
+            return self.height(x, y) - z, fx * dl[0] + fy * dl[1] - dl[2]
+
+        den = dl[2] - c[1] * dl[0] - c[2] * dl[1]
+        t = (c[0] + c[1] * ol[0] + c[2] * ol[1] - ol[2]) / den
+        for _ in range(iterations):
+            r, dr = f(t)
+            if dr == 0:
+                break
+            t -= r / dr
+        return self.to_frame(ol + t * dl)
+
+
+def _tukey_weights(r: np.ndarray, c: float = 4.685) -> np.ndarray:
+    s = 1.4826 * np.median(np.abs(r)) + 1e-9
+    u = r / (c * s)
+    return np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+
+
+def fit_local_surface(points: np.ndarray, centre: np.ndarray, r_in_m: float, r_out_m: float,
+                      *, normal_hint: np.ndarray | None = None, quadratic: bool = True,
+                      iterations: int = 12, min_points: int = 12) -> LocalSurface:
+    """Robust (Tukey IRLS) height-field fit to the points of an annulus around ``centre``.
+
+    The ring is selected by the distance ACROSS the first plane's normal (not the 3-D
+    distance), so a centre estimate off the surface by a millimetre still picks the ring.
+    A quadric because a plane fitted to a ring on an 80-120 mm bend sits ~0.4 mm below the
+    tangent plane at the centre; its value and slope at the centre are unbiased.
+
+    Raises:
+      ValueError: fewer than ``min_points`` points in the annulus.
+    """
+    P = np.asarray(points, float).reshape(-1, 3)
+    P = P[np.isfinite(P).all(1)]
+    centre = np.asarray(centre, float)
+    near = P[np.linalg.norm(P - centre, axis=1) <= r_out_m * 1.5]
+    if len(near) < min_points:
+        raise ValueError(f"only {len(near)} surface points within {r_out_m * 1.5 * 1e3:.0f} mm")
+    n = _initial_normal(near, centre, r_in_m, r_out_m, normal_hint)
+    for _ in range(2):  # the ring across the normal; the normal from the ring
+        R = tangent_frame(n)
+        q = (near - centre) @ R
+        rho = np.hypot(q[:, 0], q[:, 1])
+        ring = (rho >= r_in_m) & (rho <= r_out_m)
+        if ring.sum() < min_points:
+            raise ValueError(f"only {int(ring.sum())} surface points in the annulus "
+                             f"{r_in_m * 1e3:.1f}-{r_out_m * 1e3:.1f} mm around the hole")
+        surf = _fit_height(q[ring], R, centre, quadratic, iterations)
+        n = surf.normal_at(surf.project(centre))
+    return surf
+
+
+def _initial_normal(near, centre, r_in, r_out, hint):
+    sel = near[(np.linalg.norm(near - centre, axis=1) >= 0.5 * r_in)]
+    if len(sel) < 3:
+        sel = near
+    X = sel - sel.mean(0)
+    n = np.linalg.svd(X, full_matrices=False)[2][2]
+    if hint is not None and n @ hint < 0:
+        n = -n
+    elif hint is None and n @ (-centre) < 0:  # towards the camera at the frame origin
+        n = -n
+    return n
+
+
+def _fit_height(q, R, centre, quadratic, iterations) -> LocalSurface:
+    x, y, z = q.T
+    cols = [np.ones_like(x), x, y] + ([x * x, x * y, y * y] if quadratic else [])
+    A = np.column_stack(cols)
+    w = np.ones(len(z))
+    coef = np.zeros(A.shape[1])
+    for _ in range(iterations):
+        sw = np.sqrt(w)
+        coef = np.linalg.lstsq(A * sw[:, None], z * sw, rcond=None)[0]
+        w_new = _tukey_weights(z - A @ coef)
+        if w_new.sum() < A.shape[1] + 3:
+            break
+        w = w_new
+    full = np.zeros(6)
+    full[: len(coef)] = coef
+    r = z - A @ coef
+    inl = w > 0
+    return LocalSurface(np.asarray(centre, float).copy(), R, full,
+                        float(np.sqrt(np.mean(r[inl] ** 2))), len(z), int(inl.sum()))
+
+
+# ------------------------------------------------------------------- fusion over the views
+
+
+def cluster_points(points: np.ndarray, radius_m: float) -> np.ndarray:
+    """Labels 0..K-1 of a greedy, order-deterministic clustering: a point joins the nearest
+    cluster whose (running median) centre is within ``radius_m``, else starts a new one."""
+    labels = np.full(len(points), -1, int)
+    members: list[list[int]] = []
+    centres: list[np.ndarray] = []
+    for i, p in enumerate(points):
+        if not np.isfinite(p).all():
+            continue
+        best, dbest = -1, radius_m
+        for k, c in enumerate(centres):
+            d = float(np.linalg.norm(p - c))
+            if d <= dbest:
+                best, dbest = k, d
+        if best < 0:
+            members.append([i])
+            centres.append(p.copy())
+            labels[i] = len(centres) - 1
+        else:
+            members[best].append(i)
+            centres[best] = np.median(points[members[best]], axis=0)
+            labels[i] = best
+    return labels
+
+
+def robust_mean(points: np.ndarray, weights: np.ndarray | None = None,
+                iterations: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean with Tukey reweighting on the distances to it (scale from the MAD, but not
+    below 20 µm so that a tight cluster keeps all its members).  Returns (mean, final weights)."""
+    P = np.asarray(points, float).reshape(-1, 3)
+    w0 = np.ones(len(P)) if weights is None else np.asarray(weights, float)
+    m = np.median(P, axis=0)
+    w = w0.copy()
+    for _ in range(iterations):
+        d = np.linalg.norm(P - m, axis=1)
+        s = max(1.4826 * np.median(d), 2e-5)
+        u = d / (4.685 * s)
+        w = w0 * np.where(u < 1, (1 - u * u) ** 2, 0.0)
+        if w.sum() <= 0:
+            w = w0.copy()
+            break
+        m_new = (w[:, None] * P).sum(0) / w.sum()
+        if np.linalg.norm(m_new - m) < 1e-9:
+            m = m_new
+            break
+        m = m_new
+    return m, w
+
+
+# ------------------------------------------------------------------------ into the base
+
+
+def T_base_camera0(T_base_flange0: np.ndarray, T_flange_camera: np.ndarray) -> np.ndarray:
+    """Eq. (4): the first view's master camera in the base frame, ``A_p* A_c^p``."""
+    return np.asarray(T_base_flange0, float) @ np.asarray(T_flange_camera, float)
+
+
+def hole_frame(p: np.ndarray, a: np.ndarray, x_hint=(1.0, 0.0, 0.0)) -> np.ndarray:
+    """4x4 Σh at ``p`` with z = ``a`` and x the projection of ``x_hint`` (deterministic)."""
+    z = np.asarray(a, float) / np.linalg.norm(a)
+    ref = np.asarray(x_hint, float)
+    if np.linalg.norm(ref - z * (ref @ z)) < 1e-3:
+        ref = np.array([0.0, 1.0, 0.0])
+    x = ref - z * (ref @ z)
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    T[:3, 3] = p
+    return T
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle between two directions [deg] (robust near 0)."""
+    a = np.asarray(a, float) / np.linalg.norm(a)
+    b = np.asarray(b, float) / np.linalg.norm(b)
+    return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), a @ b)))
