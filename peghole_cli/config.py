@@ -196,11 +196,19 @@ class ReconstructConfig(Section):
     subset_px: int = Field(21, ge=7, le=101, description="DIC subset size [px] (odd).")
     shape: Literal["affine", "quadratic"] = Field("affine", description="Subset shape function.")
     min_zncc: float = Field(0.9, gt=0.0, lt=1.0, description="Points below this ZNCC are invalid.")
+    texture_min_std_gl: float = Field(6.0, ge=0.0, le=100.0, description="Subsets must lie wholly on speckle: pixels whose 7 x 7 grey-level std is below this (plain table, a hole's dark disc) are masked out, and the grid covers only the textured region [grey levels]; 0 disables.")
+    hole_mask_margin_px: float = Field(3.0, ge=0.0, le=50.0, description="Subsets touching the ellipse inscribed in a detected hole's box, grown by this much, are masked out [px].")
 
 
 class LocalizeConfig(Section):
     target_hole: int | Literal["best"] = Field("best", description="Hole to insert into: an index, or 'best' (best-conditioned).")
     annulus_m: tuple[float, float] = Field((0.009, 0.018), description="Inner/outer radius of the surface annulus for the hole axis fit [m].")
+    surface_model: Literal["quadric", "plane"] = Field("quadric", description="Local surface fitted in the annulus: a quadric height field (unbiased on a bend) or a plane.")
+    centre_method: Literal["ray_surface", "triangulation"] = Field("ray_surface", description="Hole centre: the viewing rays of every view and imager cut with the fitted surface, or the stereo triangulation of the centroids.")
+    hole_diameter_m: float = Field(0.0124, ge=0.0, lt=0.1, description="Nominal (drawing) hole diameter, used only to correct the perspective shift of the centroid of a hole's image [m]; 0 disables the correction.")
+    max_epipolar_px: float = Field(2.0, gt=0.0, le=50.0, description="Left/right centroids of one hole lie within this distance of each other's epipolar line [px].")
+    max_depth_error_m: float = Field(0.01, gt=0.0, le=0.5, description="A left/right pair's triangulated depth must be within this of the reconstructed surface behind it [m].")
+    cluster_radius_m: float = Field(0.005, gt=0.0, le=0.05, description="Estimates of one hole from different views agree within this distance [m].")
 
 
 class ApproachConfig(Section):
