@@ -1,0 +1,419 @@
+"""Stage localize (paper §III-B and eqs. 4-5): hole centres and axes in the robot base frame.
+
+1. Per view, the left and right sub-pixel centroids of ``detect/detections.json`` are paired by
+   the epipolar constraint and by the depth of the reconstructed surface behind the left one,
+   and triangulated (view k's left camera frame); a left centroid without a partner is cut with
+   that surface instead.  All are moved into view 0's frame by the merge transforms of
+   ``reconstruct/transforms.json`` and clustered by distance: one cluster per hole.
+2. Around each hole a robust quadric height field is fitted to the merged surface in the annulus
+   ``annulus_m`` (the hole itself has no surface); its normal at the centre is the hole axis,
+   signed towards the cameras that saw it (outward).
+3. Each view's left and right viewing rays through the centroid (corrected for the perspective
+   shift of a circle's image centre) are cut with that view's own fitted surface and the points
+   fused by a robust mean over views and imagers (``centre_method="ray_surface"``; the
+   triangulated centroids are kept as ``p_base_m_triangulated`` for comparison).
+4. Eq. (4): ``p_base = A_p* A_c^p p_cam0`` with the first view's flange pose and the calibrated
+   hand-eye mount; eq. (5) for the axis.
+
+Artefact ``holes.json``::
+
+    {"target": i, "target_hole": i, "frame": "base",
+     "T_base_camera0": 4x4, "holes": [{"index", "p_base_m", "a_base", "T_base_hole" (4x4,
+     row-major, z = a_h), "uncertainty_mm", "axis_uncertainty_deg", "n_views", "tilt_deg",
+     "p_cam0_m", "a_cam0", "p_base_m_triangulated", "observations": [...]}, ...]}
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from peghole_cli.dic import read_cloud_ply, read_ply
+from peghole_cli.errors import StageInputMissing, UserError
+from peghole_cli.stages.reconstruct import load_detections, load_rig, load_views
+from peghole_cli.vision import calibration as cal
+from peghole_cli.vision import localize as loc
+
+VERSION = "1"
+DEPTH_RANGE_M = (0.1, 2.0)
+SURFACE_WINDOW_PX = 60.0
+"""Pixel radius around a centroid whose DIC points give the surface depth behind it."""
+MATCH_RADIUS_M = 0.01
+"""Ground-truth metrics: an estimated hole within this of a true one is that hole."""
+
+
+@dataclass
+class Observation:
+    """One centroid of one hole in one image."""
+
+    view: int
+    side: str
+    uv: np.ndarray
+    sigma_px: float
+    detection: int
+
+
+@dataclass
+class Group:
+    """The observations of one hole in one view (a stereo pair or a lone centroid)."""
+
+    view: int
+    obs: list[Observation]
+    p_cam: np.ndarray  # its point in view k's frame (triangulated or ray x surface)
+    triangulated: bool
+    p0: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))  # in view 0's frame
+
+
+@dataclass
+class Hole:
+    groups: list[Group]
+    p0: np.ndarray
+    a0: np.ndarray
+    p0_triangulated: np.ndarray
+    uncertainty_m: float
+    axis_uncertainty_deg: float
+    surface_rms_m: float
+    ray_points0: np.ndarray
+    n_views: int
+
+
+# ------------------------------------------------------------------------------ inputs
+
+
+def load_reconstruction(rec_dir):
+    """(T_cam0_camk per view, per-view clouds, merged xyz in view 0's frame, transforms.json)."""
+    p = rec_dir / "transforms.json"
+    if not p.is_file():
+        raise StageInputMissing(f"{p}: no reconstruction (run the reconstruct stage)")
+    tr = json.loads(p.read_text())
+    T_0k = [np.asarray(T, float) for T in tr["T_cam0_camk"]]
+    clouds = [read_cloud_ply(rec_dir / f"view_{k:02d}.ply") for k in range(len(T_0k))]
+    v, _ = read_ply(rec_dir / "merged.ply")
+    xyz0 = np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64)
+    return T_0k, clouds, xyz0, tr
+
+
+def centroids(dets: list[dict]) -> tuple[np.ndarray, np.ndarray, list[int]]:
+    """(N, 2) centroids, (N,) sigmas [px] and detection indices of the detections that have one."""
+    uv, sig, idx = [], [], []
+    for i, d in enumerate(dets):
+        c = d.get("centroid_xy")
+        if c is None:
+            continue
+        uv.append(c)
+        s = d.get("centroid_sigma_px")
+        sig.append(0.05 if s is None else float(s))
+        idx.append(i)
+    return np.asarray(uv, float).reshape(-1, 2), np.asarray(sig, float), idx
+
+
+# ---------------------------------------------------------------------------- per view
+
+
+def surface_behind(cloud, uv: np.ndarray, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Where the ray (o, d) meets the plane of the view's DIC points around left pixel ``uv``
+    (NaN if too few): the depth check of stereo matching, and a lone centroid's 3-D point."""
+    sel = np.linalg.norm(cloud.uv_left - uv, axis=1) <= SURFACE_WINDOW_PX
+    P = cloud.xyz[sel & cloud.valid]
+    if len(P) < 10:
+        return np.full(3, np.nan)
+    c = np.median(P, axis=0)
+    n = np.linalg.svd(P - P.mean(0), full_matrices=False)[2][2]
+    den = d @ n
+    if abs(den) < 1e-6:
+        return np.full(3, np.nan)
+    return o + ((c - o) @ n) / den * d
+
+
+def view_groups(k: int, cloud, dets_l: list[dict], dets_r: list[dict], rig, sec) -> list[Group]:
+    """The stereo pairs and lone left centroids of view ``k`` with their 3-D points (frame k)."""
+    uv_l, sig_l, idx_l = centroids(dets_l)
+    uv_r, sig_r, idx_r = centroids(dets_r)
+    o_l, d_l = loc.rays_left_frame(uv_l, rig, "left") if len(uv_l) else (np.zeros((0, 3)),) * 2
+    behind = np.array([surface_behind(cloud, uv_l[i], o_l[i], d_l[i])
+                       for i in range(len(uv_l))]).reshape(-1, 3)
+    z_exp = behind[:, 2]
+    pairs = loc.match_stereo(uv_l, uv_r, rig, max_epipolar_px=sec.max_epipolar_px,
+                             depth_range_m=DEPTH_RANGE_M, expected_depth_m=z_exp,
+                             max_depth_error_m=sec.max_depth_error_m)
+    groups = []
+    paired = {i for i, _ in pairs}
+    for i, j in pairs:
+        p = loc.triangulate(uv_l[i : i + 1], uv_r[j : j + 1], rig)[0]
+        groups.append(Group(k, [Observation(k, "left", uv_l[i], sig_l[i], idx_l[i]),
+                                Observation(k, "right", uv_r[j], sig_r[j], idx_r[j])], p, True))
+    for i in range(len(uv_l)):
+        if i not in paired and np.isfinite(behind[i]).all():
+            groups.append(Group(k, [Observation(k, "left", uv_l[i], sig_l[i], idx_l[i])],
+                                behind[i], False))
+    return groups
+
+
+# ---------------------------------------------------------------------------- per hole
+
+
+def fit_surface(points, centre, sec, hint):
+    r_in, r_out = sec.annulus_m
+    return loc.fit_local_surface(points, centre, r_in, r_out, normal_hint=hint,
+                                 quadratic=sec.surface_model == "quadric")
+
+
+def ray_points(hole_groups, centre0, clouds, T_0k, surf0, rig, sec):
+    """Each observation's corrected viewing ray cut with its own view's surface, frame 0.
+
+    Returns (points (M, 3), per-point lateral sigma [m], per-view surfaces)."""
+    cams = loc.rig_cameras(rig)
+    out, sig = [], []
+    for g in hole_groups:
+        T_k0 = cal.inv(T_0k[g.view])
+        c_k = cal.transform(T_k0, centre0[None])[0]
+        try:
+            surf = fit_surface(clouds[g.view].xyz[clouds[g.view].valid], c_k, sec,
+                               T_k0[:3, :3] @ surf0.normal_at(surf0.project(centre0)))
+        except ValueError:  # the view's own ring is too sparse: the merged one, moved
+            surf = None
+        for ob in g.obs:
+            K, dist, R, o = cams[ob.side]
+            uv_u = loc.undistort_px(ob.uv, K, dist)[0]
+            n_k = (surf.normal_at(surf.project(c_k)) if surf is not None
+                   else T_k0[:3, :3] @ surf0.normal_at(surf0.project(centre0)))
+            if sec.hole_diameter_m > 0:
+                uv_u = uv_u + loc.circle_centre_shift_px(c_k, n_k, 0.5 * sec.hole_diameter_m,
+                                                         K, R, o)
+            d = R @ loc.ray_from_undistorted_px(uv_u, K)[0]
+            if surf is not None:
+                p_k = surf.intersect(o, d)
+                p0 = cal.transform(T_0k[g.view], p_k[None])[0]
+            else:
+                T = T_0k[g.view]
+                p0 = surf0.intersect(T[:3, :3] @ o + T[:3, 3], T[:3, :3] @ d)
+            out.append(p0)
+            sig.append(ob.sigma_px * np.linalg.norm(p0 - cal.transform(T_0k[g.view], o[None])[0])
+                       / K[0, 0])
+    return np.asarray(out), np.asarray(sig)
+
+
+def corrected_triangulation(g: Group, T_0k, rig, surf0, sec) -> np.ndarray:
+    """A stereo pair's centroids with the perspective shift removed, triangulated, frame 0."""
+    if not g.triangulated:
+        return np.full(3, np.nan)
+    cams = loc.rig_cameras(rig)
+    T_k0 = cal.inv(T_0k[g.view])
+    c_k = cal.transform(T_k0, g.p0[None])[0]
+    n_k = T_k0[:3, :3] @ surf0.normal_at(surf0.project(g.p0))
+    uvs = []
+    for ob in g.obs:
+        K, dist, R, o = cams[ob.side]
+        uv_u = loc.undistort_px(ob.uv, K, dist)[0]
+        if sec.hole_diameter_m > 0:
+            uv_u = uv_u + loc.circle_centre_shift_px(c_k, n_k, 0.5 * sec.hole_diameter_m, K, R, o)
+        uvs.append(uv_u)
+    und = loc.StereoRig(rig.K_left, np.zeros(5), rig.K_right, np.zeros(5), rig.R, rig.t, rig.size)
+    p_k = loc.triangulate(uvs[0][None], uvs[1][None], und)[0]
+    return cal.transform(T_0k[g.view], p_k[None])[0]
+
+
+def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm) -> Hole:
+    tri = [g.p0 for g in hole_groups if g.triangulated]
+    centre, _ = loc.robust_mean(np.array(tri if tri else [g.p0 for g in hole_groups]))
+    cam_centres = np.array([T_0k[g.view][:3, 3] for g in hole_groups])
+    hint = (cam_centres - centre).mean(0)
+    surf0 = rays = sig = None
+    for _ in range(3):  # the ring follows the centre, the centre the surface
+        surf0 = fit_surface(xyz0, centre, sec, hint)
+        rays, sig = ray_points(hole_groups, centre, clouds, T_0k, surf0, rig, sec)
+        new, w = loc.robust_mean(rays)
+        if sec.centre_method == "triangulation" and tri:
+            new, _ = loc.robust_mean(np.array(
+                [corrected_triangulation(g, T_0k, rig, surf0, sec) for g in hole_groups
+                 if g.triangulated]))
+        moved = np.linalg.norm(new - centre)
+        centre = new
+        if moved < 1e-7:
+            break
+    a0 = surf0.normal_at(surf0.project(centre))
+    if a0 @ hint < 0:
+        a0 = -a0
+    tri_c = [corrected_triangulation(g, T_0k, rig, surf0, sec) for g in hole_groups if g.triangulated]
+    p_tri = loc.robust_mean(np.array(tri_c))[0] if tri_c else np.full(3, np.nan)
+    unc, unc_deg = uncertainty(rays, sig, surf0, sec, hole_groups, merge_mm)
+    return Hole(hole_groups, centre, a0, p_tri, unc, unc_deg, surf0.rms_m, rays,
+                len({g.view for g in hole_groups}))
+
+
+def uncertainty(rays, sig, surf, sec, groups, merge_mm) -> tuple[float, float]:
+    """1-σ of the centre [m] and of the axis [deg].
+
+    Centre: scatter of the ray points about their mean and the centroids' own σ, both over
+    √n; the surface height's σ; the merge error of the views' chains (k pairs for view k).
+    Axis: the slope σ of a plane through n points at rms radius ρ: rms / (ρ √n)."""
+    n = max(len(rays), 1)
+    scatter = float(np.sqrt(np.mean(np.sum((rays - rays.mean(0)) ** 2, axis=1)))) if n > 1 else 0.0
+    s_cent = float(np.sqrt(np.mean(sig**2))) if len(sig) else 0.0
+    s_surf = surf.rms_m / np.sqrt(max(surf.n_inliers, 1))
+    chain = np.mean([np.sqrt(g.view) for g in groups])
+    s_merge = chain * (merge_mm or 0.0) * 1e-3 / np.sqrt(2.0)
+    unc = float(np.sqrt((scatter**2 + s_cent**2) / n + s_surf**2 + s_merge**2))
+    r_in, r_out = sec.annulus_m
+    rho = np.sqrt(0.5 * (r_in**2 + r_out**2))
+    return unc, float(np.degrees(surf.rms_m / (rho * np.sqrt(max(surf.n_inliers, 1)))))
+
+
+# -------------------------------------------------------------------------------- target
+
+
+def select_target(holes: list[dict], choice) -> int:
+    """``choice`` an index, or "best": most views, then the lowest ``uncertainty_mm + 0.01 mm
+    per degree of tilt`` (a steep hole is harder to approach and to see)."""
+    if not holes:
+        raise UserError("localize: no hole was found in the scan (see detect/overlays)")
+    if choice != "best":
+        idx = [h["index"] for h in holes]
+        if int(choice) not in idx:
+            raise UserError(f"localize.target_hole={choice}: only holes {idx} were found")
+        return int(choice)
+    best = min(holes, key=lambda h: (-h["n_views"], h["uncertainty_mm"] + 0.01 * h["tilt_deg"],
+                                     h["index"]))
+    return int(best["index"])
+
+
+# ---------------------------------------------------------------------------------- run
+
+
+def run(ctx) -> dict:
+    sec = ctx.section
+    t_start = time.perf_counter()
+    scan_dir = ctx.input_dir("scan")
+    rig, X = load_rig(ctx.input_dir("calibrate"))
+    views = load_views(scan_dir)
+    dets = load_detections(ctx.input_dir("detect"), scan_dir)
+    T_0k, clouds, xyz0, tr = load_reconstruction(ctx.input_dir("reconstruct"))
+    if len(T_0k) != len(views):
+        raise StageInputMissing(f"reconstruct has {len(T_0k)} views but scan has {len(views)}")
+    merge_mm = tr.get("merge_error_mm_mean")
+
+    groups: list[Group] = []
+    for k, v in enumerate(views):
+        dl = dets.get(str(v.left.resolve()), [])
+        dr = dets.get(str(v.right.resolve()), [])
+        for g in view_groups(k, clouds[k], dl, dr, rig, sec):
+            g.p0 = cal.transform(T_0k[k], g.p_cam[None])[0]
+            groups.append(g)
+    labels = loc.cluster_points(np.array([g.p0 for g in groups]).reshape(-1, 3),
+                                sec.cluster_radius_m)
+    holes: list[Hole] = []
+    for lab in range(labels.max() + 1 if len(labels) else 0):
+        members = [g for g, lb in zip(groups, labels) if lb == lab]
+        try:
+            holes.append(localize_hole(members, clouds, T_0k, xyz0, rig, sec, merge_mm))
+        except ValueError as exc:
+            ctx.log(f"a hole seen in views {sorted({g.view for g in members})} was dropped: {exc}")
+
+    T_b0 = loc.T_base_camera0(views[0].T_base_flange, X)
+    records = hole_records(holes, T_b0)
+    target = select_target(records, sec.target_hole)
+    ctx.write_json("holes.json", {"target": target, "target_hole": target, "frame": "base",
+                                  "T_base_camera0": T_b0, "holes": records})
+    metrics = {"n_holes": len(records), "target_hole": target,
+               "hole_uncertainty_mm": [h["uncertainty_mm"] for h in records],
+               "hole_n_views": [h["n_views"] for h in records],
+               "n_stereo_pairs": sum(g.triangulated for g in groups),
+               "n_lone_centroids": sum(not g.triangulated for g in groups),
+               "time_total_s": time.perf_counter() - t_start}
+    try:
+        gt = ctx.ground_truth()
+    except UserError:  # run from artefacts alone: no backend, no ground truth
+        gt = None
+    if gt is not None:
+        metrics.update(ground_truth_metrics(gt, records, views[0].T_base_flange))
+    return metrics
+
+
+def hole_records(holes: list[Hole], T_b0: np.ndarray) -> list[dict]:
+    """holes.json entries in the base frame (eqs. 4-5), sorted along the base x axis."""
+    R = T_b0[:3, :3]
+    out = []
+    for h in holes:
+        p = cal.transform(T_b0, h.p0[None])[0]
+        a = R @ h.a0
+        out.append({
+            "p_base_m": p, "a_base": a, "T_base_hole": loc.hole_frame(p, a),
+            "uncertainty_mm": h.uncertainty_m * 1e3,
+            "axis_uncertainty_deg": h.axis_uncertainty_deg,
+            "n_views": h.n_views,
+            "tilt_deg": loc.angle_deg(a, [0.0, 0.0, 1.0]),
+            "surface_rms_mm": h.surface_rms_m * 1e3,
+            "p_cam0_m": h.p0, "a_cam0": h.a0,
+            "p_base_m_triangulated": cal.transform(T_b0, h.p0_triangulated[None])[0],
+            "observations": [{"view": o.view, "side": o.side, "detection": o.detection,
+                              "centroid_xy": o.uv} for g in h.groups for o in g.obs],
+        })
+    out.sort(key=lambda r: (float(r["p_base_m"][0]), float(r["p_base_m"][1])))
+    for i, r in enumerate(out):
+        r["index"] = i
+    return out
+
+
+# ----------------------------------------------------------------- ground truth (metrics)
+
+
+def match_true(p_est: np.ndarray, p_true: np.ndarray, radius: float) -> list[int | None]:
+    """Greedy one-to-one nearest matching; ``None`` for an estimate with no true hole near."""
+    pairs = sorted((float(np.linalg.norm(p - q)), i, j) for i, p in enumerate(p_est)
+                   for j, q in enumerate(p_true))
+    out: list[int | None] = [None] * len(p_est)
+    used = set()
+    for d, i, j in pairs:
+        if d <= radius and out[i] is None and j not in used:
+            out[i] = j
+            used.add(j)
+    return out
+
+
+def _errors_mm(p, p_true, a_true) -> tuple[float, float]:
+    """(3-D error, error across the true axis) [mm]; NaN where the estimate is missing."""
+    e = np.asarray(p, float) - p_true
+    return float(np.linalg.norm(e) * 1e3), float(np.linalg.norm(e - a_true * (e @ a_true)) * 1e3)
+
+
+def ground_truth_metrics(gt, records: list[dict], T_base_flange0: np.ndarray) -> dict:
+    """Per estimated hole: 3-D, lateral (across the true axis) and axis errors against the
+    nearest true hole (metrics only).  ``*_cam0`` errors use view 0's TRUE camera pose, so they
+    leave out the hand-eye calibration; ``*_triangulation`` are of the triangulated centres."""
+    T_true = np.array([h.T_base_hole for h in gt.holes])
+    p_true, a_true = T_true[:, :3, 3], T_true[:, :3, 2]
+    p_est = np.array([r["p_base_m"] for r in records]).reshape(-1, 3)
+    match = match_true(p_est, p_true, MATCH_RADIUS_M)
+    T_b0_true = T_base_flange0 @ gt.T_flange_camera
+    pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0 = ([] for _ in range(7))
+    for r, j in zip(records, match):
+        if j is None:
+            for lst in (pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0):
+                lst.append(None)
+            continue
+        e3, el = _errors_mm(r["p_base_m"], p_true[j], a_true[j])
+        pos.append(e3)
+        lat.append(el)
+        ax.append(loc.angle_deg(r["a_base"], a_true[j]))
+        e3, el = _errors_mm(r["p_base_m_triangulated"], p_true[j], a_true[j])
+        pos_tri.append(e3)
+        lat_tri.append(el)
+        e3, el = _errors_mm(cal.transform(T_b0_true, np.asarray(r["p_cam0_m"])[None])[0],
+                            p_true[j], a_true[j])
+        pos_c0.append(e3)
+        lat_c0.append(el)
+    found = {j for j in match if j is not None}
+    return {
+        "hole_position_error_mm": pos, "hole_lateral_error_mm": lat, "hole_axis_error_deg": ax,
+        "hole_position_error_mm_triangulation": pos_tri,
+        "hole_lateral_error_mm_triangulation": lat_tri,
+        "hole_position_error_mm_true_camera": pos_c0,
+        "hole_lateral_error_mm_true_camera": lat_c0,
+        "hole_true_index": match,
+        "n_holes_true": len(p_true),
+        "unmatched_true_holes": [j for j in range(len(p_true)) if j not in found],
+        "unmatched_estimated_holes": [r["index"] for r, j in zip(records, match) if j is None],
+    }

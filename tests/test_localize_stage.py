@@ -1,0 +1,112 @@
+"""Stage localize on the synthetic scan of tests/reconstruct_synth.py: two holes in a plane tilted
+by 12°, seen by two views; centres, axes, frames and the choice of the target against the truth."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from peghole_cli.config import Config
+from peghole_cli.errors import UserError
+from peghole_cli.stages import localize as L
+from peghole_cli.vision.localize import angle_deg
+from tests import reconstruct_synth as RS
+
+
+@pytest.fixture(scope="module")
+def located(tmp_path_factory):
+    run = RS.reconstructed(tmp_path_factory)
+    metrics = RS.run_stage("localize", run.root)
+    holes = json.loads((run.root / "localize" / "holes.json").read_text())
+    return run, metrics, holes
+
+
+def errors(run, hole, key="p_base_m"):
+    true = run.hole_centres_base()
+    p = np.asarray(hole[key])
+    j = int(np.argmin(np.linalg.norm(true - p, axis=1)))
+    e = p - true[j]
+    n = run.surface.plane.normal
+    return j, np.linalg.norm(e), np.linalg.norm(e - n * (e @ n))
+
+
+def test_centres_and_axes_against_the_truth(located):
+    run, m, holes = located
+    assert m["n_holes"] == 2 and m["n_stereo_pairs"] == 4
+    found = set()
+    for h in holes["holes"]:
+        j, e3, e_lat = errors(run, h)
+        found.add(j)
+        assert e3 < 0.1e-3 and e_lat < 0.1e-3
+        assert angle_deg(h["a_base"], run.surface.plane.normal) < 0.1  # outward: up
+        T = np.asarray(h["T_base_hole"])
+        np.testing.assert_allclose(T[:3, 2], h["a_base"], atol=1e-12)
+        np.testing.assert_allclose(T[:3, 3], h["p_base_m"], atol=1e-12)
+        assert h["n_views"] == 2 and len(h["observations"]) == 4
+        assert 0 < h["uncertainty_mm"] < 0.1
+        assert h["tilt_deg"] == pytest.approx(12.0, abs=0.1)
+    assert found == {0, 1}
+
+
+def test_rays_on_the_surface_beat_triangulation(located):
+    """1 px of disparity is 2.8 mm of depth at 300 mm: the triangulated centres are off the
+    surface by a tenth of a millimetre, the ray/surface ones are on it."""
+    run, _, holes = located
+    for h in holes["holes"]:
+        off_ray = abs(run.surface.plane.distance(np.asarray(h["p_base_m"])))
+        off_tri = abs(run.surface.plane.distance(np.asarray(h["p_base_m_triangulated"])))
+        assert off_ray < 0.01e-3
+        assert off_tri > 3 * off_ray
+    e_ray = [errors(run, h)[1] for h in holes["holes"]]
+    e_tri = [errors(run, h, "p_base_m_triangulated")[1] for h in holes["holes"]]
+    assert np.mean(e_ray) < np.mean(e_tri)
+
+
+def test_target_selection(located):
+    run, m, holes = located
+    best = min(holes["holes"], key=lambda h: h["uncertainty_mm"] + 0.01 * h["tilt_deg"])
+    assert holes["target"] == holes["target_hole"] == best["index"] == m["target_hole"]
+    cfg = Config(localize={"target_hole": 0})
+    RS.run_stage("localize", run.root, cfg)
+    assert json.loads((run.root / "localize" / "holes.json").read_text())["target"] == 0
+    with pytest.raises(UserError, match="only holes"):
+        RS.run_stage("localize", run.root, Config(localize={"target_hole": 5}))
+    with pytest.raises(UserError, match="no hole"):
+        L.select_target([], "best")
+
+
+def test_ground_truth_metrics_match_estimates_to_the_nearest_true_hole():
+    class Hole:
+        def __init__(self, p, a):
+            self.T_base_hole = np.eye(4)
+            self.T_base_hole[:3, 3] = p
+            self.T_base_hole[:3, 2] = a
+
+    class GT:
+        holes = [Hole([0.5, 0.0, 0.05], [0, 0, 1.0]), Hole([0.6, 0.0, 0.05], [0, 0, 1.0]),
+                 Hole([0.7, 0.0, 0.05], [0, 0, 1.0])]
+        T_flange_camera = np.eye(4)
+
+    a = np.array([np.sin(np.radians(0.5)), 0, np.cos(np.radians(0.5))])
+    recs = [{"index": 0, "p_base_m": [0.6001, 0.0, 0.0502], "a_base": a,
+             "p_base_m_triangulated": [0.6, 0.0, 0.05], "p_cam0_m": [0.6001, 0.0, 0.0502]},
+            {"index": 1, "p_base_m": [0.9, 0.0, 0.05], "a_base": [0, 0, 1.0],
+             "p_base_m_triangulated": [0.9, 0, 0.05], "p_cam0_m": [0.9, 0, 0.05]}]
+    m = L.ground_truth_metrics(GT(), recs, np.eye(4))
+    assert m["hole_true_index"] == [1, None]
+    assert m["hole_position_error_mm"][0] == pytest.approx(np.hypot(0.1, 0.2))
+    assert m["hole_lateral_error_mm"][0] == pytest.approx(0.1)
+    assert m["hole_axis_error_deg"][0] == pytest.approx(0.5)
+    assert m["hole_position_error_mm"][1] is None
+    assert m["unmatched_true_holes"] == [0, 2] and m["unmatched_estimated_holes"] == [1]
+
+
+def test_outputs_are_bit_identical_across_runs(located):
+    run, _, _ = located
+    RS.run_stage("localize", run.root)
+    a = hashlib.sha256((run.root / "localize" / "holes.json").read_bytes()).hexdigest()
+    RS.run_stage("localize", run.root)
+    assert hashlib.sha256((run.root / "localize" / "holes.json").read_bytes()).hexdigest() == a
