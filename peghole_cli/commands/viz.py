@@ -31,19 +31,34 @@ def viz_cmd(run_dir, static_html, screenshot_png, port, fps, color_by, serve_sec
     """
     from peghole_cli.errors import UserError
     from peghole_cli.viz.artefacts import load_run
-    from peghole_cli.viz.scene import build_scene, orbit_target_js
+    from peghole_cli.viz.scene import default_view, orbit_target_js
+    from peghole_cli.viz.server import MeshcatServer
 
     if screenshot_png is not None and static_html is None:
         raise UserError("--screenshot needs --static FILE.html (it renders that page)")
     if fps <= 0:
         raise UserError(f"--fps {fps}: must be positive")
     art = load_run(run_dir, fps=fps)
+    server = None
+    if static_html is None:  # start it now: its start-up overlaps building the scene
+        server = MeshcatServer(port=port, target_js=orbit_target_js(default_view(art, art.config)),
+                               wait=False)
+    try:
+        return _show(art, server, static_html, screenshot_png, fps, color_by, serve_seconds)
+    finally:
+        if server is not None:
+            server.close()
+
+
+def _show(art, server, static_html, screenshot_png, fps, color_by, serve_seconds) -> int:
+    from peghole_cli.viz.scene import build_scene, orbit_target_js
+
     buf, view, shown = build_scene(art, fps=fps, color_by=color_by, play=static_html is None)
     for line in shown:
         print(f"  shows {line}")
     for line in art.notes:
         print(f"  skips {line}")
-    title = f"peghole viz: {run_dir}"
+    title = f"peghole viz: {art.run_dir}"
     if static_html is not None:
         buf.write_static_html(static_html, title=title, extra_js=orbit_target_js(view))
         print(f"wrote {static_html} ({static_html.stat().st_size / 1e6:.1f} MB)")
@@ -53,20 +68,18 @@ def viz_cmd(run_dir, static_html, screenshot_png, port, fps, color_by, serve_sec
             screenshot(static_html, screenshot_png)
             print(f"wrote {screenshot_png}")
         return 0
-    from peghole_cli.viz.server import MeshcatServer
-
-    with MeshcatServer(port=port, target_js=orbit_target_js(view)) as server:
-        buf.send_to(server.zmq_url)
-        print(f"meshcat: {server.web_url}", flush=True)
-        print("serving on 127.0.0.1 only" + (f" for {serve_seconds:g} s" if serve_seconds
-                                              else "; Ctrl-C to stop"), flush=True)
-        try:
-            deadline = None if serve_seconds is None else time.monotonic() + serve_seconds
-            while deadline is None or time.monotonic() < deadline:
-                if not server.alive():
-                    print("the meshcat server stopped", file=sys.stderr)
-                    return 1
-                time.sleep(0.2)
-        except KeyboardInterrupt:
-            print("stopped", file=sys.stderr)
+    server.wait_ready()
+    buf.send_to(server.zmq_url)
+    print(f"meshcat: {server.web_url}", flush=True)
+    print("serving on 127.0.0.1 only" + (f" for {serve_seconds:g} s" if serve_seconds is not None
+                                          else "; Ctrl-C to stop"), flush=True)
+    try:
+        deadline = None if serve_seconds is None else time.monotonic() + serve_seconds
+        while deadline is None or time.monotonic() < deadline:
+            if not server.alive():
+                print("the meshcat server stopped", file=sys.stderr)
+                return 1
+            time.sleep(0.1)
+    except KeyboardInterrupt:
+        print("stopped", file=sys.stderr)
     return 0

@@ -32,6 +32,7 @@ class LiveViewer:
 
     Attributes:
       web_url: the page to open.
+      robot: the `RobotVisual` drawn (same placements the server computes from pushed q).
       n_pushed, n_dropped: pushes sent / dropped because the server was not keeping up.
     """
 
@@ -40,7 +41,7 @@ class LiveViewer:
         from peghole_cli.config import dump_config
         from peghole_cli.scene.tool import nominal_T_flange_pegtip
         from peghole_cli.viz.commands import CommandBuffer
-        from peghole_cli.viz.robot import RobotVisual
+        from peghole_cli.viz.robot import robot_visual
         from peghole_cli.viz.scene import (
             default_view,
             draw_robot,
@@ -60,11 +61,11 @@ class LiveViewer:
                                     robot_config=dump_config(config))
         self.web_url = self.server.web_url
         try:
-            robot = RobotVisual(config)
+            self.robot = robot_visual(config)
             buf = CommandBuffer()
             set_view(buf, view)
             draw_table(buf, config)
-            draw_robot(buf, robot, np.asarray(config.robot.q_home_rad, dtype=float),
+            draw_robot(buf, self.robot, np.asarray(config.robot.q_home_rad, dtype=float),
                        nominal_T_flange_pegtip(config.scene.peg), config)
             buf.send_to(self.server.zmq_url)
         except BaseException:

@@ -151,3 +151,15 @@ class RobotVisual:
         pin.framesForwardKinematics(self.model.model, self.model.data, q)
         pin.updateGeometryPlacements(self.model.model, self.model.data, self.geom, self.gdata)
         return [M.homogeneous.copy() for M in self.gdata.oMg]
+
+
+_CACHE: dict[str, RobotVisual] = {}
+
+
+def robot_visual(config: Config) -> RobotVisual:
+    """A `RobotVisual` for ``config``, built once per process and robot description."""
+    key = config.robot.model_dump_json() + config.scene.peg.model_dump_json()
+    if key not in _CACHE:
+        _CACHE.clear()
+        _CACHE[key] = RobotVisual(config)
+    return _CACHE[key]

@@ -114,7 +114,7 @@ def draw_clouds(buf: CommandBuffer, art: RunArtefacts, color_by: str, size_m: fl
             buf.set_property(f"{ROOT}/clouds/merged", "visible", False)
     if art.mesh is not None:
         v, f = art.mesh
-        mat = g.MeshLambertMaterial(color=MESH_COLOR, opacity=0.55, side=2)
+        mat = g.MeshLambertMaterial(color=MESH_COLOR, opacity=0.4, side=2, depthWrite=False)
         buf.set_object(f"{ROOT}/mesh", el.trimesh(v, f, mat))
 
 
@@ -157,16 +157,21 @@ def draw_paths(buf: CommandBuffer, art: RunArtefacts) -> None:
 
 
 def draw_true_workpiece(buf: CommandBuffer, config: Config, T_base_workpiece: np.ndarray) -> None:
-    """The seeded sheet's top surface and end flanges, posed by the ground truth."""
+    """The seeded sheet posed by the ground truth: a faint top surface (faint, so that clouds
+    lying on it keep their colours) with its outline and end flanges drawn solid."""
     from peghole_cli.scene.workpiece import hole_positions, leg_boxes, make_profile, top_mesh
 
     wc = config.scene.workpiece
     prof = make_profile(wc)
     verts, faces, _ = top_mesh(prof, hole_positions(wc, prof), wc.width_m)
-    mat = g.MeshLambertMaterial(color=TRUTH_COLOR, opacity=0.35, side=2)
     path = f"{ROOT}/truth/workpiece"
     buf.set_transform(path, T_base_workpiece)
-    buf.set_object(f"{path}/top", el.trimesh(verts, faces, mat))
+    buf.set_object(f"{path}/top", el.trimesh(verts, faces, g.MeshLambertMaterial(
+        color=TRUTH_COLOR, opacity=0.18, side=2, depthWrite=False)))
+    n = len(verts) // 2  # top_mesh: the strip's y = -W/2 edge, then its y = +W/2 edge
+    outline = np.concatenate([verts[:n], verts[n:][::-1], verts[:1]])
+    buf.set_object(f"{path}/outline", el.polyline(outline, TRUTH_COLOR))
+    mat = g.MeshLambertMaterial(color=TRUTH_COLOR, opacity=0.35, side=2)
     for i, box in enumerate(leg_boxes(prof, wc.width_m, wc.thickness_m)):
         buf.set_object(f"{path}/flange_{i}", g.Box(2 * box.half_size_m), mat)
         buf.set_transform(f"{path}/flange_{i}", box.T_workpiece_box)
@@ -235,9 +240,9 @@ def build_scene(art: RunArtefacts, *, fps: float = 30.0, color_by: str = "view",
     T_fp = (art.truth.T_flange_pegtip if art.truth is not None and art.truth.T_flange_pegtip
             is not None else nominal_T_flange_pegtip(art.config.scene.peg))
     if robot is None:
-        from peghole_cli.viz.robot import RobotVisual
+        from peghole_cli.viz.robot import robot_visual
 
-        robot = RobotVisual(art.config)
+        robot = robot_visual(art.config)
     q_show = art.q[-1] if len(art.q) else np.asarray(art.config.robot.q_home_rad, dtype=float)
     draw_robot(buf, robot, q_show, T_fp, art.config)
     shown.append("robot" + (" (final recorded pose)" if len(art.q) else " (home pose, no states)"))

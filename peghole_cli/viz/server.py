@@ -167,10 +167,12 @@ class MeshcatServer:
     """The server as a child process; a context manager.
 
     Attributes: zmq_url (REQ/REP commands), web_url (open in a browser), pid.
+    With ``wait=False`` the constructor returns as soon as the process is spawned (start-up then
+    overlaps the caller's work) and `wait_ready` reads the URLs.
     """
 
     def __init__(self, port: int | None = None, target_js: str = "", robot_config: str = "",
-                 start_timeout_s: float = 60.0):
+                 start_timeout_s: float = 60.0, wait: bool = True):
         args = [sys.executable, "-u", "-m", "peghole_cli.viz.server",
                 "--parent-pid", str(os.getpid()), "--target-js", target_js]
         if robot_config:
@@ -189,12 +191,21 @@ class MeshcatServer:
         self._stdin_fd = self._stdin.fileno()
         os.set_blocking(self._stdin_fd, False)
         atexit.register(self.close)
-        try:
-            urls = self._read_urls(start_timeout_s)
-        except BaseException:
-            self.close()
-            raise
-        self.zmq_url, self.web_url = urls["zmq_url"], urls["web_url"]
+        self._timeout_s = start_timeout_s
+        self.zmq_url = self.web_url = ""
+        if wait:
+            self.wait_ready()
+
+    def wait_ready(self) -> MeshcatServer:
+        """Block until the server printed its URLs; stops it and raises if it cannot start."""
+        if not self.zmq_url:
+            try:
+                urls = self._read_urls(self._timeout_s)
+            except BaseException:
+                self.close()
+                raise
+            self.zmq_url, self.web_url = urls["zmq_url"], urls["web_url"]
+        return self
 
     def _read_urls(self, timeout_s: float) -> dict[str, str]:
         urls: dict[str, str] = {}
