@@ -245,25 +245,68 @@ def test_tip_path_npz_is_preferred_over_fk(run_dir, tmp_path):
     np.testing.assert_array_equal(art.tip_paths["approach"], path)
 
 
-def test_clouds_in_the_first_view_camera_frame_are_moved_to_the_base(run_dir, tmp_path):
-    """A scan JSON with the first flange pose + a calibrate JSON with the mount: PLYs are in view 0."""
+def _pose(yaw: float, p) -> np.ndarray:
+    c, s_ = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s_, 0], [s_, c, 0], [0, 0, 1]]
+    T[:3, 3] = p
+    return T
+
+
+def _moved(base: np.ndarray, T: np.ndarray) -> np.ndarray:
+    return base @ T[:3, :3].T + T[:3, 3]
+
+
+def test_camera_frame_clouds_are_moved_to_the_base_by_the_runs_own_transforms(run_dir, tmp_path):
+    """reconstruct writes view k in camera k, merged/mesh in camera 0, and transforms.json."""
     import shutil
 
-    from peghole_cli.viz.artefacts import as_T
+    run = Path(shutil.copytree(run_dir, tmp_path / "run"))
+    T_b0, T_01 = _pose(0.3, [0.4, 0.1, 0.5]), _pose(-0.2, [0.05, 0.0, 0.01])
+    (run / "reconstruct" / "transforms.json").write_text(json.dumps(
+        {"T_base_camera0": T_b0.tolist(), "T_cam0_camk": [np.eye(4).tolist(), T_01.tolist()]}))
+    ref, art = load_run(run_dir), load_run(run)
+    np.testing.assert_allclose(art.clouds[0].points_base, _moved(ref.clouds[0].points_base, T_b0))
+    np.testing.assert_allclose(art.clouds[1].points_base,
+                               _moved(ref.clouds[1].points_base, T_b0 @ T_01))
+    np.testing.assert_allclose(art.merged.points_base, _moved(ref.merged.points_base, T_b0))
+    np.testing.assert_allclose(art.mesh[0], _moved(ref.mesh[0], T_b0))
+
+
+def test_without_transforms_json_scan_poses_and_calibrated_mount_place_the_views(run_dir, tmp_path):
+    import shutil
 
     run = Path(shutil.copytree(run_dir, tmp_path / "run"))
-    T_bf = np.eye(4)
-    T_bf[:3, 3] = [0.4, 0.1, 0.5]
-    T_fc = np.array([[0.0, -1, 0, 0.05], [1, 0, 0, 0], [0, 0, 1, 0.07], [0, 0, 0, 1]])
+    flanges = [_pose(0.1, [0.4, 0.1, 0.5]), _pose(0.5, [0.5, -0.1, 0.45])]
+    X = _pose(np.pi / 4, [0.035, -0.035, 0.07])
     (run / "scan").mkdir()
-    (run / "scan" / "views.json").write_text(json.dumps({"views": [{"T_base_flange": T_bf.tolist()}]}))
+    (run / "scan" / "views.json").write_text(json.dumps(
+        {"T_flange_camera": np.eye(4).tolist(),  # the nominal one: calibration.json wins
+         "views": [{"index": k, "T_base_flange": T.tolist()} for k, T in enumerate(flanges)]}))
     (run / "calibrate").mkdir()
-    (run / "calibrate" / "hand_eye.json").write_text(json.dumps({"T_flange_camera": T_fc.ravel().tolist()}))
-    base = load_run(run_dir).clouds[0].points_base
-    moved = load_run(run).clouds[0].points_base
-    T = T_bf @ T_fc
-    np.testing.assert_allclose(moved, base @ T[:3, :3].T + T[:3, 3], atol=1e-9)
-    assert as_T(T.tolist()) is not None and as_T([1, 2]) is None
+    (run / "calibrate" / "calibration.json").write_text(json.dumps({"T_flange_camera": X.tolist()}))
+    ref, art = load_run(run_dir), load_run(run)
+    for k in (0, 1):
+        np.testing.assert_allclose(art.clouds[k].points_base,
+                                   _moved(ref.clouds[k].points_base, flanges[k] @ X))
+    np.testing.assert_allclose(art.merged.points_base, _moved(ref.merged.points_base, flanges[0] @ X))
+
+
+def test_insert_joint_log_gives_the_tip_path_through_fk(run_dir, tmp_path):
+    import shutil
+
+    from peghole_cli.control.model import PandaModel
+
+    run = Path(shutil.copytree(run_dir, tmp_path / "run"))
+    (run / "insert").mkdir()
+    q = np.linspace([0.0, -0.5, 0.0, -2.0, 0.0, 1.6, 0.8], [0.1, -0.4, 0.0, -2.1, 0.0, 1.7, 0.8], 5000)
+    np.savez(run / "insert" / "log.npz", t_s=np.arange(5000) * 1e-3, q_rad=q)
+    art = load_run(run)
+    path = art.tip_paths["insert"]
+    assert len(path) == 2000  # decimated before FK
+    model = PandaModel.from_config(art.config)
+    for i, k in ((0, 0), (-1, -1)):
+        np.testing.assert_allclose(path[i], model.fk(q[k], art.truth.T_flange_pegtip)[:3, 3])
 
 
 def test_partial_and_broken_run_dirs_load_with_notes_never_raise(run_dir, tmp_path):

@@ -20,11 +20,12 @@ STAGE_TOPIC = "/pipeline/stage"
 
 @dataclass(frozen=True)
 class Cloud:
-    """points_base (N, 3) in the base frame; zncc (N,) or None."""
+    """points_base (N, 3) in the base frame; zncc (N,) and view (N,) per point, or None."""
 
     name: str
     points_base: np.ndarray
     zncc: np.ndarray | None
+    view: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -176,46 +177,71 @@ def _read_recording(art: RunArtefacts, fps: float, states: bool = True) -> None:
 # ----------------------------------------------------------------------------- stage artefacts
 
 
-def _cloud_frame(art: RunArtefacts) -> np.ndarray:
-    """T_base_cloud of the reconstruct PLYs.
+@dataclass(frozen=True)
+class CloudFrames:
+    """Where the reconstruct PLYs live: ``T_base_merged`` for merged.ply and mesh.ply (view 0's
+    left camera), ``T_base_view[k]`` for view_kk.ply (view k's left camera)."""
 
-    A reconstruct JSON naming ``T_base_cloud`` wins; else view 0's camera in the base frame from
-    the scan's first flange pose and the calibrated (or nominal) camera mount; else identity
-    (clouds already in the base frame).
+    T_base_merged: np.ndarray
+    T_base_view: dict[int, np.ndarray]
+
+    def of_view(self, k: int) -> np.ndarray:
+        return self.T_base_view.get(k, self.T_base_merged)
+
+
+def _mats(value) -> list[np.ndarray]:
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return []
+    if a.ndim == 3 and a.shape[1:] == (4, 4):
+        return list(a)
+    if a.ndim == 2 and a.shape[1] == 16:
+        return [r.reshape(4, 4) for r in a]
+    T = as_T(a)
+    return [] if T is None else [T]
+
+
+def _cloud_frames(art: RunArtefacts) -> CloudFrames:
+    """The frames of the reconstruct PLYs, from the run's own records.
+
+    ``reconstruct/transforms.json`` (``T_base_camera0`` = eq. (4), ``T_cam0_camk`` per view) wins;
+    else the scan's per-view flange poses with the calibrated camera mount (``scan/views.json``,
+    ``calibrate/calibration.json``, else the nominal mount); else ``localize/holes.json``'s
+    ``T_base_camera0``; else the identity (clouds already in the base frame).
     """
     rec = art.run_dir / "reconstruct"
-    for p in sorted(rec.glob("*.json")):
-        data = _json(p, art)
-        for key in ("T_base_cloud", "T_base_view0", "T_base_camera0"):
-            T = as_T(_find_key(data, key)) if data is not None else None
-            if T is not None:
-                return T
-    flange = None
-    for p in sorted((art.run_dir / "scan").glob("*.json")):
-        data = _json(p, art)
-        v = _find_key(data, "T_base_flange") if data is not None else None
-        try:
-            a = np.asarray(v, dtype=float)
-        except (TypeError, ValueError):
-            continue
-        if a.ndim == 3 or (a.ndim == 2 and a.shape[1] == 16):
-            a = a[0]  # one pose per view: the first view's (A_p* of the paper)
-        flange = as_T(a)
-        if flange is not None:
-            break
-    if flange is None:
-        return np.eye(4)
+    tf = rec / "transforms.json"
+    data = _json(tf, art) if tf.exists() else None
+    if isinstance(data, dict):
+        T_b0 = as_T(data.get("T_base_camera0"))
+        if T_b0 is not None:
+            T_0k = _mats(data.get("T_cam0_camk"))
+            return CloudFrames(T_b0, {k: T_b0 @ T for k, T in enumerate(T_0k)})
     mount = None
-    for p in sorted((art.run_dir / "calibrate").glob("*.json")):
-        data = _json(p, art)
-        mount = as_T(_find_key(data, "T_flange_camera")) if data is not None else None
-        if mount is not None:
-            break
-    if mount is None:
-        from peghole_cli.scene.tool import nominal_T_flange_camera
+    cal = art.run_dir / "calibrate" / "calibration.json"
+    if cal.exists():
+        d = _json(cal, art)
+        mount = as_T(_find_key(d, "T_flange_camera")) if d is not None else None
+    views = art.run_dir / "scan" / "views.json"
+    d = _json(views, art) if views.exists() else None
+    if isinstance(d, dict) and isinstance(d.get("views"), list):
+        if mount is None:
+            mount = as_T(d.get("T_flange_camera"))
+        if mount is None:
+            from peghole_cli.scene.tool import nominal_T_flange_camera
 
-        mount = nominal_T_flange_camera(art.config.camera)
-    return flange @ mount
+            mount = nominal_T_flange_camera(art.config.camera)
+        flanges = [as_T(v.get("T_base_flange")) if isinstance(v, dict) else None for v in d["views"]]
+        per_view = {k: T @ mount for k, T in enumerate(flanges) if T is not None}
+        if 0 in per_view:
+            return CloudFrames(per_view[0], per_view)
+    holes = art.run_dir / "localize" / "holes.json"
+    d = _json(holes, art) if holes.exists() else None
+    T_b0 = as_T(d.get("T_base_camera0")) if isinstance(d, dict) else None
+    if T_b0 is not None:
+        return CloudFrames(T_b0, {})
+    return CloudFrames(np.eye(4), {})
 
 
 def _to_base(T: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -230,31 +256,40 @@ def _read_reconstruct(art: RunArtefacts) -> None:
     if not rec.is_dir():
         art.note("no reconstruct/: no point clouds, no mesh")
         return
-    T = _cloud_frame(art)
+    frames = _cloud_frames(art)
 
     def load(p: Path):
         try:
-            return read_ply(p)
+            d = read_ply(p)
         except (InputError, OSError) as exc:
             art.note(f"{p}: {exc}; skipped")
             return None
+        ok = np.isfinite(d.points).all(axis=1)
+        return d, ok
 
     for p in sorted(rec.glob("view_*.ply")):
-        d = load(p)
-        if d is not None and len(d.points):
-            ok = np.isfinite(d.points).all(axis=1)
-            zn = d.scalars.get("zncc")
-            art.clouds.append(Cloud(p.stem, _to_base(T, d.points[ok]), None if zn is None else zn[ok]))
+        got = load(p)
+        if got is None or not got[1].any():
+            continue
+        d, ok = got
+        try:
+            k = int(p.stem.split("_")[1])
+        except (IndexError, ValueError):
+            k = -1
+        zn = d.scalars.get("zncc")
+        art.clouds.append(Cloud(p.stem, _to_base(frames.of_view(k), d.points[ok]),
+                                None if zn is None else zn[ok]))
     if (rec / "merged.ply").exists():
-        d = load(rec / "merged.ply")
-        if d is not None and len(d.points):
-            ok = np.isfinite(d.points).all(axis=1)
-            zn = d.scalars.get("zncc")
-            art.merged = Cloud("merged", _to_base(T, d.points[ok]), None if zn is None else zn[ok])
+        got = load(rec / "merged.ply")
+        if got is not None and got[1].any():
+            d, ok = got
+            zn, vid = d.scalars.get("zncc"), d.scalars.get("view")
+            art.merged = Cloud("merged", _to_base(frames.T_base_merged, d.points[ok]),
+                               None if zn is None else zn[ok], None if vid is None else vid[ok])
     if (rec / "mesh.ply").exists():
-        d = load(rec / "mesh.ply")
-        if d is not None and d.faces is not None and len(d.faces):
-            art.mesh = (_to_base(T, d.points), d.faces)
+        got = load(rec / "mesh.ply")
+        if got is not None and got[0].faces is not None and len(got[0].faces):
+            art.mesh = (_to_base(frames.T_base_merged, got[0].points), got[0].faces)
 
 
 def _read_holes(art: RunArtefacts) -> None:
@@ -285,14 +320,30 @@ def _read_holes(art: RunArtefacts) -> None:
         art.holes.append(Hole(int(h.get("index", i)), T))
 
 
-TIP_KEYS = ("p_tip_base", "p_tip_base_m", "p_pegtip_base", "p_tip", "tip_base")
+TIP_KEYS = ("p_tip_base", "p_tip_m", "p_tip_base_m", "p_pegtip_base", "p_tip")
+"""Arrays of an approach/insert NPZ log that hold the peg-tip path in the base frame (N, 3)."""
+MAX_FK_SAMPLES = 2000
 
 
 def _read_tip_paths(art: RunArtefacts) -> None:
-    """Peg-tip paths of approach and insert: their NPZ logs, else FK of the recorded joints."""
+    """Peg-tip paths of approach and insert: from their NPZ logs (a tip array, else the joint log
+    ``q_rad`` through FK), else FK of the recorded joint states within the stage's time span."""
     from peghole_cli.scene.tool import nominal_T_flange_pegtip
 
     model = None
+    T_fp = (art.truth.T_flange_pegtip if art.truth is not None
+            and art.truth.T_flange_pegtip is not None
+            else nominal_T_flange_pegtip(art.config.scene.peg))
+
+    def fk_path(q: np.ndarray) -> np.ndarray:
+        nonlocal model
+        if model is None:
+            from peghole_cli.control.model import PandaModel
+
+            model = PandaModel.from_config(art.config)
+        idx = np.unique(np.linspace(0, len(q) - 1, min(len(q), MAX_FK_SAMPLES)).astype(int))
+        return np.array([model.fk(qk, T_fp)[:3, 3] for qk in q[idx]])
+
     for stage in ("approach", "insert"):
         path = None
         for npz in sorted((art.run_dir / stage).glob("*.npz")):
@@ -302,8 +353,9 @@ def _read_tip_paths(art: RunArtefacts) -> None:
                         if key in z.files and z[key].ndim == 2 and z[key].shape[1] == 3:
                             path = np.asarray(z[key], dtype=float)
                             break
-                    if path is None and "T_base_pegtip" in z.files:
-                        path = np.asarray(z["T_base_pegtip"], dtype=float).reshape(-1, 4, 4)[:, :3, 3]
+                    if path is None and "q_rad" in z.files and z["q_rad"].ndim == 2 \
+                            and z["q_rad"].shape[1] == 7 and len(z["q_rad"]) >= 2:
+                        path = fk_path(np.asarray(z["q_rad"], dtype=float))
             except (OSError, ValueError) as exc:
                 art.note(f"{npz}: unreadable NPZ ({exc}); skipped")
             if path is not None:
@@ -312,14 +364,7 @@ def _read_tip_paths(art: RunArtefacts) -> None:
             t0, t1 = art.stages[stage]
             sel = (art.time_ns >= t0) & (art.time_ns <= t1)
             if sel.sum() >= 2:
-                if model is None:
-                    from peghole_cli.control.model import PandaModel
-
-                    model = PandaModel.from_config(art.config)
-                T_fp = (art.truth.T_flange_pegtip if art.truth is not None
-                        and art.truth.T_flange_pegtip is not None
-                        else nominal_T_flange_pegtip(art.config.scene.peg))
-                path = np.array([model.fk(q, T_fp)[:3, 3] for q in art.q[sel]])
+                path = fk_path(art.q[sel])
         if path is not None:
             path = path[np.isfinite(path).all(axis=1)]
             if len(path) >= 2:

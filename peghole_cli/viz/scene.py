@@ -107,8 +107,12 @@ def draw_clouds(buf: CommandBuffer, art: RunArtefacts, color_by: str, size_m: fl
     if art.merged is not None:
         m = art.merged
         idx = _subsample(len(m.points_base), MAX_CLOUD_POINTS)
-        col = (el.colormap(m.zncc, lo, 1.0) if m.zncc is not None
-               else np.tile(np.array([1.0, 1.0, 0.7], dtype=np.float32), (len(m.points_base), 1)))[idx]
+        if m.zncc is not None and (color_by == "zncc" or m.view is None):
+            col = el.colormap(m.zncc[idx], lo, 1.0)
+        elif m.view is not None:  # the view each point came from, in the views' colours
+            col = el.VIEW_COLORS[m.view[idx].astype(int) % len(el.VIEW_COLORS)]
+        else:
+            col = np.tile(np.array([1.0, 1.0, 0.7], dtype=np.float32), (len(idx), 1))
         buf.set_object(f"{ROOT}/clouds/merged", el.cloud(m.points_base[idx], col, size_m))
         if art.clouds:  # the views already show these points; the merged cloud is a toggle
             buf.set_property(f"{ROOT}/clouds/merged", "visible", False)
