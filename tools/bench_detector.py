@@ -69,7 +69,7 @@ def match(boxes: np.ndarray, scores: np.ndarray, holes: list[dict], iou_thr: flo
 
 
 def pct(v, q):
-    return float(np.percentile(v, q)) if len(v) else float("nan")
+    return float(np.percentile(v, q)) if len(v) else None
 
 
 def main(argv=None) -> int:
@@ -92,7 +92,7 @@ def main(argv=None) -> int:
     all_scores, all_flags, n_pos = [], [], 0
     n_pos_size: dict[str, int] = {}
     hits_size: dict[str, int] = {}
-    err_c, err_e, n_cen_fail, sig = [], [], 0, []
+    err_c, err_e, n_cen_fail, sig, err_o = [], [], 0, [], []
     lat: dict[str, list[float]] = {}
     lat_full: dict[str, list[float]] = {}
     n_fp_op = 0
@@ -124,6 +124,10 @@ def main(argv=None) -> int:
             err_e.append(float(np.hypot(*(c.centre_xy - h["ellipse_centre_xy"]))))
             sig.append(c.sigma_px)
         t3 = time.perf_counter()
+        for h in full:  # the centre method alone, on the true boxes
+            c = hole_centre(img, np.asarray(h["box_xyxy"]))
+            if c is not None:
+                err_o.append(float(np.hypot(*(c.centre_xy - h["centre_xy"]))))
         lat.setdefault(size, []).append((t1 - t0) * 1e3)
         lat_full.setdefault(size, []).append((t1 - t0 + t3 - t2) * 1e3)
     scores = np.concatenate(all_scores)
@@ -140,14 +144,16 @@ def main(argv=None) -> int:
         "false_positives": n_fp_op,
         "recall_by_size": {k: round(hits_size[k] / max(v, 1), 5) for k, v in n_pos_size.items()},
         "centre_error_px": {"mean": round(float(err_c.mean()), 4) if len(err_c) else None,
-                            "median": round(pct(err_c, 50), 4), "p95": round(pct(err_c, 95), 4),
+                            "median": pct(err_c, 50), "p95": pct(err_c, 95),
                             "max": round(float(err_c.max()), 4) if len(err_c) else None,
                             "n": len(err_c), "failed": n_cen_fail},
         "centre_error_vs_rim_ellipse_px": {"mean": round(float(err_e.mean()), 4) if len(err_e) else None,
-                                           "p95": round(pct(err_e, 95), 4)},
-        "centre_sigma_px_median": round(pct(sig, 50), 4),
-        "latency_ms": {k: {"detect_median": round(pct(v, 50), 2), "detect_p95": round(pct(v, 95), 2),
-                           "with_centres_median": round(pct(lat_full[k], 50), 2),
+                                           "p95": pct(err_e, 95)},
+        "centre_error_on_true_boxes_px": {"mean": round(float(np.mean(err_o)), 4) if err_o else None,
+                                          "p95": pct(err_o, 95), "n": len(err_o)},
+        "centre_sigma_px_median": pct(sig, 50),
+        "latency_ms": {k: {"detect_median": pct(v, 50), "detect_p95": pct(v, 95),
+                           "with_centres_median": pct(lat_full[k], 50),
                            "n": len(v)} for k, v in lat.items()},
         "threads": a.threads,
     }

@@ -38,7 +38,6 @@ sys.path.insert(0, str(ROOT))
 
 from peghole_cli.vision.detector import (  # noqa: E402
     ModelMeta,
-    box_iou,
     letterbox_geometry,
     letterbox_image,
 )
@@ -233,7 +232,8 @@ def yolo_loss(outs, boxes, ignores, anchors: dict[int, np.ndarray], ignore_iou: 
                 a = best[g] - sum(len(anchors[t]) for t in STRIDES[:hi])
                 cx, cy = ctr[g] / s
                 ix, iy = min(int(cx), gw - 1), min(int(cy), gh - 1)
-                sel_b.append(b); sel_a.append(a); sel_y.append(iy); sel_x.append(ix)
+                for lst, v in ((sel_b, b), (sel_a, a), (sel_y, iy), (sel_x, ix)):
+                    lst.append(v)
                 t_xy.append((cx - ix, cy - iy))
                 t_wh.append(np.log(np.maximum(wh[g], 1e-3) / anchors[s][a]))
                 w_box.append(2.0 - wh[g].prod() / (gw * gh * s * s))
@@ -395,18 +395,14 @@ def main(argv=None) -> int:
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=5e-4)
     budget = a.minutes * 60.0
     t0 = time.perf_counter()
-    step, total_steps, warm = 0, None, 100
+    step, warm = 0, 50
     log = []
+    # The schedule runs on wall-clock time, not steps: on a shared machine the step time varies.
     while True:
-        el = time.perf_counter() - t0
-        if total_steps is None and step == 30:
-            total_steps = int(30 * budget / el)
-            print(f"{el / 30:.2f} s/step → {total_steps} steps "
-                  f"({total_steps * a.batch / len(imgs):.1f} epochs)", flush=True)
-        if total_steps is not None and step >= total_steps:
+        frac = (time.perf_counter() - t0) / budget
+        if frac >= 1.0:
             break
-        T = total_steps or 10**6
-        lr = a.lr * min(1.0, (step + 1) / warm) * 0.5 * (1 + math.cos(math.pi * min(step / T, 1.0)))
+        lr = a.lr * min(1.0, (step + 1) / warm) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * frac)))
         for g in opt.param_groups:
             g["lr"] = lr
         idx = rng.choice(len(imgs), a.batch, replace=False)
@@ -418,9 +414,9 @@ def main(argv=None) -> int:
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
         opt.step()
         step += 1
-        if step % 50 == 0:
-            log.append({"step": step, "loss": float(loss), **parts})
-            print(f"step {step}/{T} lr {lr:.2e} loss {float(loss):.3f} "
+        if step % 25 == 0:
+            log.append({"step": step, "loss": float(loss.detach()), **parts})
+            print(f"step {step} ({100 * frac:.0f} %) lr {lr:.2e} loss {float(loss.detach()):.3f} "
                   + " ".join(f"{k} {v:.3f}" for k, v in parts.items())
                   + f"  {time.perf_counter() - t0:.0f} s", flush=True)
     train_s = time.perf_counter() - t0
