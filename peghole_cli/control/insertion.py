@@ -31,7 +31,6 @@ from peghole_cli.control.admittance import (
 )
 from peghole_cli.control.filters import LowPass, wrench_dead_zone
 from peghole_cli.control.limits import RateLimiter
-from peghole_cli.control.linalg import damped_pinv
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.motion import SoftStop
 from peghole_cli.control.observer import MomentumObserver, wrench_estimate
@@ -39,8 +38,9 @@ from peghole_cli.control.terms import ArmTerms
 from peghole_cli.control.trajectory import Quintic, SpeedCappedPath
 from peghole_cli.interfaces import JointVelocities, RobotState
 
-INVERSION_DAMPING = 0.05
-INVERSION_THRESHOLD = 0.05
+INVERSION_DAMPING = 1e-3
+"""Constant damping of J_A^+ in eq. (15): negligible next to the task Jacobian's singular values
+(~0.1-1 away from singularities) and it bounds the joint speeds near them."""
 
 
 @dataclass(frozen=True)
@@ -83,7 +83,8 @@ def analytic_jacobian(J: np.ndarray, R_task_pos: np.ndarray, R_task_rot: np.ndar
 def inversion_velocity(J_A: np.ndarray, dx_r: np.ndarray, x_r: np.ndarray, x: np.ndarray,
                        Lambda: np.ndarray) -> np.ndarray:
     """Eq. (15): ``dq = J_A^+ (dx_r + Lambda (x_r - x))`` (damped near singularities)."""
-    return damped_pinv(J_A, INVERSION_DAMPING, INVERSION_THRESHOLD) @ (dx_r + Lambda * (x_r - x))
+    v = dx_r + Lambda * (x_r - x)
+    return J_A.T @ np.linalg.solve(J_A @ J_A.T + INVERSION_DAMPING**2 * np.eye(6), v)
 
 
 class InsertionController:
@@ -143,7 +144,8 @@ class InsertionController:
         self._log = {"t_s": np.zeros(n_max), "x": z6(), "x_d": z6(), "x_r": z6(),
                      "h_hat": z6(), "h_filtered": z6(), "h_dead_zone": z6(),
                      "q_rad": np.zeros((n_max, 7)), "dq_cmd_rad_s": np.zeros((n_max, 7)),
-                     "tau_e_hat": np.zeros((n_max, 7)), "step_us": np.zeros(n_max)}
+                     "tau_e_hat": np.zeros((n_max, 7)), "step_us": np.zeros(n_max),
+                     "step_cpu_us": np.zeros(n_max)}
 
     # ------------------------------------------------------------------ helpers
 
@@ -198,6 +200,7 @@ class InsertionController:
 
     def __call__(self, state: RobotState, period_s: float) -> JointVelocities:
         tic = time.perf_counter()
+        cpu0 = time.thread_time()
         self.t += period_s
         tm = self.terms
         tm.update(state.q, state.dq, dynamics=True)
@@ -235,10 +238,10 @@ class InsertionController:
         else:
             J_A = analytic_jacobian(tm.J, self.R_h, self.R0, T_phi)
             cmd = JointVelocities(self.limiter(inversion_velocity(J_A, dx_r, x_r, x, g.Lambda)))
-        self._record(state, tic, x, x_d, x_r, h_hat, h_f, h_dz, tau_e_hat, cmd)
+        self._record(state, tic, cpu0, x, x_d, x_r, h_hat, h_f, h_dz, tau_e_hat, cmd)
         return cmd
 
-    def _record(self, state, tic, x, x_d, x_r, h_hat, h_f, h_dz, tau_e_hat, cmd) -> None:
+    def _record(self, state, tic, cpu0, x, x_d, x_r, h_hat, h_f, h_dz, tau_e_hat, cmd) -> None:
         i = self.n
         self.n += 1
         lg = self._log
@@ -249,6 +252,7 @@ class InsertionController:
         lg["h_hat"][i], lg["h_filtered"][i], lg["h_dead_zone"][i] = h_hat, h_f, h_dz
         lg["tau_e_hat"][i], lg["q_rad"][i], lg["dq_cmd_rad_s"][i] = tau_e_hat, state.q, cmd.dq
         lg["step_us"][i] = (time.perf_counter() - tic) * 1e6
+        lg["step_cpu_us"][i] = (time.thread_time() - cpu0) * 1e6
         if self.probe is not None:
             self.probe()
 

@@ -82,14 +82,19 @@ class SpeedCappedPath:
     ``x[axis]`` unless ``step`` is given the measured one (so that the reference stays slow while
     the real tip is still in the zone); ``scale`` in [0, 1] pauses or slows the progress (e.g. while
     a contact force is high).  ``step(dt)`` advances and returns position and velocity; ``done``
-    once the quintic's end is reached.
+    once the quintic's end is reached.  The progress rate changes by at most ``1/ramp_s`` per
+    second, so that entering or leaving a zone never steps the reference velocity (a step would
+    excite the position loop).
     """
 
-    def __init__(self, path: Quintic, axis: int, zones: list[tuple[float, float, float]]):
+    def __init__(self, path: Quintic, axis: int, zones: list[tuple[float, float, float]],
+                 ramp_s: float = 0.2):
         self.path = path
         self.axis = axis
         self.zones = [(min(a, b), max(a, b), float(v)) for a, b, v in zones if v > 0.0]
+        self.ramp_s = ramp_s
         self.tau = 0.0
+        self.rate = 1.0
 
     def _rate(self, x: np.ndarray, v: np.ndarray, c: float | None = None) -> float:
         c = x[self.axis] if c is None else c
@@ -104,10 +109,12 @@ class SpeedCappedPath:
     def step(self, dt_s: float, coordinate: float | None = None,
              scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
         x, v, _ = self.path.evaluate(self.tau)
-        rate = scale * self._rate(x, v, coordinate)
-        self.tau = min(self.tau + dt_s * rate, self.path.duration_s)
+        target = scale * self._rate(x, v, coordinate)
+        step = dt_s / self.ramp_s if self.ramp_s > 0.0 else np.inf
+        self.rate += float(np.clip(target - self.rate, -step, step))
+        self.tau = min(self.tau + dt_s * self.rate, self.path.duration_s)
         x, v, _ = self.path.evaluate(self.tau)
-        return x, v * rate
+        return x, v * self.rate
 
     @property
     def done(self) -> bool:
