@@ -37,7 +37,7 @@ def test_static_page_is_self_contained(pages):
     assert "MeshCat.Viewer" in text and "viewer.controls.target.set(" in text
     n_full = len(re.findall(r'^"[A-Za-z0-9+/=]+"', text, flags=re.M))
     n_bare = len(re.findall(r'^"[A-Za-z0-9+/=]+"', pages["bare"].read_text(), flags=re.M))
-    assert n_full == n_bare + 5  # two view clouds, the merged one and its visibility, the mesh
+    assert n_full == n_bare + 6  # two view clouds, the merged cloud, the mesh, their visibility
 
 
 def _classes(png: Path) -> dict[str, int]:

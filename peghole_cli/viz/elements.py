@@ -27,7 +27,7 @@ def hex_color(rgb) -> int:
 
 
 class TextTexture(g.Texture):
-    def __init__(self, text: str, font_size: int = 96, font_face: str = "sans-serif"):
+    def __init__(self, text: str, font_size: int = 56, font_face: str = "sans-serif"):
         super().__init__()
         self.text, self.font_size, self.font_face = text, font_size, font_face
 

@@ -39,6 +39,7 @@ class View:
 
     target: np.ndarray
     camera: np.ndarray
+    fov_deg: float = 50.0
 
 
 # ----------------------------------------------------------------------------- robot
@@ -120,6 +121,8 @@ def draw_clouds(buf: CommandBuffer, art: RunArtefacts, color_by: str, size_m: fl
         v, f = art.mesh
         mat = g.MeshLambertMaterial(color=MESH_COLOR, opacity=0.4, side=2, depthWrite=False)
         buf.set_object(f"{ROOT}/mesh", el.trimesh(v, f, mat))
+        if art.clouds or art.merged is not None:  # over the clouds it washes their colours out
+            buf.set_property(f"{ROOT}/mesh", "visible", False)
 
 
 def draw_hole(buf: CommandBuffer, path: str, T: np.ndarray, color: int, text: str,
@@ -145,12 +148,12 @@ def draw_holes(buf: CommandBuffer, art: RunArtefacts) -> None:
     for h in art.holes:
         star = " *" if art.target_hole is not None and h.index == art.target_hole else ""
         draw_hole(buf, f"{ROOT}/holes/estimate/hole_{h.index}", h.T_base_hole, ESTIMATE_COLOR,
-                  f"hole {h.index}{star}", 0.0, 0.09)
+                  f"hole {h.index}{star}", 0.0, 0.07)
     if art.truth is not None:
         for k, ht in enumerate(art.truth.holes):
             if ht.T_base_hole is not None:
                 draw_hole(buf, f"{ROOT}/holes/truth/hole_{k}", ht.T_base_hole, TRUTH_COLOR,
-                          f"true {k}", 0.6, 0.045)
+                          f"true {k}", 0.6, 0.035)
 
 
 def draw_paths(buf: CommandBuffer, art: RunArtefacts) -> None:
@@ -171,7 +174,7 @@ def draw_true_workpiece(buf: CommandBuffer, config: Config, T_base_workpiece: np
     path = f"{ROOT}/truth/workpiece"
     buf.set_transform(path, T_base_workpiece)
     buf.set_object(f"{path}/top", el.trimesh(verts, faces, g.MeshLambertMaterial(
-        color=TRUTH_COLOR, opacity=0.18, side=2, depthWrite=False)))
+        color=TRUTH_COLOR, opacity=0.12, side=2, depthWrite=False)))
     n = len(verts) // 2  # top_mesh: the strip's y = -W/2 edge, then its y = +W/2 edge
     outline = np.concatenate([verts[:n], verts[n:][::-1], verts[:1]])
     buf.set_object(f"{path}/outline", el.polyline(outline, TRUTH_COLOR))
@@ -199,9 +202,9 @@ def default_view(art: RunArtefacts | None, config: Config) -> View:
         x, y, _ = config.scene.placement.nominal_xyz_m
         target = np.array([x, y, config.scene.table_height_m + 0.05])
     target = np.asarray(target, dtype=float)
-    # Between the robot base and the workpiece, nearer the workpiece: both stay in view.
-    centre = np.array([0.75 * target[0], 0.75 * target[1], 0.5 * target[2] + 0.12])
-    return View(centre, centre + np.array([0.55, -0.75, 0.40]))
+    # Close to the workpiece, from the front right and above; the arm stays in the picture.
+    centre = np.array([0.9 * target[0], 0.9 * target[1], target[2] + 0.05])
+    return View(centre, centre + np.array([0.5, -0.72, 0.52]))
 
 
 def draw_table(buf: CommandBuffer, config: Config) -> None:
@@ -218,6 +221,7 @@ def set_view(buf: CommandBuffer, view: View) -> None:
     c = view.camera
     buf.set_transform("/Cameras/default", np.eye(4))
     buf.set_property("/Cameras/default/rotated/<object>", "position", [c[0], c[2], -c[1]])
+    buf.set_property("/Cameras/default/rotated/<object>", "fov", view.fov_deg)
 
 
 def orbit_target_js(view: View) -> str:
@@ -259,15 +263,20 @@ def build_scene(art: RunArtefacts, *, fps: float = 30.0, color_by: str = "view",
 
 def draw_artefacts(buf: CommandBuffer, art: RunArtefacts, *, color_by: str = "view",
                    point_size_m: float = 0.0025) -> list[str]:
-    """Clouds, mesh, holes, peg-tip paths and the truth; returns what was drawn."""
+    """Clouds, mesh, holes, peg-tip paths and the truth; returns what was drawn.
+
+    Redundant layers start hidden (toggle them in the viewer's scene tree): the merged cloud and
+    the mesh when view clouds are shown."""
     shown: list[str] = []
     if art.clouds or art.merged is not None or art.mesh is not None:
         draw_clouds(buf, art, color_by, point_size_m)
         shown += [f"cloud {c.name}: {len(c.points_base)} points" for c in art.clouds]
         if art.merged is not None:
-            shown.append(f"merged cloud: {len(art.merged.points_base)} points")
+            shown.append(f"merged cloud: {len(art.merged.points_base)} points"
+                         + (" (hidden; toggle in the scene tree)" if art.clouds else ""))
         if art.mesh is not None:
-            shown.append(f"mesh: {len(art.mesh[1])} triangles")
+            shown.append(f"mesh: {len(art.mesh[1])} triangles" + (
+                " (hidden; toggle in the scene tree)" if art.clouds or art.merged else ""))
     if art.holes or art.truth is not None:
         draw_holes(buf, art)
         if art.holes:
