@@ -171,8 +171,8 @@ def test_serve_seconds_ends_the_command_and_the_server(run_dir):
     assert wait_gone(server)
 
 
-def _server_transforms(zmq_url: str) -> dict[str, list[float]]:
-    """The last transform the server holds per path (what a newly opened browser gets)."""
+def _server_scene(zmq_url: str) -> tuple[dict[str, list[float]], set[str]]:
+    """What a newly opened browser gets: the last transform per path, and the object paths."""
     import umsgpack
     import zmq
 
@@ -182,16 +182,18 @@ def _server_transforms(zmq_url: str) -> dict[str, list[float]]:
     sock.send(b"get_scene")
     html = sock.recv().decode()
     sock.close(linger=0)
-    out = {}
+    transforms, objects = {}, set()
     for b64 in re.findall(r"base64,([A-Za-z0-9+/=]+)", html):
         raw = base64.b64decode(b64)
         if b"set_transform" in raw[:24]:
             cmd = umsgpack.unpackb(raw)
-            out[cmd["path"]] = cmd["matrix"]
-    return out
+            transforms[cmd["path"]] = cmd["matrix"]
+        elif b"set_object" in raw[:24]:
+            objects.add(re.search(rb"/meshcat/[\w/<>]+", raw).group().decode())
+    return transforms, objects
 
 
-def test_live_viewer_pushes_decimated_configurations_and_cleans_up():
+def test_live_viewer_pushes_decimated_configurations_and_cleans_up(run_dir):
     from peghole_cli.config import Config
     from peghole_cli.interfaces import RobotState
     from peghole_cli.viz.live import LiveViewer
@@ -212,11 +214,17 @@ def test_live_viewer_pushes_decimated_configurations_and_cleans_up():
         idx = viewer.robot.names.index(name.rsplit("/", 1)[1])
         deadline = time.monotonic() + 20
         while True:  # the server applies the push asynchronously
-            got = np.array(_server_transforms(viewer.server.zmq_url)[name]).reshape(4, 4).T
+            got = np.array(_server_scene(viewer.server.zmq_url)[0][name]).reshape(4, 4).T
             if np.allclose(got, expected[idx], atol=1e-9) or time.monotonic() > deadline:
                 break
             time.sleep(0.2)
         np.testing.assert_allclose(got, expected[idx], atol=1e-9)
+        # After a stage: the run directory's artefacts join the live scene.
+        shown = viewer.show_run_dir(run_dir)
+        assert "cloud view_00: 1500 points" in shown
+        objects = _server_scene(viewer.server.zmq_url)[1]
+        assert {"/meshcat/clouds/view_00", "/meshcat/clouds/view_01",
+                "/meshcat/holes/estimate/hole_0/axis"} <= objects, sorted(objects)
     finally:
         viewer.close()
     assert wait_gone(server)
