@@ -225,6 +225,15 @@ def test_live_viewer_pushes_decimated_configurations_and_cleans_up(run_dir):
         objects = _server_scene(viewer.server.zmq_url)[1]
         assert {"/meshcat/clouds/view_00", "/meshcat/clouds/view_01",
                 "/meshcat/holes/estimate/hole_0/axis"} <= objects, sorted(objects)
+        # The server dying (or being killed) never breaks the control loop that feeds it.
+        os.kill(server, signal.SIGKILL)
+        assert wait_gone(server)
+        viewer._next_ns = 0
+        for k in range(3):
+            viewer.on_state(RobotState(k, q, z, z, z, np.eye(4)))
+            viewer._next_ns = 0
+        assert viewer.push_q(q) is False and viewer.n_dropped >= 3
+        assert viewer.show_run_dir(run_dir) == []
     finally:
         viewer.close()
     assert wait_gone(server)

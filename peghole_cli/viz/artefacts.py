@@ -371,11 +371,13 @@ def _read_tip_paths(art: RunArtefacts) -> None:
                 art.tip_paths[stage] = path
 
 
-def load_run(run_dir: str | Path, fps: float = 30.0, states: bool = True) -> RunArtefacts:
+def load_run(run_dir: str | Path, fps: float = 30.0, states: bool = True,
+             recording: bool = True) -> RunArtefacts:
     """Everything of ``run_dir`` the viewer can show; never raises for a partial run.
 
-    ``fps`` decimates the recorded robot states; ``states=False`` skips them (a live view that
-    only wants the artefacts of the stages done so far).
+    ``fps`` decimates the recorded robot states; ``states=False`` skips them and
+    ``recording=False`` the whole recording (a live view that only wants the artefacts of the
+    stages done so far).
     """
     from peghole_cli.config import load_config
     from peghole_cli.errors import ConfigError, InputError
@@ -390,7 +392,8 @@ def load_run(run_dir: str | Path, fps: float = 30.0, states: bool = True) -> Run
         cfg = Config()
         notes.append(f"config.yaml: {str(exc).splitlines()[0]}; using the default config")
     art = RunArtefacts(run_dir, cfg, notes=notes)
-    _read_recording(art, fps, states)
+    if recording:
+        _read_recording(art, fps, states)
     _read_reconstruct(art)
     _read_holes(art)
     _read_tip_paths(art)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from peghole_cli.config import Config
+from peghole_cli.interfaces import GroundTruth
 
 
 class LiveViewer:
@@ -52,6 +53,8 @@ class LiveViewer:
         from peghole_cli.viz.server import MeshcatServer
 
         self._closed = False
+        self._truth: GroundTruth | None = None
+        self._out = out
         self.period_ns = int(period_ms * 1e6)
         self.n_pushed = 0
         self.n_dropped = 0
@@ -93,16 +96,31 @@ class LiveViewer:
         return True
 
     def show_run_dir(self, run_dir: str | Path, color_by: str = "view") -> list[str]:
-        """Draw what the run directory holds so far (clouds, mesh, holes, paths, truth)."""
+        """Draw what the run directory holds so far (clouds, mesh, holes, paths, truth).
+
+        Never raises: a viewer problem is reported on ``out`` and the run goes on.  The ground
+        truth is read from the growing recording once, then reused.
+        """
         from peghole_cli.viz.artefacts import load_run
         from peghole_cli.viz.commands import CommandBuffer
         from peghole_cli.viz.scene import draw_artefacts
 
-        art = load_run(run_dir, states=False)
-        buf = CommandBuffer()
-        shown = draw_artefacts(buf, art, color_by=color_by)
-        buf.send_to(self.server.zmq_url)
-        return shown
+        if not self.server.alive():
+            return []
+        try:
+            art = load_run(run_dir, states=False, recording=self._truth is None)
+            if self._truth is None:
+                self._truth = art.truth
+            else:
+                art.truth = self._truth
+            buf = CommandBuffer()
+            shown = draw_artefacts(buf, art, color_by=color_by)
+            buf.send_to(self.server.zmq_url, timeout_ms=5000)
+            return shown
+        except Exception as exc:  # noqa: BLE001 - the viewer is optional, the run is not
+            if self._out is not None:
+                print(f"live view: cannot show {run_dir}: {exc}", file=self._out, flush=True)
+            return []
 
     # ------------------------------------------------------------------ lifetime
 

@@ -189,6 +189,7 @@ class MeshcatServer:
         self._stdin, self._stdout = self.proc.stdin, self.proc.stdout
         self.pid = self.proc.pid
         self._stdin_fd = self._stdin.fileno()
+        self._dead = False
         os.set_blocking(self._stdin_fd, False)
         atexit.register(self.close)
         self._timeout_s = start_timeout_s
@@ -232,10 +233,16 @@ class MeshcatServer:
         return urls
 
     def send_q(self, payload: bytes) -> bool:
-        """One live record (``RECORD`` bytes); False when the pipe is full (dropped)."""
+        """One live record (``RECORD`` bytes); False when it was dropped (pipe full, or the
+        server gone: a viewer must never break the control loop that feeds it)."""
+        if self._dead:
+            return False
         try:
             os.write(self._stdin_fd, payload)
         except BlockingIOError:
+            return False
+        except OSError:  # EPIPE / EBADF: the server exited or was closed
+            self._dead = True
             return False
         return True
 
@@ -244,6 +251,7 @@ class MeshcatServer:
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Stop the server and reap it (close its stdin, SIGTERM, then SIGKILL)."""
+        self._dead = True
         try:
             self._stdin.close()
         except OSError:
