@@ -1,0 +1,1 @@
+"""meshcat scenes from run directories (`peghole viz`) and from live runs (`LiveViewer`)."""
