@@ -347,3 +347,18 @@ def _robot():
     from peghole_cli.viz.robot import robot_visual
 
     return robot_visual(Config())
+
+
+def test_without_a_recording_the_joint_logs_are_the_motion(tmp_path):
+    run = tmp_path / "run"
+    for stage, n in (("approach", 3000), ("insert", 2001)):
+        (run / stage).mkdir(parents=True)
+        q = np.linspace(np.zeros(7), np.full(7, 0.1), n)
+        np.savez(run / stage / "log.npz", t_s=np.arange(n) * 1e-3, q_rad=q)
+    art = load_run(run, fps=20)
+    assert art.motion_source == "the approach/insert joint logs"
+    # 3 s + 2 s of 1 kHz logs at 20 fps, each log ending on its last sample.
+    assert len(art.q) == 61 + 41
+    np.testing.assert_array_equal(art.q[-1], np.full(7, 0.1))
+    assert np.all(np.diff(art.t_s) > 0) and abs(art.t_s[-1] - (3.0 + 2.0)) < 0.1
+    assert set(art.tip_paths) == {"approach", "insert"}

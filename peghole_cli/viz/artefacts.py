@@ -44,6 +44,7 @@ class RunArtefacts:
     """(K,) times of the decimated robot states [s since the first state]."""
     time_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     q: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))
+    motion_source: str = "the recording"
     truth: GroundTruth | None = None
     """The recording's ground truth (simulation only)."""
     stages: dict[str, tuple[int, int]] = field(default_factory=dict)
@@ -367,8 +368,36 @@ def _read_tip_paths(art: RunArtefacts) -> None:
                 path = fk_path(art.q[sel])
         if path is not None:
             path = path[np.isfinite(path).all(axis=1)]
+            if len(path) > MAX_FK_SAMPLES:
+                path = path[np.linspace(0, len(path) - 1, MAX_FK_SAMPLES).astype(int)]
             if len(path) >= 2:
                 art.tip_paths[stage] = path
+
+
+def _motion_from_logs(art: RunArtefacts, fps: float) -> None:
+    """No recorded states: the approach and insert joint logs (``t_s``, ``q_rad``) are the motion."""
+    times, qs, t0 = [], [], 0.0
+    for stage in ("approach", "insert"):
+        npz = art.run_dir / stage / "log.npz"
+        if not npz.exists():
+            continue
+        try:
+            with np.load(npz, allow_pickle=False) as z:
+                if "q_rad" not in z.files or "t_s" not in z.files or len(z["t_s"]) < 2:
+                    continue
+                t, q = np.asarray(z["t_s"], float), np.asarray(z["q_rad"], float)
+        except (OSError, ValueError):
+            continue  # _read_tip_paths already noted it
+        keep = np.unique(np.searchsorted(t, np.arange(t[0], t[-1], 1.0 / fps)))
+        keep = np.append(keep[keep < len(t) - 1], len(t) - 1)
+        times.append(t0 + t[keep] - t[0])
+        qs.append(q[keep])
+        t0 = float(times[-1][-1]) + 1.0 / fps
+    if times:
+        art.t_s = np.concatenate(times)
+        art.q = np.concatenate(qs)
+        art.time_ns = (art.t_s * 1e9).astype(np.int64)
+        art.motion_source = "the approach/insert joint logs"
 
 
 def load_run(run_dir: str | Path, fps: float = 30.0, states: bool = True,
@@ -397,4 +426,6 @@ def load_run(run_dir: str | Path, fps: float = 30.0, states: bool = True,
     _read_reconstruct(art)
     _read_holes(art)
     _read_tip_paths(art)
+    if states and not len(art.q):
+        _motion_from_logs(art, fps)
     return art

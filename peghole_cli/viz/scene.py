@@ -256,7 +256,8 @@ def build_scene(art: RunArtefacts, *, fps: float = 30.0, color_by: str = "view",
     shown.append("robot" + (" (final recorded pose)" if len(art.q) else " (home pose, no states)"))
     if len(art.q) >= 2:
         buf.set_animation(robot_animation(robot, art.t_s, art.q, T_fp, fps), play=play)
-        shown.append(f"motion: {len(art.q)} states over {art.t_s[-1]:.1f} s at <= {fps:g} fps")
+        shown.append(f"motion: {len(art.q)} states over {art.t_s[-1]:.1f} s at <= {fps:g} fps "
+                     f"(from {art.motion_source})")
     shown += draw_artefacts(buf, art, color_by=color_by, point_size_m=point_size_m)
     return buf, view, shown
 
