@@ -68,8 +68,13 @@ def _show(art, server, static_html, screenshot_png, fps, color_by, serve_seconds
             screenshot(static_html, screenshot_png)
             print(f"wrote {screenshot_png}")
         return 0
-    server.wait_ready()
-    buf.send_to(server.zmq_url)
+    from peghole_cli.errors import UserError
+
+    try:
+        server.wait_ready()
+        buf.send_to(server.zmq_url)
+    except RuntimeError as exc:
+        raise UserError(f"cannot start the meshcat server: {exc}") from None
     print(f"meshcat: {server.web_url}", flush=True)
     print("serving on 127.0.0.1 only" + (f" for {serve_seconds:g} s" if serve_seconds is not None
                                           else "; Ctrl-C to stop"), flush=True)

@@ -217,13 +217,13 @@ class MeshcatServer:
             while len(urls) < 2:
                 left = deadline - time.monotonic()
                 if left <= 0 or not sel.select(left):
-                    raise RuntimeError("the meshcat server did not start in time")
+                    raise RuntimeError("it did not start in time")
                 chunk = os.read(self._stdout.fileno(), 4096)
                 if not chunk:
                     self._stderr.seek(0)
-                    err = self._stderr.read().decode(errors="replace")[-2000:]
-                    raise RuntimeError(
-                        f"the meshcat server exited at start (code {self.proc.wait()}):\n{err}")
+                    lines = self._stderr.read().decode(errors="replace").strip().splitlines()
+                    raise RuntimeError(f"it exited at start (code {self.proc.wait()}): "
+                                       + (lines[-1] if lines else "no message"))
                 buf += chunk
                 *lines, buf = buf.split(b"\n")
                 for line in lines:
