@@ -221,9 +221,9 @@ class MeshcatServer:
                 chunk = os.read(self._stdout.fileno(), 4096)
                 if not chunk:
                     self._stderr.seek(0)
-                    lines = self._stderr.read().decode(errors="replace").strip().splitlines()
+                    err = self._stderr.read().decode(errors="replace").strip().splitlines()
                     raise RuntimeError(f"it exited at start (code {self.proc.wait()}): "
-                                       + (lines[-1] if lines else "no message"))
+                                       + (err[-1] if err else "no message"))
                 buf += chunk
                 *lines, buf = buf.split(b"\n")
                 for line in lines:
