@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import tempfile
 from pathlib import Path
@@ -44,8 +45,20 @@ def screenshot(html_path: Path, png_path: Path, size: tuple[int, int] = (1024, 7
                 "--mute-audio", f"--user-data-dir={profile}",
                 f"--window-size={size[0]},{size[1]}", f"--virtual-time-budget={budget_ms}",
                 f"--screenshot={png_path}", html_path.as_uri()]
-        proc = subprocess.run(args, capture_output=True, text=True, timeout=timeout_s, check=False)
+        # Its own process group, so that no renderer or GPU helper outlives it (timeout or not).
+        proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                stdin=subprocess.DEVNULL, start_new_session=True)
+        try:
+            out, err = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            out, err = "", f"timed out after {timeout_s:g} s"
+        finally:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                pass
+            proc.wait()
     if proc.returncode != 0 or not png_path.exists():
-        tail = (proc.stderr or proc.stdout)[-2000:]
+        tail = (err or out)[-2000:]
         raise RuntimeError(f"chromium failed (exit {proc.returncode}) rendering {html_path}:\n{tail}")
     return png_path
