@@ -102,3 +102,14 @@ def test_constant_lateral_wrench_makes_the_reference_yield(model):
     assert dev[-1] > 0.5 * (f - 3.0) / D * (t - 1.0)
     # The robot follows the yielding reference (eq. 15).
     assert abs(log["x"][-1, 0] - log["x_r"][-1, 0]) < 1e-4
+
+
+def test_fast_rate_limiter_is_bit_identical_to_limit_rate():
+    from peghole_cli.control.fastlimit import FastRateLimiter
+    from peghole_cli.control.limits import RateLimiter
+
+    a, b = RateLimiter(), FastRateLimiter()
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        c = rng.normal(size=7) * rng.choice([1e-3, 0.1, 3.0])
+        np.testing.assert_array_equal(a(c), b(c))

@@ -22,13 +22,12 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import expm
 
+from peghole_cli.control import _kernels as K
+
 
 def euler_xyz(R: np.ndarray) -> np.ndarray:
     """phi = (roll, pitch, yaw) with ``R = Rz(yaw) Ry(pitch) Rx(roll)``."""
-    pitch = np.arcsin(np.clip(-R[2, 0], -1.0, 1.0))
-    roll = np.arctan2(R[2, 1], R[2, 2])
-    yaw = np.arctan2(R[1, 0], R[0, 0])
-    return np.array([roll, pitch, yaw])
+    return K.euler_xyz(np.ascontiguousarray(R, dtype=float))
 
 
 def euler_xyz_matrix(phi: np.ndarray) -> np.ndarray:
@@ -45,9 +44,7 @@ def euler_xyz_matrix(phi: np.ndarray) -> np.ndarray:
 
 def euler_rate_matrix(phi: np.ndarray) -> np.ndarray:
     """T(phi) of eq. (14): ``w = T(phi) dphi/dt`` (w in the reference frame of the angles)."""
-    cp, sp = np.cos(phi[1]), np.sin(phi[1])
-    cy, sy = np.cos(phi[2]), np.sin(phi[2])
-    return np.array([[cy * cp, -sy, 0.0], [sy * cp, cy, 0.0], [-sp, 0.0, 1.0]])
+    return K.euler_rate_matrix(np.asarray(phi, dtype=float))
 
 
 def analytic_wrench(h: np.ndarray, T_phi: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from peghole_cli.control.clik import alignment_error, alignment_jacobian, task_priority_velocity
-from peghole_cli.control.limits import RateLimiter
+from peghole_cli.control.fastlimit import FastRateLimiter as RateLimiter
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.motion import SoftStop
 from peghole_cli.control.terms import ArmTerms

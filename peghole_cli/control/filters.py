@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from peghole_cli.control import _kernels as K
+
 
 def lowpass_alpha(cutoff_Hz: float, dt_s: float) -> float:
     """Smoothing factor of a first-order low-pass ``y += alpha (x - y)`` (exact for a step)."""
@@ -39,7 +41,4 @@ def dead_zone(x: np.ndarray, threshold: np.ndarray | float) -> np.ndarray:
 def wrench_dead_zone(h: np.ndarray, force_N: float, moment_Nm: float) -> np.ndarray:
     """Paper §IV: force components below ``force_N`` and moments below ``moment_Nm`` are
     neglected, the thresholds subtracted from larger ones (h = [f; mu], 6-vector)."""
-    out = np.empty(6)
-    out[:3] = dead_zone(h[:3], force_N)
-    out[3:] = dead_zone(h[3:], moment_Nm)
-    return out
+    return K.dead_zone6(np.asarray(h, dtype=float), float(force_N), float(moment_Nm))

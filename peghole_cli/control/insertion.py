@@ -16,21 +16,22 @@ start (kept constant, phi_d = 0).  See `admittance` for the sign conventions.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from peghole_cli.control import _kernels as K
 from peghole_cli.control.admittance import (
     AdmittanceFilter,
     analytic_wrench,
     euler_rate_matrix,
-    euler_xyz,
     reference_pose,
 )
 from peghole_cli.control.filters import LowPass, wrench_dead_zone
-from peghole_cli.control.limits import RateLimiter
+from peghole_cli.control.fastlimit import FastRateLimiter
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.motion import SoftStop
 from peghole_cli.control.observer import MomentumObserver, wrench_estimate
@@ -74,17 +75,13 @@ class Safety:
 def analytic_jacobian(J: np.ndarray, R_task_pos: np.ndarray, R_task_rot: np.ndarray,
                       T_phi: np.ndarray) -> np.ndarray:
     """``J_A = diag(R_h^T, T(phi)^-1 R_0^T) J``: maps dq to dx = [dp; dphi] in the task frame."""
-    JA = np.empty((6, J.shape[1]))
-    JA[:3] = R_task_pos.T @ J[:3]
-    JA[3:] = np.linalg.solve(T_phi, R_task_rot.T @ J[3:])
-    return JA
+    return K.analytic_jacobian(J, R_task_pos, R_task_rot, T_phi)
 
 
 def inversion_velocity(J_A: np.ndarray, dx_r: np.ndarray, x_r: np.ndarray, x: np.ndarray,
                        Lambda: np.ndarray) -> np.ndarray:
     """Eq. (15): ``dq = J_A^+ (dx_r + Lambda (x_r - x))`` (damped near singularities)."""
-    v = dx_r + Lambda * (x_r - x)
-    return J_A.T @ np.linalg.solve(J_A @ J_A.T + INVERSION_DAMPING**2 * np.eye(6), v)
+    return K.dls_apply(J_A, dx_r + Lambda * (x_r - x), INVERSION_DAMPING**2)
 
 
 class InsertionController:
@@ -124,7 +121,7 @@ class InsertionController:
         self.lowpass = LowPass(gains.lowpass_cutoff_Hz)
         self.admittance = AdmittanceFilter(gains.M_p, gains.D_p, gains.K_p)
         self.use_admittance = admittance
-        self.limiter = RateLimiter()
+        self.limiter = FastRateLimiter()
         self.stopper = SoftStop(self.limiter)
         self.probe = probe
         self.traj: SpeedCappedPath | None = None
@@ -151,17 +148,11 @@ class InsertionController:
 
     def task_pose(self, T_base_tip: np.ndarray) -> np.ndarray:
         """x = [p in Σh; XYZ Euler angles of R_0^T R_p]."""
-        x = np.empty(6)
-        x[:3] = self.R_h.T @ (T_base_tip[:3, 3] - self.o_h)
-        x[3:] = euler_xyz(self.R0.T @ T_base_tip[:3, :3])
-        return x
+        return K.task_pose(self.R_h, self.o_h, self.R0, np.ascontiguousarray(T_base_tip))
 
     def task_wrench(self, h_base: np.ndarray) -> np.ndarray:
         """[f in Σh; mu in Σ0]: the wrench in the axes of x."""
-        out = np.empty(6)
-        out[:3] = self.R_h.T @ h_base[:3]
-        out[3:] = self.R0.T @ h_base[3:]
-        return out
+        return K.task_wrench(self.R_h, self.R0, np.asarray(h_base, dtype=float))
 
     def _start(self, state: RobotState, T_tip: np.ndarray) -> None:
         self.limiter.reset(state.dq_d)
@@ -179,21 +170,25 @@ class InsertionController:
         lo, hi = self.pause_force_N
         if hi <= lo:
             return 1.0
-        f = float(np.linalg.norm(h_task_filtered[:3]))
-        return float(np.clip((hi - f) / (hi - lo), 0.0, 1.0))
+        h = h_task_filtered
+        f = math.sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2])
+        return min(1.0, max(0.0, (hi - f) / (hi - lo)))
 
     def _check_safety(self, h: np.ndarray, x: np.ndarray) -> str:
         s = self.safety
-        if np.linalg.norm(h[:3]) > s.max_force_N:
-            return f"force reflex: |f_hat| = {np.linalg.norm(h[:3]):.1f} N > {s.max_force_N} N"
-        if np.linalg.norm(h[3:]) > s.max_moment_Nm:
-            return f"moment reflex: |mu_hat| = {np.linalg.norm(h[3:]):.2f} N m > {s.max_moment_Nm} N m"
+        f = math.sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2])
+        mu = math.sqrt(h[3] * h[3] + h[4] * h[4] + h[5] * h[5])
+        if f > s.max_force_N:
+            return f"force reflex: |f_hat| = {f:.1f} N > {s.max_force_N} N"
+        if mu > s.max_moment_Nm:
+            return f"moment reflex: |mu_hat| = {mu:.2f} N m > {s.max_moment_Nm} N m"
         z_top = self.traj.path.start[2] + s.workspace_margin_m
         z_bottom = -self.delta2_m - s.workspace_margin_m
-        if np.hypot(x[0], x[1]) > s.workspace_lateral_m or not z_bottom <= x[2] <= z_top:
+        if math.hypot(x[0], x[1]) > s.workspace_lateral_m or not z_bottom <= x[2] <= z_top:
             return f"workspace: tip at {np.round(x[:3] * 1e3, 2)} mm in the hole frame"
-        if np.linalg.norm(x[3:]) > s.max_tilt_rad:
-            return f"workspace: tilt {np.rad2deg(np.linalg.norm(x[3:])):.1f} deg"
+        tilt = math.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
+        if tilt > s.max_tilt_rad:
+            return f"workspace: tilt {math.degrees(tilt):.1f} deg"
         return ""
 
     # ------------------------------------------------------------------ the callback

@@ -26,7 +26,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from peghole_cli.control.linalg import damped_pinv_transpose
+from peghole_cli.control import _kernels as K
 
 WRENCH_DAMPING = 1e-3
 
@@ -41,7 +41,8 @@ def wrench_estimate(J: np.ndarray, tau_e_hat: np.ndarray, damping: float = WRENC
 
     ``J`` is the 6x7 peg-tip Jacobian [linear; angular]; the moment is about O_p.
     """
-    return damped_pinv_transpose(J, damping) @ tau_e_hat
+    return K.pinv_transpose_apply(np.ascontiguousarray(J), np.asarray(tau_e_hat, dtype=float),
+                                  damping * damping)
 
 
 class MomentumObserver:
@@ -79,9 +80,9 @@ class MomentumObserver:
         if not self.started:
             self.reset(M, dq)
             return self.tau_e_hat
-        beta = tau + C.T @ dq - g
         if self.friction is not None:
-            beta = beta - self.friction(dq)
-        self.integral += dt_s * (beta + self.tau_e_hat)
-        self.tau_e_hat = self.K_o * (generalized_momentum(M, dq) - self.nu0 - self.integral)
+            tau = tau - self.friction(dq)
+        self.tau_e_hat = K.observer_step(self.K_o, M, C, g, np.asarray(dq, dtype=float),
+                                         np.asarray(tau, dtype=float), self.nu0, self.integral,
+                                         self.tau_e_hat, float(dt_s))
         return self.tau_e_hat

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
+from peghole_cli.control import _kernels as K
 from peghole_cli.control.model import PandaModel
 
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -34,7 +35,7 @@ class ArmTerms:
         self.M = np.zeros((7, 7))
         self.C = np.zeros((7, 7))
         self.g = np.zeros(7)
-        self._lower = np.tril(np.ones((7, 7), dtype=bool), -1)
+        self._p_ff = self.T_ff[:3, 3].copy()
 
     def update(self, q: np.ndarray, dq: np.ndarray | None = None, dynamics: bool = False) -> None:
         pm, d = self.pm, self.data
@@ -47,15 +48,8 @@ class ArmTerms:
         np.matmul(self.T_base_flange, self.T_ff, out=self.T_base_frame)
         J = pin.getFrameJacobian(pm, d, self.fid, _LWA)
         # Shift the linear rows from the flange to the frame origin: v = v_f + w x r.
-        r = R @ self.T_ff[:3, 3]
-        Jw = J[3:]
-        self.J[3:] = Jw
-        self.J[0] = J[0] - (r[1] * Jw[2] - r[2] * Jw[1])
-        self.J[1] = J[1] - (r[2] * Jw[0] - r[0] * Jw[2])
-        self.J[2] = J[2] - (r[0] * Jw[1] - r[1] * Jw[0])
+        K.shift_jacobian(J, R, self._p_ff, self.J)
         if dynamics:
-            M = pin.crba(pm, d, q)  # upper triangle filled
-            np.copyto(self.M, M.T, where=self._lower)
-            np.copyto(self.M, M, where=~self._lower)
+            K.symmetrize_upper(pin.crba(pm, d, q), self.M)  # crba fills the upper triangle
             self.C[:] = pin.computeCoriolisMatrix(pm, d, q, dq)
             self.g[:] = pin.computeGeneralizedGravity(pm, d, q)

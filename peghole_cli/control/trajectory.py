@@ -9,6 +9,7 @@ same profile.  With zero boundary velocity and acceleration the polynomial is
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,7 +102,7 @@ class SpeedCappedPath:
         rate = 1.0
         for lo, hi, cap in self.zones:
             if lo <= c <= hi:
-                speed = float(np.linalg.norm(v))
+                speed = math.sqrt(float(v @ v))
                 if speed > cap:
                     rate = min(rate, cap / speed)
         return rate
@@ -111,7 +112,7 @@ class SpeedCappedPath:
         x, v, _ = self.path.evaluate(self.tau)
         target = scale * self._rate(x, v, coordinate)
         step = dt_s / self.ramp_s if self.ramp_s > 0.0 else np.inf
-        self.rate += float(np.clip(target - self.rate, -step, step))
+        self.rate += min(step, max(-step, target - self.rate))
         self.tau = min(self.tau + dt_s * self.rate, self.path.duration_s)
         x, v, _ = self.path.evaluate(self.tau)
         return x, v * self.rate

@@ -1,0 +1,174 @@
+"""numba kernels behind the 1 kHz controllers' equation functions (no allocation-heavy numpy
+calls in the loop).  The public, documented functions live in `observer`, `filters`,
+`admittance` and `insertion`; these are their compiled bodies."""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+_JIT = dict(cache=True, nogil=True)
+
+
+@nb.njit(**_JIT)
+def cholesky(A):
+    """Lower Cholesky factor of a small SPD matrix."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        L[j, j] = np.sqrt(s)
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    return L
+
+
+@nb.njit(**_JIT)
+def chol_solve(L, b):
+    """Solve ``L L^T x = b`` (vector b)."""
+    n = L.shape[0]
+    y = np.empty(n)
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    x = np.empty(n)
+    for i in range(n - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+    return x
+
+
+@nb.njit(**_JIT)
+def gram_damped(A, lam2):
+    """``A A^T + lam2 I``."""
+    m = A.shape[0]
+    G = A @ A.T
+    for i in range(m):
+        G[i, i] += lam2
+    return G
+
+
+@nb.njit(**_JIT)
+def pinv_transpose_apply(J, tau, lam2):
+    """``(J J^T + lam2 I)^-1 J tau``: the damped ``J^{+T} tau``."""
+    return chol_solve(cholesky(gram_damped(J, lam2)), J @ tau)
+
+
+@nb.njit(**_JIT)
+def dls_apply(A, v, lam2):
+    """``A^T (A A^T + lam2 I)^-1 v``: the damped ``A^+ v``."""
+    return A.T @ chol_solve(cholesky(gram_damped(A, lam2)), v)
+
+
+@nb.njit(**_JIT)
+def observer_step(K_o, M, C, g, dq, tau, nu0, integral, tau_e_hat, dt):
+    """Eq. (10), one period; updates ``integral`` in place and returns the new tau_e_hat."""
+    n = dq.shape[0]
+    Ctdq = C.T @ dq
+    Mdq = M @ dq
+    out = np.empty(n)
+    for i in range(n):
+        integral[i] += dt * (tau[i] + Ctdq[i] - g[i] + tau_e_hat[i])
+        out[i] = K_o[i] * (Mdq[i] - nu0[i] - integral[i])
+    return out
+
+
+@nb.njit(**_JIT)
+def dead_zone6(h, f_thr, m_thr):
+    out = np.empty(6)
+    for i in range(6):
+        thr = f_thr if i < 3 else m_thr
+        a = abs(h[i]) - thr
+        out[i] = 0.0 if a <= 0.0 else (a if h[i] > 0.0 else -a)
+    return out
+
+
+@nb.njit(**_JIT)
+def euler_xyz(R):
+    p = -R[2, 0]
+    p = min(1.0, max(-1.0, p))
+    return np.array([np.arctan2(R[2, 1], R[2, 2]), np.arcsin(p), np.arctan2(R[1, 0], R[0, 0])])
+
+
+@nb.njit(**_JIT)
+def euler_rate_matrix(phi):
+    cp, sp = np.cos(phi[1]), np.sin(phi[1])
+    cy, sy = np.cos(phi[2]), np.sin(phi[2])
+    T = np.zeros((3, 3))
+    T[0, 0], T[0, 1] = cy * cp, -sy
+    T[1, 0], T[1, 1] = sy * cp, cy
+    T[2, 0], T[2, 2] = -sp, 1.0
+    return T
+
+
+@nb.njit(**_JIT)
+def task_pose(R_h, o_h, R0, T_tip):
+    """x = [R_h^T (p - o_h); euler_xyz(R0^T R_p)]."""
+    x = np.empty(6)
+    d = T_tip[:3, 3] - o_h
+    x[:3] = R_h.T @ d
+    x[3:] = euler_xyz(R0.T @ np.ascontiguousarray(T_tip[:3, :3]))
+    return x
+
+
+@nb.njit(**_JIT)
+def task_wrench(R_h, R0, h):
+    out = np.empty(6)
+    out[:3] = R_h.T @ h[:3]
+    out[3:] = R0.T @ h[3:]
+    return out
+
+
+@nb.njit(**_JIT)
+def analytic_jacobian(J, R_h, R0, T_phi):
+    """diag(R_h^T, T(phi)^-1 R0^T) J."""
+    JA = np.empty((6, J.shape[1]))
+    JA[:3] = R_h.T @ J[:3]
+    JA[3:] = np.linalg.solve(T_phi, R0.T @ J[3:])
+    return JA
+
+
+@nb.njit(**_JIT)
+def shift_jacobian(J_flange, R, p_ff, J_out):
+    """Linear rows moved from the flange to a point ``R p_ff`` away: v = v_f + w x r."""
+    r = R @ p_ff
+    for j in range(J_flange.shape[1]):
+        wx, wy, wz = J_flange[3, j], J_flange[4, j], J_flange[5, j]
+        J_out[0, j] = J_flange[0, j] - (r[1] * wz - r[2] * wy)
+        J_out[1, j] = J_flange[1, j] - (r[2] * wx - r[0] * wz)
+        J_out[2, j] = J_flange[2, j] - (r[0] * wy - r[1] * wx)
+        J_out[3, j], J_out[4, j], J_out[5, j] = wx, wy, wz
+
+
+@nb.njit(**_JIT)
+def symmetrize_upper(M_upper, M_out):
+    n = M_upper.shape[0]
+    for i in range(n):
+        for j in range(i, n):
+            M_out[i, j] = M_upper[i, j]
+            M_out[j, i] = M_upper[i, j]
+
+
+@nb.njit(**_JIT)
+def limit_rate(dq_cmd, dq_last, ddq_last, J, A, V, dt):
+    """`peghole_cli.control.limits.limit_rate` compiled (same operations, same order)."""
+    n = dq_cmd.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        jerk = ((dq_cmd[i] - dq_last[i]) / dt - ddq_last[i]) / dt
+        jerk = min(max(jerk, -J[i]), J[i])
+        acc = ddq_last[i] + jerk * dt
+        safe_max = min(J[i] / A[i] * (V[i] - dq_last[i]), A[i])
+        safe_min = max(J[i] / A[i] * (-V[i] - dq_last[i]), -A[i])
+        acc = min(max(acc, safe_min), safe_max)
+        out[i] = dq_last[i] + acc * dt
+    return out
