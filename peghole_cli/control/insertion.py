@@ -30,8 +30,8 @@ from peghole_cli.control.admittance import (
     euler_rate_matrix,
     reference_pose,
 )
-from peghole_cli.control.filters import LowPass, wrench_dead_zone
 from peghole_cli.control.fastlimit import FastRateLimiter
+from peghole_cli.control.filters import LowPass, wrench_dead_zone
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.motion import SoftStop
 from peghole_cli.control.observer import MomentumObserver, wrench_estimate
