@@ -133,7 +133,13 @@ def analytic_jacobian(J, R_h, R0, T_phi):
     """diag(R_h^T, T(phi)^-1 R0^T) J."""
     JA = np.empty((6, J.shape[1]))
     JA[:3] = R_h.T @ J[:3]
-    JA[3:] = np.linalg.solve(T_phi, R0.T @ J[3:])
+    # T(phi)^-1 in closed form (from T's own entries; cos(pitch) > 0 away from the singularity).
+    cp = np.sqrt(T_phi[0, 0] ** 2 + T_phi[1, 0] ** 2)
+    Ti = np.zeros((3, 3))
+    Ti[0, 0], Ti[0, 1] = T_phi[1, 1] / cp, -T_phi[0, 1] / cp
+    Ti[1, 0], Ti[1, 1] = T_phi[0, 1], T_phi[1, 1]
+    Ti[2, 0], Ti[2, 1], Ti[2, 2] = -T_phi[2, 0] * T_phi[1, 1] / cp, T_phi[2, 0] * T_phi[0, 1] / cp, 1.0
+    JA[3:] = Ti @ (R0.T @ J[3:])
     return JA
 
 
@@ -172,3 +178,52 @@ def limit_rate(dq_cmd, dq_last, ddq_last, J, A, V, dt):
         acc = min(max(acc, safe_min), safe_max)
         out[i] = dq_last[i] + acc * dt
     return out
+
+
+@nb.njit(**_JIT)
+def analytic_wrench(h, T_phi):
+    out = np.empty(6)
+    out[:3] = h[:3]
+    out[3:] = T_phi.T @ h[3:]
+    return out
+
+
+@nb.njit(**_JIT)
+def admittance_step(a0, a1, a2, b0, b1, b2, dx, ddx, u):
+    """Exact ZOH step of eq. (13) per axis, in place on (dx, ddx)."""
+    for i in range(dx.shape[0]):
+        x_new = a0[i] * dx[i] + a1[i] * ddx[i] + a2[i] * u[i]
+        ddx[i] = b0[i] * dx[i] + b1[i] * ddx[i] + b2[i] * u[i]
+        dx[i] = x_new
+
+
+@nb.njit(**_JIT)
+def insertion_sense(K_o, M, C, g, dq, tau, nu0, integral, tau_e_hat, dt, J, lam2_w, R_h, o_h,
+                    R0, T_tip, alpha, h_lp, f_thr, m_thr, out_h_hat, out_h_dz, out_x, out_Tphi):
+    """Steps 2-3 of the insertion period: eq. (10) (tau_e_hat, in place), eq. (12), task axes,
+    low-pass (h_lp in place), dead zone; plus the task pose x and T(phi)."""
+    tau_e_hat[:] = observer_step(K_o, M, C, g, dq, tau, nu0, integral, tau_e_hat, dt)
+    out_h_hat[:] = pinv_transpose_apply(J, tau_e_hat, lam2_w)
+    h_task = task_wrench(R_h, R0, out_h_hat)
+    for i in range(6):
+        h_lp[i] += alpha * (h_task[i] - h_lp[i])
+    out_h_dz[:] = dead_zone6(h_lp, f_thr, m_thr)
+    out_x[:] = task_pose(R_h, o_h, R0, T_tip)
+    out_Tphi[:, :] = euler_rate_matrix(out_x[3:])
+
+
+@nb.njit(**_JIT)
+def insertion_act(use_admittance, h_dz, T_phi, a0, a1, a2, b0, b1, b2, adm_dx, adm_ddx, x_d,
+                  dx_d, x, J, R_h, R0, Lambda, lam2, out_x_r):
+    """Steps 4-5: admittance (eqs. 13-14, state in place), x_r, and eq. (15); returns dq."""
+    dx_r = dx_d.copy()
+    if use_admittance:
+        u = -analytic_wrench(h_dz, T_phi)
+        admittance_step(a0, a1, a2, b0, b1, b2, adm_dx, adm_ddx, u)
+        for i in range(6):
+            out_x_r[i] = x_d[i] - adm_dx[i]
+            dx_r[i] = dx_d[i] - adm_ddx[i]
+    else:
+        out_x_r[:] = x_d
+    JA = analytic_jacobian(J, R_h, R0, T_phi)
+    return dls_apply(JA, dx_r + Lambda * (out_x_r - x), lam2)

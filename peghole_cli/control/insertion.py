@@ -9,6 +9,12 @@ Each period:
   6. safety: the command is rate-limited; a reflex stops the motion when the ESTIMATED force or
      moment exceeds its limit, or the tip leaves a workspace box around the hole axis.
 
+Beyond the paper (needed on a stiff plant, where the observer's 1/K_o ~ 0.1 s lag is slow next to
+how fast a steel-on-steel contact force builds): the quintic's progress is slowed (with a ramp,
+never a velocity step) to a contact speed near the rim and before the seat, it waits while the
+filtered force is high (so x_d never runs away from a blocked peg), and the motion ends once the
+seat is felt (guarded end) instead of pushing on to P2.
+
 Task frame: positions in the estimated hole frame Σh (origin O_h, z = a_h outward: P1 at
 z = +Δ1, P2 at z = -Δ2), orientation as XYZ Euler angles relative to the peg orientation at the
 start (kept constant, phi_d = 0).  See `admittance` for the sign conventions.
@@ -26,15 +32,12 @@ import numpy as np
 from peghole_cli.control import _kernels as K
 from peghole_cli.control.admittance import (
     AdmittanceFilter,
-    analytic_wrench,
-    euler_rate_matrix,
-    reference_pose,
 )
 from peghole_cli.control.fastlimit import FastRateLimiter
-from peghole_cli.control.filters import LowPass, wrench_dead_zone
+from peghole_cli.control.filters import LowPass
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.motion import SoftStop
-from peghole_cli.control.observer import MomentumObserver, wrench_estimate
+from peghole_cli.control.observer import WRENCH_DAMPING, MomentumObserver
 from peghole_cli.control.terms import ArmTerms
 from peghole_cli.control.trajectory import Quintic, SpeedCappedPath
 from peghole_cli.interfaces import JointVelocities, RobotState
@@ -136,6 +139,8 @@ class InsertionController:
         self.stopping = False
         self.reflex: str = ""
         self.max_duration_s = max_duration_s
+        self._buf = {"h_hat": np.zeros(6), "h_dz": np.zeros(6), "x": np.zeros(6),
+                     "x_r": np.zeros(6), "T_phi": np.eye(3)}
         n_max = int((max_duration_s + hold_s + 1.0) * 1000) + 10
         z6 = lambda: np.zeros((n_max, 6))  # noqa: E731
         self._log = {"t_s": np.zeros(n_max), "x": z6(), "x_d": z6(), "x_r": z6(),
@@ -203,24 +208,28 @@ class InsertionController:
         if self.traj is None:
             self._start(state, T_tip)
         g = self.gains
-        tau_e_hat = self.observer.update(state.tau_J, tm.M, tm.C, tm.g, state.dq, period_s)
-        h_hat = wrench_estimate(tm.J, tau_e_hat)                                  # eq. (12)
-        h_task = self.task_wrench(h_hat)
-        h_f = self.lowpass(h_task)
-        h_dz = wrench_dead_zone(h_f, g.dead_zone_force_N, g.dead_zone_moment_Nm)
-        x = self.task_pose(T_tip)
-        T_phi = euler_rate_matrix(x[3:])
+        obs = self.observer
+        tau = state.tau_J if obs.friction is None else state.tau_J - obs.friction(state.dq)
+        if not obs.started:
+            obs.reset(tm.M, state.dq)
+        b = self._buf
+        K.insertion_sense(obs.K_o, tm.M, tm.C, tm.g, state.dq, tau, obs.nu0, obs.integral,
+                          obs.tau_e_hat, period_s, tm.J, WRENCH_DAMPING**2, self.R_h, self.o_h,
+                          self.R0, T_tip, self.lowpass.alpha, self.lowpass.y,
+                          g.dead_zone_force_N, g.dead_zone_moment_Nm, b["h_hat"], b["h_dz"],
+                          b["x"], b["T_phi"])
+        h_hat, h_f, h_dz, x, T_phi = b["h_hat"], self.lowpass.y, b["h_dz"], b["x"], b["T_phi"]
         x_d, dx_d = self.traj.step(period_s, x[2], self._progress_scale(h_f))
         if (self.seat_z_m is not None and not self.seated and x[2] <= self.seat_z_m
                 and abs(h_f[2]) >= self.seat_force_N):
             self.seated = True  # guarded end: the seat is felt, stop pushing towards P2
         if (self.traj.done or self.seated) and self.t_done is None:
             self.t_done = self.t
-        if self.use_admittance:
-            dX, ddX = self.admittance.step(analytic_wrench(h_dz, T_phi))          # eq. (13)-(14)
-            x_r, dx_r = reference_pose(x_d, dx_d, dX, ddX)
-        else:
-            x_r, dx_r = x_d, dx_d
+        adm = self.admittance
+        dq = K.insertion_act(self.use_admittance, h_dz, T_phi, *adm._a, *adm._b, adm.dx, adm.ddx,
+                             x_d, dx_d, x, tm.J, self.R_h, self.R0, g.Lambda,
+                             INVERSION_DAMPING**2, b["x_r"])
+        x_r = b["x_r"]
         if not self.stopping:
             self.reflex = self._check_safety(h_hat, x)
             finished = self.t_done is not None and self.t >= self.t_done + self.hold_s
@@ -228,11 +237,8 @@ class InsertionController:
                 self.reflex = f"timeout: the insertion took more than {self.max_duration_s} s"
             if self.reflex or finished:
                 self.stopping = True
-        if self.stopping:
-            cmd = self.stopper()
-        else:
-            J_A = analytic_jacobian(tm.J, self.R_h, self.R0, T_phi)
-            cmd = JointVelocities(self.limiter(inversion_velocity(J_A, dx_r, x_r, x, g.Lambda)))
+        cmd = self.stopper() if self.stopping else JointVelocities(self.limiter(dq))
+        tau_e_hat = obs.tau_e_hat
         self._record(state, tic, cpu0, x, x_d, x_r, h_hat, h_f, h_dz, tau_e_hat, cmd)
         return cmd
 
