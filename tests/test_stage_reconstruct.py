@@ -56,6 +56,7 @@ def test_merge_recovers_the_relative_camera_pose(run):
     assert np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))) < 0.01
     assert np.linalg.norm(T01[:3, 3] - T01_true[:3, 3]) < 0.05e-3
     assert tr["pairs"][0]["method"] == "dic"
+    assert tr["pairs"][0]["initial_guess"] == "prediction"  # seeded by the robot, no SIFT
     assert tr["merge_error_mm_mean"] < 0.03
     assert tr["pairs"][0]["kinematic_disagreement_mm"] < 0.05
     np.testing.assert_allclose(tr["T_base_camera0"], run.T_base_cams[0], atol=1e-12)
@@ -120,3 +121,24 @@ def test_merge_falls_back_to_the_kinematics_without_overlap(run):
     assert pairs[0]["method"] == "kinematic" and len(d) == 0 and logs
     np.testing.assert_allclose(T[1], np.linalg.inv(run.T_base_cams[0]) @ run.T_base_cams[1],
                                atol=1e-9)
+
+
+def test_merge_redoes_a_pair_with_sift_when_the_kinematic_guess_is_wrong(run):
+    """A flange pose 25 mm (~50 px) off seeds the DIC nowhere near the truth: too few of the
+    predicted points match, and the pair is registered again from a SIFT homography."""
+    from dataclasses import replace
+
+    views = rec.load_views(run.root / "scan")
+    rig, X = rec.load_rig(run.root / "calibrate")
+    clouds = [read_cloud_ply(run.root / "reconstruct" / f"view_{k:02d}.ply") for k in (0, 1)]
+    lefts = [rec.read_gray(v.left) for v in views]
+    T_off = views[1].T_base_flange.copy()
+    T_off[:3, 3] += [0.025, 0.0, 0.0]
+    views = [views[0], replace(views[1], T_base_flange=T_off)]
+    logs = []
+    T, pairs, _ = rec.merge(lefts, clouds, views, X, ReconstructConfig(), logs.append, rig)
+    assert pairs[0]["method"] == "dic" and pairs[0]["initial_guess"] == "sift"
+    assert any("using SIFT" in m for m in logs)
+    T_true = np.linalg.inv(run.T_base_cams[0]) @ run.T_base_cams[1]
+    assert np.linalg.norm(T[1][:3, 3] - T_true[:3, 3]) < 0.05e-3
+    assert pairs[0]["kinematic_disagreement_mm"] > 20.0

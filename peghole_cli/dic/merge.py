@@ -112,6 +112,33 @@ def overlap_homography(img_a, img_b, *, max_features: int = 4000) -> np.ndarray 
     return H
 
 
+def predict_pixels(cloud_a: PointCloud, T_b_a: np.ndarray, K: np.ndarray,
+                   dist: np.ndarray | None = None) -> np.ndarray:
+    """(len(cloud_a), 2) pixels of view b's left image where ``cloud_a``'s points should fall
+    when view b's camera is at ``T_b_a`` (``p_b = T_b_a p_a``, e.g. from the robot's flange
+    poses and the hand-eye mount); NaN for invalid points and points behind the camera."""
+    P = cloud_a.xyz @ np.asarray(T_b_a)[:3, :3].T + np.asarray(T_b_a)[:3, 3]
+    out = np.full((len(P), 2), np.nan)
+    ok = cloud_a.valid & np.isfinite(P).all(1) & (P[:, 2] > 1e-6)
+    if ok.any():
+        uv, _ = cv2.projectPoints(P[ok].reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
+                                  np.asarray(K, float),
+                                  np.zeros(5) if dist is None else np.asarray(dist, float))
+        out[ok] = uv.reshape(-1, 2)
+    return out
+
+
+def _affine_from_prediction(pts: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """(N, 6) initial affine parameters: each point's own predicted displacement, and the
+    gradients of the least-squares homography through all the predictions (the surface is
+    smooth on a subset's scale; the DIC refines them)."""
+    H, _ = cv2.findHomography(pts.astype(np.float64), pred.astype(np.float64), 0)
+    init = _affine_from_homography(H, pts) if H is not None else np.zeros((len(pts), 6))
+    init[:, 0] = pred[:, 0] - pts[:, 0]
+    init[:, 3] = pred[:, 1] - pts[:, 1]
+    return init
+
+
 def _affine_from_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """(N, 6) affine parameters (u, ux, uy, v, vx, vy) of the homography about each point."""
     x, y = pts[:, 0], pts[:, 1]
@@ -131,12 +158,15 @@ class PairRegistration:
 
     Attributes:
       T_a_b: 4x4 transform; distances_m: per-correspondence distance after the transform;
-      n_matches: correspondences used.
+      n_matches: correspondences used; n_tried: view a's points correlated; initial_guess:
+      "prediction" (the caller's predicted pixels) or "sift" (an overlap homography).
     """
 
     T_a_b: np.ndarray
     distances_m: np.ndarray
     n_matches: int
+    n_tried: int = 0
+    initial_guess: str = "sift"
 
     @property
     def error_mean_mm(self) -> float:
@@ -150,17 +180,38 @@ class PairRegistration:
 def register_views(
     left_a, cloud_a: PointCloud, left_b, cloud_b: PointCloud, *, subset: int = 21,
     zncc_min: float = 0.9, loss: str = "soft_l1", f_scale_m: float = 2e-4,
-    outlier_m: float = 2e-3, homography=None, num_threads=None,
+    outlier_m: float = 2e-3, homography=None, num_threads=None, predicted_uv=None,
 ) -> PairRegistration:  # fmt: skip
-    """Register view b onto view a by DIC between their left images over the overlap."""
-    H = overlap_homography(left_a, left_b) if homography is None else homography
-    pts = cloud_a.uv_left[cloud_a.valid]
+    """Register view b onto view a by DIC between their left images over the overlap.
+
+    The DIC's initial guess is, in this order: ``predicted_uv`` -- (len(cloud_a), 2) pixels of
+    left_b where cloud_a's points are expected (`predict_pixels` with the robot's relative camera
+    motion; NaN: unknown); only the points predicted inside left_b (half a subset in) are
+    correlated --, else ``homography`` (b <- a), else a SIFT homography of the two images
+    (`overlap_homography`, ~2.5 s a pair at 1280 x 720).  Either way the transform is the
+    robust rigid fit of the DIC correspondences: the prediction only seeds the search."""
+    sel = cloud_a.valid.copy()
+    if predicted_uv is not None:
+        pred = np.asarray(predicted_uv, float).reshape(-1, 2)
+        if len(pred) != len(cloud_a.valid):
+            raise ValueError(f"predicted_uv has {len(pred)} rows for {len(cloud_a.valid)} points")
+        h, w = np.shape(left_b)[:2]
+        m = subset // 2
+        with np.errstate(invalid="ignore"):
+            sel &= (np.isfinite(pred).all(1) & (pred[:, 0] >= m) & (pred[:, 1] >= m)
+                    & (pred[:, 0] <= w - 1 - m) & (pred[:, 1] <= h - 1 - m))
+    pts = cloud_a.uv_left[sel]
     if len(pts) < 3:
-        raise ValueError("view a has fewer than 3 valid points")
-    init = _affine_from_homography(H, pts) if H is not None else None
+        raise ValueError("view a has fewer than 3 valid points"
+                         + (" predicted inside view b" if predicted_uv is not None else ""))
+    if predicted_uv is not None:
+        init, guess = _affine_from_prediction(pts, pred[sel]), "prediction"
+    else:
+        H = overlap_homography(left_a, left_b) if homography is None else homography
+        init, guess = (_affine_from_homography(H, pts) if H is not None else None), "sift"
     res = correlate(left_a, left_b, pts, subset=subset, initial=init, zncc_min=zncc_min,
                     num_threads=num_threads)  # fmt: skip
-    Xa = cloud_a.xyz[cloud_a.valid]
+    Xa = cloud_a.xyz[sel]
     Xb = interpolate_cloud(cloud_b, res.points)
     ok = res.valid & np.isfinite(Xb).all(1)
     if ok.sum() < 3:
@@ -172,7 +223,7 @@ def register_views(
     if keep.sum() >= 3 and not keep.all():
         T = rigid_fit(Xa[keep], Xb[keep], loss=loss, f_scale_m=f_scale_m)
         d = np.linalg.norm(Xb[keep] @ T[:3, :3].T + T[:3, 3] - Xa[keep], axis=1)
-    return PairRegistration(T, d, int(len(d)))
+    return PairRegistration(T, d, int(len(d)), int(len(pts)), guess)
 
 
 @dataclass(frozen=True)
@@ -203,14 +254,21 @@ class MergeResult:
         return np.concatenate([c.xyz[c.valid] for c in self.clouds])
 
 
-def merge_views(lefts, clouds, **kw) -> MergeResult:
-    """Chain `register_views` over contiguous views: every cloud into view 0's frame."""
+def merge_views(lefts, clouds, predicted_uv=None, **kw) -> MergeResult:
+    """Chain `register_views` over contiguous views: every cloud into view 0's frame.
+
+    ``predicted_uv``: None, or per pair (k, k+1) view k's points' predicted pixels in view k+1's
+    left image (see `register_views`; a None entry: SIFT for that pair)."""
     if len(lefts) != len(clouds) or not clouds:
         raise ValueError(f"need one left image per cloud, got {len(lefts)} and {len(clouds)}")
+    if predicted_uv is not None and len(predicted_uv) != len(clouds) - 1:
+        raise ValueError(f"need one prediction per pair, got {len(predicted_uv)}")
     T = [np.eye(4)]
     pairs = []
     for k in range(len(clouds) - 1):
-        reg = register_views(lefts[k], clouds[k], lefts[k + 1], clouds[k + 1], **kw)
+        pred = None if predicted_uv is None else predicted_uv[k]
+        reg = register_views(lefts[k], clouds[k], lefts[k + 1], clouds[k + 1],
+                             predicted_uv=pred, **kw)
         pairs.append(reg)
         T.append(T[-1] @ reg.T_a_b)
     moved = [c.transformed(t) for c, t in zip(clouds, T)]

@@ -38,6 +38,7 @@ from peghole_cli.dic import (
     write_mesh_ply,
     write_ply,
 )
+from peghole_cli.dic.merge import predict_pixels
 from peghole_cli.errors import StageInputMissing, UserError
 from peghole_cli.vision import calibration as cal
 from peghole_cli.vision.localize import T_base_camera0
@@ -164,26 +165,54 @@ def kinematic_T_a_b(view_a: ScanView, view_b: ScanView, X: np.ndarray) -> np.nda
     return cal.inv(view_a.T_base_flange @ X) @ (view_b.T_base_flange @ X)
 
 
-def merge(lefts, clouds, views, X, sec, log) -> tuple[list[np.ndarray], list[dict], np.ndarray]:
+MIN_PREDICTED_MATCH_FRACTION = 0.3
+"""A registration seeded by the robot's predicted motion that matches fewer of the points
+predicted inside the next view than this is redone from a SIFT homography (the kinematics or the
+hand-eye mount are off by more than the DIC's search around its initial guess)."""
+
+
+def register_pair(lefts, clouds, views, X, rig, k, sec, log):
+    """Views k and k+1 by DIC, seeded by where view k's points should fall in view k+1 given
+    the flange poses and the calibrated mount (`dic.merge.predict_pixels`); SIFT if that fails.
+    The transform is the DIC's robust rigid fit either way: the robot only seeds the search."""
+    kw = dict(subset=sec.subset_px, zncc_min=sec.min_zncc)
+    if rig is None:  # no camera model to predict with
+        return register_views(lefts[k], clouds[k], lefts[k + 1], clouds[k + 1], **kw)
+    pred = predict_pixels(clouds[k], cal.inv(kinematic_T_a_b(views[k], views[k + 1], X)),
+                          rig.K_left, rig.dist_left)
+    try:
+        reg = register_views(lefts[k], clouds[k], lefts[k + 1], clouds[k + 1],
+                             predicted_uv=pred, **kw)
+        if reg.n_matches >= MIN_PREDICTED_MATCH_FRACTION * reg.n_tried:
+            return reg
+        why = f"{reg.n_matches} of {reg.n_tried} predicted points matched"
+    except ValueError as exc:
+        why = str(exc)
+    log(f"views {k} and {k + 1}: the kinematic initial guess failed ({why}); using SIFT")
+    return register_views(lefts[k], clouds[k], lefts[k + 1], clouds[k + 1], **kw)
+
+
+def merge(lefts, clouds, views, X, sec, log, rig=None) -> tuple[list[np.ndarray], list[dict], np.ndarray]:
     """Chain the pairwise registrations into view 0's frame.
 
+    ``rig``: the calibrated rig, to seed each pair's DIC with the robot's motion (None: SIFT).
     Returns (T_cam0_camk per view, per-pair records, all DIC merge distances [m])."""
     T = [np.eye(4)]
     pairs, dists = [], []
     for k in range(len(clouds) - 1):
         rec = {"pair": [k, k + 1]}
         try:
-            reg = register_views(lefts[k], clouds[k], lefts[k + 1], clouds[k + 1],
-                                 subset=sec.subset_px, zncc_min=sec.min_zncc)
+            reg = register_pair(lefts, clouds, views, X, rig, k, sec, log)
             T_ab = reg.T_a_b
-            rec.update(method="dic", n_matches=reg.n_matches, error_mm_mean=reg.error_mean_mm,
-                       error_mm_std=reg.error_std_mm)
+            rec.update(method="dic", initial_guess=reg.initial_guess, n_matches=reg.n_matches,
+                       error_mm_mean=reg.error_mean_mm, error_mm_std=reg.error_std_mm)
             dists.append(reg.distances_m)
         except ValueError as exc:
             log(f"views {k} and {k + 1} could not be registered by DIC ({exc}); "
                 f"using the robot kinematics")
             T_ab = kinematic_T_a_b(views[k], views[k + 1], X)
-            rec.update(method="kinematic", n_matches=0, error_mm_mean=None, error_mm_std=None)
+            rec.update(method="kinematic", initial_guess=None, n_matches=0, error_mm_mean=None,
+                       error_mm_std=None)
         T_kin = kinematic_T_a_b(views[k], views[k + 1], X)
         d = cal.inv(T_kin) @ T_ab  # how far DIC and kinematics disagree (a check, not used)
         rec["kinematic_disagreement_mm"] = float(np.linalg.norm(d[:3, 3]) * 1e3)
@@ -255,7 +284,7 @@ def run(ctx) -> dict:
         clouds.append(cloud)
 
     t0 = time.perf_counter()
-    T_0k, pairs, d_merge = merge(lefts, clouds, views, X, sec, ctx.log)
+    T_0k, pairs, d_merge = merge(lefts, clouds, views, X, sec, ctx.log, rig)
     t_merge = time.perf_counter() - t0
     xyz, zn, vid = merged_points(clouds, T_0k)
     write_ply(ctx.out_dir / "merged.ply", {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
