@@ -5,9 +5,11 @@ subset DIC (`peghole_cli.dic.reconstruct_pair`) and triangulated with the CALIBR
 ``calibrate/calibration.json``; the subsets that would cover a detected hole (the ellipse in each
 detection box of ``detect/detections.json``, grown by ``hole_mask_margin_px``) are masked out, as
 a hole has no surface to correlate.  Contiguous views are registered by DIC between their left
-images (`peghole_cli.dic.register_views`, a robust rigid fit) and chained into view 0's left
-camera frame; a pair that cannot be registered (no overlap) falls back to the robot kinematics
-(flange poses and the calibrated hand-eye mount) and says so.  The mesh is a Delaunay
+images (`peghole_cli.dic.register_views`, a robust rigid fit; the DIC search is seeded by where
+the flange poses and the calibrated mount predict view k's points in view k+1, SIFT only if that
+fails) and chained into view 0's left camera frame; a pair that cannot be registered (no
+overlap) falls back to the robot kinematics (flange poses and the calibrated hand-eye mount) and
+says so.  The mesh is a Delaunay
 triangulation of the merged points (duplicates of the overlaps removed) over their projection
 into view 0's image.
 
