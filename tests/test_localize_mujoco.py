@@ -108,12 +108,12 @@ def test_holes_within_the_task_tolerance(run):
     loc = m["localize"]
     assert loc["n_holes"] == len(gt.holes) == 4
     assert loc["unmatched_true_holes"] == [] and loc["unmatched_estimated_holes"] == []
-    # The centre error is set by the detector's centroids: speckles touching a hole's rim bias
-    # them by up to ~1 px (0.47 mm) alike in every view, which no fusion over views removes.
-    # The task's 0.2 mm holds for most holes; tighten this with vision/hole_centre.py.
-    assert max(loc["hole_position_error_mm"]) < 0.6
-    assert np.median(loc["hole_position_error_mm"]) < 0.2
-    assert max(loc["hole_lateral_error_mm"]) < 0.6
+    # Speckles touching a hole's rim bias the detector's centroids by up to ~1 px (0.47 mm)
+    # alike in every view; the multi-view rim fit of the nominal circle is not pulled by them.
+    assert loc["n_rim_fits"] == 4
+    assert max(loc["hole_position_error_mm"]) < 0.2  # the task's tolerance
+    assert np.median(loc["hole_position_error_mm"]) < 0.1
+    assert max(loc["hole_lateral_error_mm"]) < 0.2
     assert max(loc["hole_axis_error_deg"]) < 0.3
     # cutting the rays with the surface beats triangulating the centroids
     assert np.mean(loc["hole_position_error_mm"]) < np.mean(loc["hole_position_error_mm_triangulation"])
@@ -124,6 +124,8 @@ def test_reconstruction_and_merge_errors(run):
     _, _, _, m = run
     rec = m["reconstruct"]
     assert rec["merge_methods"] == ["dic"] * 3
+    tr = json.loads((run[0] / "reconstruct" / "transforms.json").read_text())
+    assert [p["initial_guess"] for p in tr["pairs"]] == ["prediction"] * 3  # no SIFT
     assert rec["merge_error_mm_mean"] < 0.08
     assert rec["reconstruction_error_mm_rms"] < 0.06
     assert abs(rec["reconstruction_error_mm_mean"]) < 0.05  # calibration: 1e-4 of baseline = 0.03 mm

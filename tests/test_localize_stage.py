@@ -58,7 +58,7 @@ def test_rays_on_the_surface_beat_triangulation(located):
     for h in holes["holes"]:
         off_ray = abs(run.surface.plane.distance(np.asarray(h["p_base_m"])))
         off_tri = abs(run.surface.plane.distance(np.asarray(h["p_base_m_triangulated"])))
-        assert off_ray < 0.01e-3
+        assert off_ray < 0.02e-3  # the quadric's own error at the centre (no surface inside)
         assert off_tri > 3 * off_ray
     e_ray = [errors(run, h)[1] for h in holes["holes"]]
     e_tri = [errors(run, h, "p_base_m_triangulated")[1] for h in holes["holes"]]

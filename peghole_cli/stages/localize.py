@@ -12,6 +12,13 @@
    shift of a circle's image centre) are cut with that view's own fitted surface and the points
    fused by a robust mean over views and imagers (``centre_method="ray_surface"``; the
    triangulated centroids are kept as ``p_base_m_triangulated`` for comparison).
+3b. From there, a model-based multi-view rim fit (`vision.localize.fit_hole_rim`): the circle
+   of the nominal ``hole_diameter_m`` on the fitted surface, projected into every image the hole
+   was detected in, fitted to the hole → paper transitions along its normals, one-sided (a
+   speckle touching the rim only moves a transition outward).  The centroids are biased by such
+   speckles alike in every view; the rim fit is not.  Kept as ``p_base_m`` unless it fails or
+   moves more than `RIM_MAX_MOVE_M` (then the rays' centre, logged); the rays' centre is
+   ``p_base_m_rays`` and the fit's statistics ``rim_fit``.
 4. Eq. (4): ``p_base = A_p* A_c^p p_cam0`` with the first view's flange pose and the calibrated
    hand-eye mount; eq. (5) for the axis.
 
@@ -20,7 +27,9 @@ Artefact ``holes.json``::
     {"target": i, "target_hole": i, "frame": "base",
      "T_base_camera0": 4x4, "holes": [{"index", "p_base_m", "a_base", "T_base_hole" (4x4,
      row-major, z = a_h), "uncertainty_mm", "axis_uncertainty_deg", "n_views", "tilt_deg",
-     "p_cam0_m", "a_cam0", "p_base_m_triangulated", "observations": [...]}, ...]}
+     "p_cam0_m", "a_cam0", "p_base_m_triangulated", "p_base_m_rays", "rim_fit": null or
+     {"rms_px", "sigma_mm", "n_edges", "n_profiles", "n_images", "moved_mm"},
+     "observations": [...]}, ...]}
 """
 
 from __future__ import annotations
@@ -33,7 +42,7 @@ import numpy as np
 
 from peghole_cli.dic import read_cloud_ply, read_ply
 from peghole_cli.errors import StageInputMissing, UserError
-from peghole_cli.stages.reconstruct import load_detections, load_rig, load_views
+from peghole_cli.stages.reconstruct import load_detections, load_rig, load_views, read_gray
 from peghole_cli.vision import calibration as cal
 from peghole_cli.vision import localize as loc
 
@@ -78,6 +87,8 @@ class Hole:
     surface_rms_m: float
     ray_points0: np.ndarray
     n_views: int
+    p0_rays: np.ndarray  # the centroid rays' centre (the rim fit's start)
+    rim: loc.RimFit | None  # None: the rim fit failed or is off; p0 is then p0_rays
 
 
 # ------------------------------------------------------------------------------ inputs
@@ -216,7 +227,8 @@ def corrected_triangulation(g: Group, T_0k, rig, surf0, sec) -> np.ndarray:
     return cal.transform(T_0k[g.view], p_k[None])[0]
 
 
-def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm) -> Hole:
+def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm, images=None,
+                  log=print) -> Hole:
     tri = [g.p0 for g in hole_groups if g.triangulated]
     centre, _ = loc.robust_mean(np.array(tri if tri else [g.p0 for g in hole_groups]))
     cam_centres = np.array([T_0k[g.view][:3, 3] for g in hole_groups])
@@ -234,17 +246,60 @@ def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm) -> Hole:
         centre = new
         if moved < 1e-7:
             break
+    p_rays = centre
+    rim = None
+    if images is not None and sec.hole_diameter_m > 0 and sec.centre_method == "ray_surface":
+        rim = rim_fit(hole_groups, images, T_0k, rig, surf0, centre, sec, log)
+        if rim is not None:  # again on the surface fitted about the rim's centre
+            surf0 = fit_surface(xyz0, rim.centre, sec, hint)
+            rim = rim_fit(hole_groups, images, T_0k, rig, surf0, rim.centre, sec, log) or rim
+            centre = rim.centre
     a0 = surf0.normal_at(surf0.project(centre))
     if a0 @ hint < 0:
         a0 = -a0
     tri_c = [corrected_triangulation(g, T_0k, rig, surf0, sec) for g in hole_groups if g.triangulated]
     p_tri = loc.robust_mean(np.array(tri_c))[0] if tri_c else np.full(3, np.nan)
-    unc, unc_deg = uncertainty(rays, sig, surf0, sec, hole_groups, merge_mm)
+    unc, unc_deg = uncertainty(rays, sig, surf0, sec, hole_groups, merge_mm, rim)
     return Hole(hole_groups, centre, a0, p_tri, unc, unc_deg, surf0.rms_m, rays,
-                len({g.view for g in hole_groups}))
+                len({g.view for g in hole_groups}), p_rays, rim)
 
 
-def uncertainty(rays, sig, surf, sec, groups, merge_mm) -> tuple[float, float]:
+RIM_MAX_MOVE_M = 1.5e-3
+"""A rim fit that moves the centre farther than this from the centroid rays' estimate (about
+3 px; the centroids are biased by at most ~1 px) has locked onto something else: not used."""
+
+
+def rim_images(hole_groups, images, T_0k, rig) -> list[loc.RimImage]:
+    """The images the hole was detected in, each with its camera in view 0's frame."""
+    T_r_l = cal.pose(rig.R, rig.t)
+    out = []
+    for view, side in sorted({(o.view, o.side) for g in hole_groups for o in g.obs}):
+        T_k0 = cal.inv(T_0k[view])
+        if side == "left":
+            out.append(loc.RimImage(images(view, side), T_k0, rig.K_left, rig.dist_left))
+        else:
+            out.append(loc.RimImage(images(view, side), T_r_l @ T_k0, rig.K_right, rig.dist_right))
+    return out
+
+
+def rim_fit(hole_groups, images, T_0k, rig, surf0, centre, sec, log) -> loc.RimFit | None:
+    """The model-based rim fit from the rays' centre (`vision.localize.fit_hole_rim`), or None
+    (logged) where it fails or runs away."""
+    try:
+        fit = loc.fit_hole_rim(rim_images(hole_groups, images, T_0k, rig), surf0, centre,
+                               0.5 * sec.hole_diameter_m)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        log(f"rim fit of the hole at {np.round(centre * 1e3, 1)} mm (view 0) failed ({exc}); "
+            f"keeping the centroid rays' centre")
+        return None
+    if fit.moved_m > RIM_MAX_MOVE_M:
+        log(f"rim fit of the hole at {np.round(centre * 1e3, 1)} mm (view 0) moved it by "
+            f"{fit.moved_m * 1e3:.2f} mm; keeping the centroid rays' centre")
+        return None
+    return fit
+
+
+def uncertainty(rays, sig, surf, sec, groups, merge_mm, rim=None) -> tuple[float, float]:
     """1-σ of the centre [m] and of the axis [deg].
 
     Centre: scatter of the ray points about their mean and the centroids' own σ, both over
@@ -256,7 +311,8 @@ def uncertainty(rays, sig, surf, sec, groups, merge_mm) -> tuple[float, float]:
     s_surf = surf.rms_m / np.sqrt(max(surf.n_inliers, 1))
     chain = np.mean([np.sqrt(g.view) for g in groups])
     s_merge = chain * (merge_mm or 0.0) * 1e-3 / np.sqrt(2.0)
-    unc = float(np.sqrt((scatter**2 + s_cent**2) / n + s_surf**2 + s_merge**2))
+    s_cent_mean = (scatter**2 + s_cent**2) / n if rim is None else rim.sigma_m**2
+    unc = float(np.sqrt(s_cent_mean + s_surf**2 + s_merge**2))
     r_in, r_out = sec.annulus_m
     rho = np.sqrt(0.5 * (r_in**2 + r_out**2))
     return unc, float(np.degrees(surf.rms_m / (rho * np.sqrt(max(surf.n_inliers, 1)))))
@@ -304,11 +360,20 @@ def run(ctx) -> dict:
             groups.append(g)
     labels = loc.cluster_points(np.array([g.p0 for g in groups]).reshape(-1, 3),
                                 sec.cluster_radius_m)
+    cache: dict[tuple[int, str], np.ndarray] = {}
+
+    def images(view: int, side: str) -> np.ndarray:
+        if (view, side) not in cache:
+            path = views[view].left if side == "left" else views[view].right
+            cache[view, side] = read_gray(path).astype(np.float64)
+        return cache[view, side]
+
     holes: list[Hole] = []
     for lab in range(labels.max() + 1 if len(labels) else 0):
         members = [g for g, lb in zip(groups, labels) if lb == lab]
         try:
-            holes.append(localize_hole(members, clouds, T_0k, xyz0, rig, sec, merge_mm))
+            holes.append(localize_hole(members, clouds, T_0k, xyz0, rig, sec, merge_mm,
+                                       images, ctx.log))
         except ValueError as exc:
             ctx.log(f"a hole seen in views {sorted({g.view for g in members})} was dropped: {exc}")
 
@@ -322,6 +387,7 @@ def run(ctx) -> dict:
                "hole_n_views": [h["n_views"] for h in records],
                "n_stereo_pairs": sum(g.triangulated for g in groups),
                "n_lone_centroids": sum(not g.triangulated for g in groups),
+               "n_rim_fits": sum(h.rim is not None for h in holes),
                "time_total_s": time.perf_counter() - t_start}
     try:
         gt = ctx.ground_truth()
@@ -348,6 +414,11 @@ def hole_records(holes: list[Hole], T_b0: np.ndarray) -> list[dict]:
             "surface_rms_mm": h.surface_rms_m * 1e3,
             "p_cam0_m": h.p0, "a_cam0": h.a0,
             "p_base_m_triangulated": cal.transform(T_b0, h.p0_triangulated[None])[0],
+            "p_base_m_rays": cal.transform(T_b0, h.p0_rays[None])[0],
+            "rim_fit": None if h.rim is None else {
+                "rms_px": h.rim.rms_px, "sigma_mm": h.rim.sigma_m * 1e3,
+                "n_edges": h.rim.n_edges, "n_profiles": h.rim.n_profiles,
+                "n_images": h.rim.n_images, "moved_mm": h.rim.moved_m * 1e3},
             "observations": [{"view": o.view, "side": o.side, "detection": o.detection,
                               "centroid_xy": o.uv} for g in h.groups for o in g.obs],
         })
@@ -388,10 +459,10 @@ def ground_truth_metrics(gt, records: list[dict], T_base_flange0: np.ndarray) ->
     p_est = np.array([r["p_base_m"] for r in records]).reshape(-1, 3)
     match = match_true(p_est, p_true, MATCH_RADIUS_M)
     T_b0_true = T_base_flange0 @ gt.T_flange_camera
-    pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0 = ([] for _ in range(7))
+    pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0, pos_ray = ([] for _ in range(8))
     for r, j in zip(records, match):
         if j is None:
-            for lst in (pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0):
+            for lst in (pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0, pos_ray):
                 lst.append(None)
             continue
         e3, el = _errors_mm(r["p_base_m"], p_true[j], a_true[j])
@@ -405,11 +476,14 @@ def ground_truth_metrics(gt, records: list[dict], T_base_flange0: np.ndarray) ->
                             p_true[j], a_true[j])
         pos_c0.append(e3)
         lat_c0.append(el)
+        pos_ray.append(_errors_mm(r["p_base_m_rays"], p_true[j], a_true[j])[0]
+                       if "p_base_m_rays" in r else None)
     found = {j for j in match if j is not None}
     return {
         "hole_position_error_mm": pos, "hole_lateral_error_mm": lat, "hole_axis_error_deg": ax,
         "hole_position_error_mm_triangulation": pos_tri,
         "hole_lateral_error_mm_triangulation": lat_tri,
+        "hole_position_error_mm_centroid_rays": pos_ray,
         "hole_position_error_mm_true_camera": pos_c0,
         "hole_lateral_error_mm_true_camera": lat_c0,
         "hole_true_index": match,

@@ -369,3 +369,226 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     a = np.asarray(a, float) / np.linalg.norm(a)
     b = np.asarray(b, float) / np.linalg.norm(b)
     return float(np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b)), a @ b)))
+
+
+# ------------------------------------------------------------- model-based multi-view rim fit
+#
+# The centroid of a hole's dark region is pulled outward by speckles that touch the rim, and the
+# speckles are painted on the part: every view sees the same pull, so no fusion of centroids over
+# views removes it.  A circle of the known (nominal) diameter lying in the fitted surface, projected
+# into every image with the calibrated cameras and the merge transforms, and fitted to the
+# surface-to-hole transitions along its normals with a redescending loss is not pulled: a
+# touching speckle moves the transition of its few profiles outward by the speckle's size, far
+# outside the scatter of the clean ones, and those profiles get no weight.
+
+RIM_SAMPLES = 96
+"""Edge profiles per image of a rim (about one per pixel of its circumference at 300 mm)."""
+PROFILE_STEP_PX = 0.25
+
+
+@dataclass(frozen=True)
+class RimImage:
+    """One image of a hole for `fit_hole_rim`: the grey levels and its camera.
+
+    Attributes:
+      gray: (H, W) float image; T_cam_frame: 4x4 from the fit's frame into this camera's optical
+      frame; K, dist: its intrinsics (OpenCV model).
+    """
+
+    gray: np.ndarray
+    T_cam_frame: np.ndarray
+    K: np.ndarray
+    dist: np.ndarray
+
+    def project(self, p: np.ndarray) -> np.ndarray:
+        """(N, 2) distorted pixels of (N, 3) points of the fit's frame."""
+        q = np.asarray(p, float) @ self.T_cam_frame[:3, :3].T + self.T_cam_frame[:3, 3]
+        uv, _ = cv2.projectPoints(q.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)
+        return uv.reshape(-1, 2)
+
+
+@dataclass(frozen=True)
+class RimFit:
+    """Result of `fit_hole_rim`.
+
+    Attributes:
+      centre: (3,) hole centre on the surface (the fit's frame); axis: (3,) surface normal there;
+      sigma_m: 1-σ of the centre across the axis (from the fit's residuals); rms_px: rms of the
+      inlier edge residuals; n_edges / n_profiles: edge samples with weight / profiles sampled;
+      n_images: images used; moved_m: distance from the initial centre.
+    """
+
+    centre: np.ndarray
+    axis: np.ndarray
+    sigma_m: float
+    rms_px: float
+    n_edges: int
+    n_profiles: int
+    n_images: int
+    moved_m: float
+
+
+def hole_rim(surf: LocalSurface, p: np.ndarray, radius_m: float,
+             n: int = RIM_SAMPLES) -> np.ndarray:
+    """(n, 3) rim of a hole of ``radius_m`` drilled along the surface normal at ``p``: the
+    cylinder's generators through the circle cut with the height field (on an 80 mm bend the rim
+    of a 12.4 mm hole leaves its tangent plane by 0.24 mm)."""
+    a = surf.normal_at(p)
+    F = tangent_frame(a)
+    th = np.arange(n) * (2 * np.pi / n)
+    P = p + radius_m * (np.cos(th)[:, None] * F[:, 0] + np.sin(th)[:, None] * F[:, 1])
+    q, d = surf.to_local(P), a @ surf.R
+    c = surf.coeffs
+    t = np.zeros(n)
+    for _ in range(6):  # Newton on h(x + t dx, y + t dy) = z + t dz, all generators at once
+        x, y = q[:, 0] + t * d[0], q[:, 1] + t * d[1]
+        r = surf.height(x, y) - (q[:, 2] + t * d[2])
+        dr = (c[1] + 2 * c[3] * x + c[4] * y) * d[0] + (c[2] + c[4] * x + 2 * c[5] * y) * d[1] - d[2]
+        t = t - r / dr
+    return P + t[:, None] * a
+
+
+def _outward_normals(uv: np.ndarray, centre_uv: np.ndarray) -> np.ndarray:
+    """Unit normals of the closed polygon ``uv`` (its samples in order), pointing away from
+    ``centre_uv``."""
+    tang = np.roll(uv, -1, axis=0) - np.roll(uv, 1, axis=0)
+    nrm = np.column_stack([tang[:, 1], -tang[:, 0]])
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    flip = ((uv - centre_uv) * nrm).sum(1) < 0
+    nrm[flip] *= -1
+    return nrm
+
+
+def _profiles(gray: np.ndarray, uv: np.ndarray, nrm: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """(N, len(s)) bilinear grey levels at ``uv + s n`` (exact weights, unlike cv2.remap's)."""
+    from scipy.ndimage import map_coordinates
+
+    xy = uv[:, None, :] + s[None, :, None] * nrm[:, None, :]
+    return map_coordinates(gray, [xy[..., 1].ravel(), xy[..., 0].ravel()], order=1,
+                           mode="nearest").reshape(len(uv), len(s))
+
+
+def _first_rise(prof: np.ndarray, s: np.ndarray, thr: float) -> np.ndarray:
+    """Offset of each profile's first upward crossing of ``thr`` (linear interpolation); NaN
+    where it has none or does not start below it."""
+    up = (prof[:, :-1] < thr) & (prof[:, 1:] >= thr)
+    i = np.argmax(up, axis=1)
+    rows = np.arange(len(prof))
+    p0, p1 = prof[rows, i], prof[rows, i + 1]
+    off = s[i] + (thr - p0) / np.where(p1 > p0, p1 - p0, 1.0) * (s[1] - s[0])
+    return np.where(up.any(1) & (prof[:, 0] < thr), off, np.nan)
+
+
+def rim_edge_offsets(prof: np.ndarray, s: np.ndarray, dark: float, bright: float,
+                     ink: float | None = None, *, plateau_px: float = 1.0,
+                     max_ramp_px: float = 1.6) -> np.ndarray:
+    """Per profile (samples at outward offsets ``s`` across a hole's rim), the offset of its
+    first upward crossing of the level half way between the hole (``dark``) and the paper
+    (``bright``), linearly interpolated; NaN where the profile does not look like hole → paper:
+    not dark at its inner end, no crossing, or not bright for ``plateau_px`` after it.
+
+    Where the speckle ink is measurably lighter than the hole (``ink``; the simulator paints it
+    so), a profile that rises above the hole's level more than ``max_ramp_px`` before the
+    half-level crossing goes hole → ink → paper: a speckle touches the rim there and moves the
+    crossing outward, so it is dropped too (a clean, blurred edge takes 1.1-1.5 px)."""
+    off = _first_rise(prof, s, 0.5 * (dark + bright))
+    i = np.clip(np.searchsorted(s, np.nan_to_num(off, nan=s[0])), 0, len(s) - 1)
+    n_plat = int(round(plateau_px / (s[1] - s[0])))
+    idx = np.minimum(i[:, None] + np.arange(n_plat)[None, :], prof.shape[1] - 1)
+    bright_after = (prof[np.arange(len(prof))[:, None], idx] >= 0.5 * (dark + bright)).all(1)
+    off = np.where(bright_after, off, np.nan)
+    if ink is not None:
+        rise = _first_rise(prof, s, 0.5 * (dark + ink))
+        off = np.where(np.isfinite(rise) & (off - rise < max_ramp_px), off, np.nan)
+    return off
+
+
+def _profile_levels(prof: np.ndarray, s: np.ndarray) -> tuple[float, float, float | None]:
+    """(hole, paper, ink or None) grey levels about a rim: the median at the profiles' inner
+    ends, and the 90th / 10th percentiles of their outer parts (paper and speckle); the ink
+    counts only when it is clearly lighter than the hole (8 x the hole's MAD, >= 4 levels)."""
+    inner, outer = prof[:, 0], prof[:, s >= 2.0]
+    dark = float(np.median(inner))
+    noise = 1.4826 * float(np.median(np.abs(inner - dark)))
+    ink = float(np.percentile(outer, 10))
+    return dark, float(np.percentile(outer, 90)), ink if ink - dark > max(8 * noise, 4.0) else None
+
+
+def fit_hole_rim(images: list[RimImage], surf: LocalSurface, p_init: np.ndarray,
+                 radius_m: float, *, n_samples: int = RIM_SAMPLES, inner_px: float = 4.0,
+                 outer_px: float = 4.0, passes: int = 3, scale_px: float = 0.06,
+                 quantile: float = 0.2, min_edges: int = 24) -> RimFit:
+    """Model-based multi-view rim fit: the hole centre as 2 coordinates on ``surf``.
+
+    The rim (`hole_rim`, nominal radius) is projected into every image; along its outward
+    normals the grey-level profiles give the sub-pixel hole → paper transitions
+    (`rim_edge_offsets`, levels from the image's own rim neighbourhood).  A speckle touching
+    the rim only ever moves a transition OUTWARD, so the fit is one-sided: a low ``quantile``
+    regression (transitions ~ rim displacement + offset) first, insensitive to the start, then
+    Gauss-Newton with Tukey weights whose scale shrinks to ``scale_px`` outward and is three
+    times that inward, with the radius fixed (no offset): the circle of the known size that the
+    clean transitions hug.  The profiles are resampled about the new rim ``passes`` times.
+
+    Raises:
+      ValueError: fewer than ``min_edges`` edge samples keep a weight.
+    """
+    s = np.arange(-inner_px, outer_px + 1e-9, PROFILE_STEP_PX)
+    x0 = surf.to_local(p_init)[:2]
+
+    def centre_of(xy):
+        return surf.to_frame(np.array([xy[0], xy[1], surf.height(xy[0], xy[1])]))
+
+    def predicted(xy):
+        return np.concatenate([im.project(hole_rim(surf, centre_of(xy), radius_m, n_samples))
+                               for im in images])
+
+    levels = None
+    xy = x0.copy()
+    for k in range(passes):
+        c = centre_of(xy)
+        uv0 = predicted(xy)
+        nrm = np.concatenate([_outward_normals(uv, im.project(c[None])[0]) for im, uv in
+                              zip(images, np.split(uv0, len(images)))])
+        prof = [_profiles(im.gray, uv, n, s) for im, uv, n in
+                zip(images, np.split(uv0, len(images)), np.split(nrm, len(images)))]
+        if levels is None:  # about the first rim only: the same levels for every pass
+            levels = [_profile_levels(p, s) for p in prof]
+        off = np.concatenate([rim_edge_offsets(p, s, *lv) for p, lv in zip(prof, levels)])
+        ok = np.isfinite(off)
+        if ok.sum() < min_edges:
+            raise ValueError(f"only {int(ok.sum())} rim edge samples look like hole → paper")
+        h = 1e-6  # the rim's displacement along its normals per metre of centre motion
+        J = np.column_stack([(((predicted(xy + d) - predicted(xy - d)) * nrm).sum(1) / (2 * h))[ok]
+                             for d in (np.array([h, 0.0]), np.array([0.0, h]))])
+        b = off[ok]
+        step = np.zeros(2)
+        if k == 0:
+            step = _quantile_fit(np.column_stack([J, np.ones(len(J))]), b, quantile)[:2]
+        for sc in ([0.6, 0.4, 0.25] if k == 0 else []) + [scale_px] * 8:
+            r = b - J @ step
+            u = r / (4.685 * np.where(r < 0, 3 * sc, sc))
+            w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+            A = J.T @ (w[:, None] * J)
+            step = np.linalg.solve(A, J.T @ (w * b))
+        xy = xy + step
+        if np.linalg.norm(step) < 1e-7:
+            break
+    r = b - J @ step
+    inl = w > 0
+    if inl.sum() < min_edges:
+        raise ValueError(f"only {int(inl.sum())} rim edge samples keep a weight")
+    rms = float(np.sqrt(np.sum(w * r * r) / w.sum()))
+    cov = rms**2 * np.linalg.inv(A)
+    c = centre_of(xy)
+    return RimFit(c, surf.normal_at(c), float(np.sqrt(np.trace(cov))), rms, int(inl.sum()),
+                  int(len(ok)), len(images), float(np.linalg.norm(c - centre_of(x0))))
+
+
+def _quantile_fit(A: np.ndarray, b: np.ndarray, tau: float, iterations: int = 60) -> np.ndarray:
+    """``x`` minimising the pinball loss of ``b - A x`` at quantile ``tau`` (IRLS)."""
+    x = np.zeros(A.shape[1])
+    for _ in range(iterations):
+        r = b - A @ x
+        w = np.where(r > 0, tau, 1 - tau) / np.maximum(np.abs(r), 1e-3)
+        x = np.linalg.solve(A.T @ (w[:, None] * A), A.T @ (w * b))
+    return x
