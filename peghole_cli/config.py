@@ -221,6 +221,7 @@ class ApproachConfig(Section):
     alignment_tolerance: float = Field(1e-6, gt=0.0, lt=0.1, description="The approach is done when sigma1 of eq. (6) is below this (dimensionless, squared norm of the axis error).")
     position_tolerance_m: float = Field(2e-5, gt=0.0, lt=0.01, description="... and the peg tip is within this of P1 [m].")
     settle_timeout_s: float = Field(20.0, gt=0.0, lt=120.0, description="Longest wait for convergence after the trajectory has ended [s].")
+    k_finger_alignment: float = Field(1.0, ge=0.0, description="Gain [1/s] of a lowest-priority task (beyond the paper, in the null space of both tasks of eq. (8)) that turns the gripper about the peg axis until its fingers are perpendicular to the hole frame's x axis (the surface's curved direction), so that they land on a curved surface along its straight direction; 0 = off.")
 
 
 class InsertConfig(Section):

@@ -85,3 +85,37 @@ def test_clik_aligns_below_1e6_while_tracking_p1(model):
     # The primary task behaves as d(sigma1)/dt = -k sigma1 (eq. 8 with J1 J1^+ = 1).
     np.testing.assert_allclose(sig[2000] / sig[0], np.exp(-k * 2.0), rtol=0.02)
     assert np.all(np.diff(sig[:12000]) <= 1e-12)
+
+
+def test_finger_task_turns_the_gripper_without_disturbing_eq8(model):
+    """The lowest-priority finger task drives y_p . x_h to 0 inside the null space of both tasks."""
+    from peghole_cli.control.clik import (
+        finger_alignment_error,
+        finger_alignment_jacobian,
+        tertiary_velocity,
+    )
+
+    dt, k, K = 1e-3, 1.0, np.full(3, 150.0)
+    q = Q_HOME.copy()
+    T0 = peg_tip_pose(model.fk_flange(q), T_FP)
+    a_target = T0[:3, 2]                      # already aligned: sigma1 = 0
+    p_d = T0[:3, 3].copy()                    # and at the goal
+    x_h = unit([1.0, 1.0, 0.0])               # y_p starts at 45 deg from the goal
+    x_h = x_h - (x_h @ a_target) * a_target
+    x_h /= np.linalg.norm(x_h)
+    s3 = []
+    for _ in range(6000):
+        Tp = peg_tip_pose(model.fk_flange(q), T_FP)
+        J = model.jacobian(q, T_FP)
+        a_p, y_p = Tp[:3, 2], Tp[:3, 1]
+        s1 = alignment_error(a_target, a_p)
+        J1 = alignment_jacobian(a_target, a_p, J[3:])
+        dq = task_priority_velocity(s1, J1, J[:3], p_d, np.zeros(3), Tp[:3, 3], k, K)
+        s3.append(finger_alignment_error(y_p, x_h))
+        dq += tertiary_velocity(J1, J[:3], s3[-1], finger_alignment_jacobian(y_p, x_h, J[3:]), 1.0)
+        q = q + dt * dq
+    Tp = peg_tip_pose(model.fk_flange(q), T_FP)
+    assert abs(s3[0]) > 0.3
+    np.testing.assert_allclose(s3[-1] / s3[0], np.exp(-6.0), rtol=0.05)  # d(sigma3)/dt = -k3 sigma3
+    assert alignment_error(a_target, Tp[:3, 2]) < 1e-8      # the axis did not move
+    assert np.linalg.norm(Tp[:3, 3] - p_d) < 1e-5             # nor the tip

@@ -14,7 +14,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from peghole_cli.control.clik import alignment_error, alignment_jacobian, task_priority_velocity
+from peghole_cli.control.clik import (
+    alignment_error,
+    alignment_jacobian,
+    finger_alignment_error,
+    finger_alignment_jacobian,
+    task_priority_velocity,
+    tertiary_velocity,
+)
 from peghole_cli.control.fastlimit import FastRateLimiter as RateLimiter
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.motion import SoftStop
@@ -42,12 +49,15 @@ class ApproachController:
       k, K: gains of eq. (8) (Table I: 1 and diag(150)).
       tol_sigma1, tol_position_m: convergence tolerances at P1.
       settle_timeout_s: how long after the last segment to wait for convergence.
+      x_hole, k_finger: optional tertiary task (`clik.tertiary_velocity`): turn the gripper about
+        the peg axis until its finger direction is perpendicular to ``x_hole``.
     """
 
     def __init__(self, model: PandaModel, T_flange_pegtip: np.ndarray, a_insert: np.ndarray,
                  waypoints: list[tuple[np.ndarray, float]], *, k: float = 1.0,
                  K: np.ndarray = (150.0, 150.0, 150.0), tol_sigma1: float = 1e-6,
-                 tol_position_m: float = 1e-4, settle_timeout_s: float = 20.0):
+                 tol_position_m: float = 1e-4, settle_timeout_s: float = 20.0,
+                 x_hole: np.ndarray | None = None, k_finger: float = 0.0):
         self.terms = ArmTerms(model, T_flange_pegtip)
         self.a_insert = np.asarray(a_insert, dtype=float) / np.linalg.norm(a_insert)
         self.waypoints = [(np.asarray(p, dtype=float), float(T)) for p, T in waypoints]
@@ -57,6 +67,9 @@ class ApproachController:
         self.tol_position_m = tol_position_m
         self.settle_timeout_s = settle_timeout_s
         self.limiter = RateLimiter()
+        self.x_hole = None if x_hole is None else np.asarray(x_hole, dtype=float)
+        self.k_finger = float(k_finger)
+        self.sigma3 = 0.0
         self.stopper = SoftStop(self.limiter)
         self.segments: list[tuple[float, Quintic]] = []
         self.t = 0.0
@@ -107,12 +120,18 @@ class ApproachController:
             cmd = self.stopper()
         else:
             if self.t >= self.t_end:
-                self.converged = (self.sigma1 < self.tol_sigma1
-                                  and self.position_error_m < self.tol_position_m)
+                # Half the tolerances: the ramp to a stop must not leave them above.
+                self.converged = (self.sigma1 < 0.5 * self.tol_sigma1
+                                  and self.position_error_m < 0.5 * self.tol_position_m)
                 if self.converged or self.t >= self.t_end + self.settle_timeout_s:
                     self.stopping = True
             J1 = alignment_jacobian(self.a_insert, a_p, tm.J[3:])
             dq = task_priority_velocity(self.sigma1, J1, tm.J[:3], p_d, dp_d, p_tip, self.k, self.K)
+            if self.x_hole is not None and self.k_finger > 0.0:
+                y_p = tm.T_base_frame[:3, 1]
+                self.sigma3 = finger_alignment_error(y_p, self.x_hole)
+                J3 = finger_alignment_jacobian(y_p, self.x_hole, tm.J[3:])
+                dq = dq + tertiary_velocity(J1, tm.J[:3], self.sigma3, J3, self.k_finger)
             cmd = self.stopper() if self.stopping else JointVelocities(self.limiter(dq))
         i = self.n
         if i < len(self._log["t_s"]):

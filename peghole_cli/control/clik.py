@@ -50,3 +50,26 @@ def task_priority_velocity(sigma1: float, J1: np.ndarray, J_P: np.ndarray, p_d: 
     J2_pinv = damped_pinv(J_P, POSITION_DAMPING, POSITION_THRESHOLD)
     N1 = np.eye(n) - J1_pinv @ J1
     return J1_pinv[:, 0] * (-k * sigma1) + N1 @ (J2_pinv @ (dp_d + K * (p_d - p_p)))
+
+
+def finger_alignment_error(y_p: np.ndarray, x_h: np.ndarray) -> float:
+    """Tertiary task (beyond the paper): ``sigma3 = y_p . x_h``, zero when the gripper's finger
+    direction y_p is perpendicular to the hole frame's x axis (the surface's curved direction,
+    when the localisation provides it), so that the fingers land along the straight direction."""
+    return float(y_p @ x_h)
+
+
+def finger_alignment_jacobian(y_p: np.ndarray, x_h: np.ndarray, J_O: np.ndarray) -> np.ndarray:
+    """``J3 = -x_h^T S(y_p) J_O``, (1, n): ``d sigma3/dt = x_h . (w x y_p)``."""
+    return (-(x_h @ skew(y_p)) @ J_O)[None, :]
+
+
+def tertiary_velocity(J1: np.ndarray, J_P: np.ndarray, sigma3: float, J3: np.ndarray,
+                      k3: float) -> np.ndarray:
+    """``(I - J12^+ J12) J3^+ (-k3 sigma3)``: the finger task in the null space of both tasks of
+    eq. (8) (J12 = [J1; J2]), so that it never disturbs the alignment or the tip position."""
+    n = J1.shape[1]
+    J12 = np.vstack([J1, J_P])
+    N12 = np.eye(n) - np.linalg.pinv(J12, rcond=1e-6) @ J12
+    JN = J3 @ N12
+    return N12 @ damped_pinv(JN, ALIGN_DAMPING, ALIGN_DAMPING)[:, 0] * (-k3 * sigma3)

@@ -10,8 +10,11 @@ robot base Σ, SI units, matrices row-major)::
           "index": 0,
           "p_base_m": [x, y, z],           # hole centre O_h on the top surface
           "a_base": [ax, ay, az],          # unit OUTWARD hole axis a_h (the surface normal)
-          "T_base_hole": [[...], ...],     # 4x4 Σh: origin O_h, z = a_h (x, y: any, e.g. the
-                                           #   profile tangent); optional, built from p and a
+          "T_base_hole": [[...], ...],     # 4x4 Σh: origin O_h, z = a_h; x = the direction in
+                                           #   which the surface curves (the profile tangent),
+                                           #   if known: the gripper's fingers are turned
+                                           #   perpendicular to it (approach.k_finger_alignment).
+                                           #   Optional, built from p and a (x then arbitrary)
           "uncertainty_mm": 0.3,           # optional: 1-sigma position uncertainty
           "diameter_m": 0.0124             # optional
         }, ...
@@ -110,7 +113,8 @@ def run_approach(robot, model, T_flange_pegtip: np.ndarray, T_base_hole: np.ndar
     ctl = ApproachController(model, T_flange_pegtip, -a_h, waypoints, k=cfg.k_alignment,
                              K=np.asarray(cfg.K_position), tol_sigma1=cfg.alignment_tolerance,
                              tol_position_m=cfg.position_tolerance_m,
-                             settle_timeout_s=cfg.settle_timeout_s)
+                             settle_timeout_s=cfg.settle_timeout_s,
+                             x_hole=T_base_hole[:3, 0], k_finger=cfg.k_finger_alignment)
     final = robot.control_joint_velocities(ctl)
     return ctl.result(), final
 
