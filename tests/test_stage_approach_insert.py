@@ -89,7 +89,7 @@ def test_approach_then_insert_with_true_hole_frames(world):
         assert (root / "insert" / f).stat().st_size > 1000
     with np.load(root / "insert" / "log.npz") as log:
         assert log["h_hat"].shape == (len(log["t_s"]), 6)
-        assert "h_true_peg" in log.files
+        assert "step_us" not in log.files  # no wall-clock values in outputs (replay rule)
 
 
 @pytest.mark.slow

@@ -62,18 +62,13 @@ def one(seed: int, lateral_m: float, workdir: Path) -> dict:
     t0 = time.perf_counter()
     m_app = approach.run(ctx("approach"))
     m_ins = insert.run(ctx("insert"))
-    with np.load(root / "insert" / "log.npz") as log:
-        wall, cpu = log["step_us"], log["step_cpu_us"]
     b.close()
     return {"seed": seed, "hole": target, "wall_s": time.perf_counter() - t0,
-            "approach": m_app, "insert": m_ins,
-            "step_wall_us": wall.tolist(), "step_cpu_us": cpu.tolist()}
+            "approach": m_app, "insert": m_ins}
 
 
 def summarise(runs: list[dict]) -> dict:
     ins = [r["insert"] for r in runs]
-    wall = np.concatenate([r["step_wall_us"] for r in runs])
-    cpu = np.concatenate([r["step_cpu_us"] for r in runs])
 
     def stat(key):
         v = np.array([m.get(key, np.nan) for m in ins], dtype=float)
@@ -91,10 +86,12 @@ def summarise(runs: list[dict]) -> dict:
         "duration_s": stat("duration_s"),
         "approach_alignment_error_sq": float(max(r["approach"]["alignment_error_sq"] for r in runs)),
         "approach_position_error_mm": float(max(r["approach"]["position_error_mm"] for r in runs)),
-        "step_wall_us": {"p50": float(np.percentile(wall, 50)), "p99": float(np.percentile(wall, 99)),
-                         "max": float(wall.max())},
-        "step_cpu_us": {"p50": float(np.percentile(cpu, 50)), "p99": float(np.percentile(cpu, 99)),
-                        "max": float(cpu.max())},
+        # Per-run percentiles of the controller's compute per 1 ms period (wall and CPU time).
+        "control_step_us_p50": stat("control_step_us_p50"),
+        "control_step_us_p99": stat("control_step_us_p99"),
+        "control_step_us_max": stat("control_step_us_max"),
+        "control_step_cpu_us_p50": stat("control_step_cpu_us_p50"),
+        "control_step_cpu_us_p99": stat("control_step_cpu_us_p99"),
     }
 
 

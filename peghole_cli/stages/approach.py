@@ -158,7 +158,7 @@ def run(ctx) -> dict:
     res, final = run_approach(robot, model, T_fp, T_h, cfg)
     P1 = T_h[:3, 3] + cfg.delta1_m * T_h[:3, 2]
     T_tip = final.O_T_EE @ T_fp
-    np.savez(ctx.out_dir / "log.npz", **res.log)
+    np.savez(ctx.out_dir / "log.npz", **{k: v for k, v in res.log.items() if k != "step_us"})
     ctx.write_json("result.json", {
         "target": target, "converged": res.converged, "q_final_rad": final.q.tolist(),
         "T_base_pegtip": T_tip.tolist(), "P1_base_m": P1.tolist(),

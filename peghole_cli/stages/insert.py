@@ -10,7 +10,9 @@ zone → admittance → eq. (15)).  The reference x_d(t) is the paper's quintic 
 
 Outputs: ``log.npz`` (the 1 kHz log; in simulation with the true contact wrenches),
 ``fig7_wrench.png`` (estimated, filtered wrench), ``fig8_admittance_error.png`` (x_d - x_r),
-``fig9_alignment.png`` (sigma1 over approach + insertion), ``result.json``.
+``fig9_alignment.png`` (sigma1 over approach + insertion), ``result.json``.  Output files hold
+only what the controller computed from the robot states (replayable bit-exactly); timings and
+the simulator's true wrenches go into the metrics only.
 
 Metrics: ``success``; ``insertion_depth_mm``; ``max_force_N`` / ``max_moment_Nm`` (in
 simulation the TRUE contact wrench on the peg, ``backend.contact_wrench()``; on hardware the
@@ -257,6 +259,8 @@ def run(ctx) -> dict:
         "control_step_us_p50": float(np.percentile(log["step_us"], 50)) if n else 0.0,
         "control_step_us_p99": float(np.percentile(log["step_us"], 99)) if n else 0.0,
         "control_step_us_max": float(log["step_us"].max(initial=0.0)),
+        "control_step_cpu_us_p50": float(np.percentile(log["step_cpu_us"], 50)) if n else 0.0,
+        "control_step_cpu_us_p99": float(np.percentile(log["step_cpu_us"], 99)) if n else 0.0,
         "reflex": reflex,
         "moved_to_P1_first": bool(moved_to_P1),
     }
@@ -265,7 +269,6 @@ def run(ctx) -> dict:
     gt = ctx.ground_truth()
     if probe.has_peg and probe.peg:
         peg = np.array(probe.peg)[:n]
-        log["h_true_peg"] = peg
         metrics["max_force_N"] = float(np.linalg.norm(peg[:, :3], axis=1).max())
         metrics["max_moment_Nm"] = float(np.linalg.norm(peg[:, 3:], axis=1).max())
     else:
@@ -273,7 +276,6 @@ def run(ctx) -> dict:
         metrics["max_moment_Nm"] = metrics["max_moment_Nm_estimated"]
     if probe.has_tool and probe.tool:
         tool = np.array(probe.tool)[:n]
-        log["h_true_tool"] = tool
         metrics["max_tool_force_N"] = float(np.linalg.norm(tool[:, :3], axis=1).max())
         metrics["observer_rms_error_N"] = _rms(h_hat[:, :3] - tool[:, :3])
         metrics["observer_rms_error_Nm"] = _rms(h_hat[:, 3:] - tool[:, 3:])
@@ -292,17 +294,15 @@ def run(ctx) -> dict:
         metrics["insertion_depth_mm"] = depth_m * 1e3
     metrics["success"] = bool(not reflex and depth_m >= peg_len - cfg.seat_tolerance_m)
 
-    # --- artefacts
-    np.savez(ctx.out_dir / "log.npz", **log)
+    # --- artefacts (replayable: no wall-clock values, nothing only a simulator can give)
+    np.savez(ctx.out_dir / "log.npz", **{k: v for k, v in log.items()
+                                          if k not in ("step_us", "step_cpu_us")})
     R0 = (np.asarray(approach.get("T_base_pegtip"), dtype=float)[:3, :3]
           if not moved_to_P1 else ctl.R0)
     R0 = ctl.R0 if n else R0
     sig_ins = insertion_sigma1(log, R0, -T_h[:3, 2]) if n else np.zeros(0)
     t_ins = log["t_s"]
-    h_true_task = None
-    if "h_true_tool" in log:
-        h_true_task = np.array([ctl.task_wrench(h) for h in log["h_true_tool"]])
-    plot_wrench(ctx.out_dir / "fig7_wrench.png", t_ins, log["h_filtered"], h_true_task)
+    plot_wrench(ctx.out_dir / "fig7_wrench.png", t_ins, log["h_filtered"], None)
     plot_admittance_error(ctx.out_dir / "fig8_admittance_error.png", t_ins, log["x_d"], log["x_r"])
     t_all, s_all = t_ins, sig_ins
     app_log = Path(ctx.input_dir("approach")) / "log.npz"
