@@ -239,7 +239,7 @@ class InsertConfig(Section):
     max_moment_Nm: float = Field(4.0, gt=0.0, description="Reflex: stop the insertion above this estimated moment [N m].")
     hold_s: float = Field(0.5, ge=0.0, lt=10.0, description="Time spent at P2 after the trajectory before the motion ends [s].")
     contact_speed_m_s: float = Field(0.002, ge=0.0, lt=0.05, description="Cap on the reference speed while the tip crosses the rim zone, where the chamfer meets the hole edge (0: no cap) [m/s].")
-    seat_speed_m_s: float = Field(0.0005, ge=0.0, lt=0.05, description="Cap on the reference speed in the seat zone, where the fingers land on the surface (0: no cap) [m/s].")
+    seat_speed_m_s: float = Field(0.00025, ge=0.0, lt=0.05, description="Cap on the reference speed in the seat zone, where the fingers land on the surface (0: no cap) [m/s].")
     pause_force_N: tuple[float, float] = Field((5.0, 15.0), description="The reference slows down linearly from the first to the second filtered estimated force and waits above it, so that it never runs away from a blocked peg (equal values: off) [N].")
     rim_zone_m: tuple[float, float] = Field((0.002, 0.0015), description="Capped-speed zone around the rim: from this far above the hole's top surface to this far below it, along the axis [m].")
     seat_zone_m: float = Field(0.0015, ge=0.0, lt=0.05, description="Capped-speed zone before the seat: from depth δ − this down to P2 [m].")

@@ -96,6 +96,7 @@ class SpeedCappedPath:
         self.ramp_s = ramp_s
         self.tau = 0.0
         self.rate = 1.0
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
 
     def _rate(self, x: np.ndarray, v: np.ndarray, c: float | None = None) -> float:
         c = x[self.axis] if c is None else c
@@ -109,12 +110,15 @@ class SpeedCappedPath:
 
     def step(self, dt_s: float, coordinate: float | None = None,
              scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-        x, v, _ = self.path.evaluate(self.tau)
+        if self._last is None:
+            self._last = self.path.evaluate(self.tau)[:2]
+        x, v = self._last
         target = scale * self._rate(x, v, coordinate)
         step = dt_s / self.ramp_s if self.ramp_s > 0.0 else np.inf
         self.rate += min(step, max(-step, target - self.rate))
         self.tau = min(self.tau + dt_s * self.rate, self.path.duration_s)
         x, v, _ = self.path.evaluate(self.tau)
+        self._last = (x, v)
         return x, v * self.rate
 
     @property
