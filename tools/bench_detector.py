@@ -90,6 +90,7 @@ def main(argv=None) -> int:
     index = json.loads((a.data / "test" / "index.json").read_text())
     recs = index["images"][: a.limit or None]
     all_scores, all_flags, n_pos = [], [], 0
+    raw_scores, raw_flags = [], []
     n_pos_size: dict[str, int] = {}
     hits_size: dict[str, int] = {}
     err_c, err_e, n_cen_fail, sig, err_o = [], [], 0, [], []
@@ -100,36 +101,43 @@ def main(argv=None) -> int:
         img = cv2.imread(str(a.data / "test" / rec["file"]), cv2.IMREAD_GRAYSCALE)
         size = f"{rec['width']}x{rec['height']}"
         t0 = time.perf_counter()
-        boxes, scores, _ = det.raw_detect(img, min_score=0.01)
+        boxes_raw, scores_raw, _ = det.raw_detect(img, min_score=0.01)
         t1 = time.perf_counter()
+        # The detector's output: boxes refined by the measured rims, with the hole centres.
+        dets = det.detect(img, min_score=0.01)
+        boxes = np.array([d.box_xyxy for d in dets]).reshape(-1, 4)
+        scores = np.array([d.score for d in dets])
         flag, which, full = match(boxes, scores, rec["holes"])
+        flag_raw, _, _ = match(boxes_raw, scores_raw, rec["holes"])
         n_pos += len(full)
         n_pos_size[size] = n_pos_size.get(size, 0) + len(full)
         keep = flag >= 0
         all_scores.append(scores[keep])
         all_flags.append(flag[keep])
+        raw_scores.append(scores_raw[flag_raw >= 0])
+        raw_flags.append(flag_raw[flag_raw >= 0])
         op = scores >= thr
         n_fp_op += int(np.sum(op & (flag == 0)))
         hits_size[size] = hits_size.get(size, 0) + int(np.sum(op & (flag == 1)))
         t2 = time.perf_counter()
+        det.detect(img)  # timing at the operating threshold
+        t2b = time.perf_counter()
         for d in np.nonzero(op)[0]:
-            c = hole_centre(img, boxes[d])
             if flag[d] != 1:
                 continue
             h = full[which[d]]
-            if c is None:
+            if dets[d].centroid_xy is None:
                 n_cen_fail += 1
                 continue
-            err_c.append(float(np.hypot(*(c.centre_xy - h["centre_xy"]))))
-            err_e.append(float(np.hypot(*(c.centre_xy - h["ellipse_centre_xy"]))))
-            sig.append(c.sigma_px)
-        t3 = time.perf_counter()
+            err_c.append(float(np.hypot(*(dets[d].centroid_xy - h["centre_xy"]))))
+            err_e.append(float(np.hypot(*(dets[d].centroid_xy - h["ellipse_centre_xy"]))))
+            sig.append(dets[d].centroid_sigma_px)
         for h in full:  # the centre method alone, on the true boxes
             c = hole_centre(img, np.asarray(h["box_xyxy"]))
             if c is not None:
                 err_o.append(float(np.hypot(*(c.centre_xy - h["centre_xy"]))))
         lat.setdefault(size, []).append((t1 - t0) * 1e3)
-        lat_full.setdefault(size, []).append((t1 - t0 + t3 - t2) * 1e3)
+        lat_full.setdefault(size, []).append((t2b - t2) * 1e3)
     scores = np.concatenate(all_scores)
     flags = np.concatenate(all_flags)
     n_tp_op = int(np.sum((scores >= thr) & (flags == 1)))
@@ -139,6 +147,8 @@ def main(argv=None) -> int:
         "test_images": len(recs), "test_world_seeds": index["seeds"], "positives": n_pos,
         "operating_threshold": thr, "nms_iou": dc.nms_iou,
         "AP50": round(average_precision(scores, flags == 1, n_pos), 5),
+        "AP50_network_boxes": round(average_precision(np.concatenate(raw_scores),
+                                                      np.concatenate(raw_flags) == 1, n_pos), 5),
         "recall": round(n_tp_op / max(n_pos, 1), 5),
         "precision": round(n_tp_op / max(n_tp_op + n_fp_op, 1), 5),
         "false_positives": n_fp_op,

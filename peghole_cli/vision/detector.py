@@ -181,6 +181,15 @@ def decode_head(raw: np.ndarray, stride: int, anchors_wh: np.ndarray,
     return boxes, scores[ia, iy, ix].astype(np.float64), classes[ia, iy, ix]
 
 
+def ellipse_box(ellipse) -> np.ndarray:
+    """Tight xyxy box of a cv2 RotatedRect ellipse ((cx, cy), (w, h), angle_deg)."""
+    (cx, cy), (w, h), ang = ellipse
+    t = np.deg2rad(ang)
+    hw = np.hypot(0.5 * w * np.cos(t), 0.5 * h * np.sin(t))
+    hh = np.hypot(0.5 * w * np.sin(t), 0.5 * h * np.cos(t))
+    return np.array([cx - hw, cy - hh, cx + hw, cy + hh])
+
+
 def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """IoU matrix (len(a), len(b)) of xyxy boxes."""
     a = np.asarray(a, dtype=np.float64).reshape(-1, 4)
@@ -314,15 +323,21 @@ class HoleDetector:
         big = np.minimum(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]) >= self.min_box_px
         return b[big], s[keep][big], c[keep][big]
 
-    def detect(self, gray: np.ndarray) -> list[Detection]:
+    def detect(self, gray: np.ndarray, min_score: float | None = None) -> list[Detection]:
+        """Boxes, scores and hole centres; a box whose rim was measured is the rim's box."""
         from peghole_cli.vision.hole_centre import hole_centre
 
         t0 = time.perf_counter()
         gray = check_gray(gray, "image")
-        boxes, scores, classes = self.raw_detect(gray)
+        boxes, scores, classes = self.raw_detect(gray, min_score)
         dets = []
         for b, s, c in zip(boxes, scores, classes):
             cen = hole_centre(gray, b) if self.centroids else None
+            if cen is not None and cen.n_rim_points > 0:
+                # The measured rim ellipse bounds the hole better than the network's regression.
+                eb = ellipse_box(cen.ellipse)
+                if box_iou(eb, b)[0, 0] > 0.4:
+                    b = eb
             dets.append(Detection(
                 b, float(s), self.meta.names[int(c)] if int(c) < len(self.meta.names) else str(c),
                 None if cen is None else cen.centre_xy,

@@ -32,6 +32,7 @@ import numpy as np
 N_RAYS = 120
 RAY_STEP_PX = 0.25
 SHAPE_FRACTION = 0.6
+SIGMA_FLOOR_PX = 0.15
 
 
 @dataclass(frozen=True)
@@ -229,6 +230,9 @@ def hole_centre(gray: np.ndarray, box_xyxy: np.ndarray, grow: float = 0.35) -> H
         return HoleCentre(centre, 0.25 * b, ((centre[0], centre[1]), (2 * a, 2 * b),
                                              np.degrees(ang)), mask, (x0, y0), 0)
     ell, sigma, n = fit
+    # The fit's own scatter misses the systematic part (edge blur asymmetry, perspective: the
+    # centre of the imaged rim is not the image of the hole centre): a floor in quadrature.
+    sigma = float(np.hypot(sigma, SIGMA_FLOOR_PX))
     (cx, cy), axes, angle = ell
     centre = np.array([cx + x0, cy + y0])
     return HoleCentre(centre, sigma, ((centre[0], centre[1]), axes, angle), mask, (x0, y0), n)
