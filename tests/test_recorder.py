@@ -103,11 +103,12 @@ def test_every_period_and_frame_is_recorded(tmp_path):
         frame = b.camera.capture()
     msgs = list(iter_messages(path))
     states = [codec.decode_state(m.json()) for m in msgs if m.topic == "/robot/state"]
-    cmds = [m.json() for m in msgs if m.topic == "/robot/command"]
-    assert len(states) == 1 + 51 + 1 and len(cmds) == 51
-    assert [s.time_ns for s in states[1:-1]] == [k * 1_000_000 for k in range(51)]
-    assert cmds[-1]["motion_finished"] is True
-    assert all(m.log_time_ns == int(m.json()["time_ns"]) for m in msgs if m.topic == "/robot/command")
+    periods = [p for m in msgs if m.topic == "/robot/control" for p in m.control_block()]
+    assert [m.json()["source"] for m in msgs if m.topic == "/robot/state"] == ["read_once", "final"]
+    assert len(periods) == 51
+    assert [s.time_ns for s, _ in periods] == [k * 1_000_000 for k in range(51)]
+    assert periods[-1][1].motion_finished and not any(c.motion_finished for _, c in periods[:-1])
+    assert states[-1].time_ns == 51 * 1_000_000
     left = [m for m in msgs if m.topic == "/camera/left/image"]
     assert len(left) == 1 and left[0].log_time_ns == frame.time_ns
     assert np.array_equal(codec.decode_image(left[0].json()), frame.left)

@@ -39,7 +39,8 @@ def a_calibration():
 
 def write_all(path):
     state = a_state(1_000_000)
-    cmd = JointVelocities(rng.normal(size=7) / 3, False)
+    block = [(a_state(k * 1_000_000), JointVelocities(rng.normal(size=7), k == 4)) for k in range(5)]
+    block.append((a_state(5_000_000), None))
     frame = StereoFrame(rng.integers(0, 256, (72, 128), dtype=np.uint8),
                         rng.integers(0, 256, (72, 128), dtype=np.uint8), 2_000_000)
     cal = a_calibration()
@@ -48,7 +49,7 @@ def write_all(path):
     with RecordingWriter(path) as w:
         w.metadata("peghole", {"config": "scene: {seed: 0}", "version.numpy": "x"})
         w.write("/robot/state", codec.encode_state(state), state.time_ns)
-        w.write("/robot/command", codec.encode_command(state.time_ns, cmd), state.time_ns)
+        w.write_raw("/robot/control", codec.encode_control_block(block), 0)
         for topic, msg in codec.encode_frame(frame).items():
             w.write(topic, msg, frame.time_ns)
         w.write("/camera/device_calibration", codec.encode_stereo_calibration(cal), 0)
@@ -56,19 +57,27 @@ def write_all(path):
         w.write("/tf", codec.frame_transform(state.O_T_EE, 5, "base", "flange"), 5)
         w.write("/ground_truth", codec.encode_ground_truth(gt), 0)
         w.write("/pipeline/stage", {"event": "start", "stage": "scan", "key": "k"}, 7)
-    return state, cmd, frame, cal, gt
+    return state, block, frame, cal, gt
 
 
 def test_round_trip_is_bit_exact(tmp_path):
     path = tmp_path / "r.mcap"
-    state, cmd, frame, cal, gt = write_all(path)
+    state, block, frame, cal, gt = write_all(path)
     msgs = {m.topic: m for m in iter_messages(path)}
     s2 = codec.decode_state(msgs["/robot/state"].json())
     for f in ("q", "dq", "tau_J", "dq_d", "O_T_EE"):
         assert np.array_equal(getattr(s2, f), getattr(state, f)), f
     assert s2.time_ns == state.time_ns and s2.robot_mode is RobotMode.MOVE
-    c2 = codec.decode_command(msgs["/robot/command"].json())
-    assert np.array_equal(c2.dq, cmd.dq) and c2.motion_finished is False
+    block2 = msgs["/robot/control"].control_block()
+    assert len(block2) == len(block)
+    for (s_a, c_a), (s_b, c_b) in zip(block, block2):
+        assert s_a.time_ns == s_b.time_ns and s_a.robot_mode == s_b.robot_mode
+        for f in ("q", "dq", "tau_J", "dq_d", "O_T_EE"):
+            assert np.array_equal(getattr(s_a, f), getattr(s_b, f)), f
+        if c_a is None:
+            assert c_b is None
+        else:
+            assert np.array_equal(c_a.dq, c_b.dq) and c_a.motion_finished == c_b.motion_finished
     assert np.array_equal(codec.decode_image(msgs["/camera/left/image"].json()), frame.left)
     assert np.array_equal(codec.decode_image(msgs["/camera/right/image"].json()), frame.right)
     cal2 = codec.decode_stereo_calibration(msgs["/camera/device_calibration"].json())
@@ -90,7 +99,35 @@ def test_schemas_are_registered_per_topic(tmp_path):
     assert schemas["/camera/left/calibration"] == "foxglove.CameraCalibration"
     assert schemas["/tf"] == "foxglove.FrameTransform"
     assert schemas["/robot/state"] == "peghole.RobotState"
+    assert schemas["/robot/control"] == "peghole.ControlBlock"
     assert set(schemas) <= set(TOPICS)
+
+
+def test_control_block_compresses_better_than_json(tmp_path):
+    """The reason for the binary blocks: smooth 1 kHz signals, byte-shuffled, compress well."""
+    import json
+
+    import zstandard
+
+    t = np.arange(2000) * 1e-3
+    periods = []
+    for k, tk in enumerate(t):
+        q = 0.3 * np.sin(tk + np.arange(7))
+        T = np.eye(4)
+        T[:3, 3] = q[:3]
+        s = RobotState(k * 1_000_000, q, np.cos(tk + np.arange(7)), 10 * q, q / 2, T)
+        periods.append((s, JointVelocities(q / 3)))
+    z = zstandard.ZstdCompressor()
+    block = len(z.compress(codec.encode_control_block(periods)))
+    as_json = len(z.compress(b"".join(
+        json.dumps(codec.encode_state(s)).encode() + json.dumps(c.dq.tolist()).encode()
+        for s, c in periods)))
+    assert block < 0.75 * as_json
+
+
+def test_malformed_control_block_is_a_recording_error():
+    with pytest.raises(RecordingError, match="ControlBlock"):
+        codec.decode_control_block(b"\x05\x00\x00\x00{bad}")
 
 
 def test_metadata(tmp_path):

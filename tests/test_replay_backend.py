@@ -11,12 +11,12 @@ from peghole_cli.recording.recorder import RecordingBackend
 from tests.test_recorder import FakeBackend
 
 
-def controller(gain):
-    """A P controller towards q = 0.01 that finishes after 80 periods."""
+def controller(gain, periods=80):
+    """A P controller towards q = 0.01 that finishes after ``periods`` periods."""
     def cb(state, period):
         dq = gain * (0.01 - state.q) * 1e-2
         k = state.time_ns // 1_000_000
-        return JointVelocities(dq, motion_finished=k >= 80)
+        return JointVelocities(dq, motion_finished=k >= periods)
 
     return cb
 
@@ -59,7 +59,7 @@ def test_changed_gain_is_reported_with_time_and_values(recording):
     with pytest.raises(ReplayDivergence) as exc:
         session(b, gain=1.0001)
     d = exc.value
-    assert d.topic == "/robot/command"
+    assert d.topic == "/robot/control"
     assert d.time_ns == 0  # the very first command already differs
     assert not np.array_equal(d.recorded, d.replayed)
     assert "recorded:" in str(d) and "replayed:" in str(d)
@@ -84,3 +84,20 @@ def test_doing_more_than_recorded_is_a_divergence(recording):
     session(b, gain=1.0)
     with pytest.raises(ReplayDivergence, match="more than was recorded"):
         b.camera.capture()
+
+
+def test_motions_longer_than_a_block_replay_and_diverge_in_the_right_period(tmp_path):
+    path = tmp_path / "long.mcap"
+    with RecordingWriter(path) as w:
+        RecordingBackend(FakeBackend(), w).robot.control_joint_velocities(controller(1.0, 2500))
+    b = replay_backend(path)
+    b.robot.control_joint_velocities(controller(1.0, 2500))
+    assert b.robot.commands_checked == 2501 and b.remaining() == []
+
+    def late_change(state, period):  # the same controller, but a gain change at t = 1.7 s
+        k = state.time_ns // 1_000_000
+        return controller(1.0 if k < 1700 else 1.5, 2500)(state, period)
+
+    with pytest.raises(ReplayDivergence) as exc:
+        replay_backend(path).robot.control_joint_velocities(late_change)
+    assert exc.value.time_ns == 1_700_000_000

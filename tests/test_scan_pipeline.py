@@ -115,20 +115,20 @@ def test_no_recorded_command_breaks_the_limits(run_dir):
     checker = JointLimitChecker()
     n_motions = n_cmds = 0
     last = None
-    for msg in iter_messages(run_dir / "recording.mcap", ["/robot/command", "/robot/event"]):
+    for msg in iter_messages(run_dir / "recording.mcap", ["/robot/control", "/robot/event"]):
         if msg.topic == "/robot/event":
             e = msg.json()
             if e["event"] == "motion_start":
                 n_motions += 1
                 checker.reset(np.zeros(7) if last is None else last.dq)
             continue
-        cmd = codec.decode_command(msg.json())
-        try:
-            checker.check(cmd.dq)
-        except ControlException as exc:  # pragma: no cover - the failure message is the point
-            pytest.fail(f"recorded command {n_cmds} breaks the limits: {exc}")
-        last = cmd
-        n_cmds += 1
+        for _state, cmd in msg.control_block():
+            try:
+                checker.check(cmd.dq)
+            except ControlException as exc:  # pragma: no cover - the failure message is the point
+                pytest.fail(f"recorded command {n_cmds} breaks the limits: {exc}")
+            last = cmd
+            n_cmds += 1
     assert n_motions >= 2 * (12 + 4) and n_cmds > 1000
     assert last is not None and last.motion_finished and not np.any(last.dq)
 

@@ -10,7 +10,7 @@ the topic and both values.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -28,8 +28,21 @@ from peghole_cli.recording import codec
 from peghole_cli.recording.mcap_io import RecordedMessage, iter_messages
 
 # Topics that are calls across the backend boundary, in the order they happened.
-_BOUNDARY = {"/robot/state", "/robot/command", "/robot/event", "/camera/left/image",
+_BOUNDARY = {"/robot/state", "/robot/control", "/robot/event", "/camera/left/image",
              "/camera/right/image"}
+
+
+@dataclass(frozen=True)
+class _Period:
+    """One recorded control period, unpacked from a /robot/control block."""
+
+    state: RobotState
+    command: object  # JointVelocities, or None where the recorded controller raised
+    topic: str = "/robot/period"
+
+    @property
+    def log_time_ns(self) -> int:
+        return int(self.state.time_ns)
 
 
 class ReplayDivergence(TaskFailed):
@@ -57,9 +70,16 @@ class _Cursor:
     i: int = 0
     stage: str = ""
     ground_truth: dict | None = None
+    pending: list = field(default_factory=list)
+    last_ns: int = 0
 
-    def next(self, expected: str) -> RecordedMessage:
-        """The next boundary message; stage events and ground truth update the context."""
+    def next(self, expected: str):
+        """The next boundary message (or control period); stage events and ground truth update
+        the context."""
+        if self.pending:
+            item = self.pending.pop()
+            self.last_ns = item.log_time_ns
+            return item
         while self.i < len(self.messages):
             m = self.messages[self.i]
             self.i += 1
@@ -71,8 +91,12 @@ class _Cursor:
             if m.topic == "/ground_truth":
                 self.ground_truth = m.json()
                 continue
+            if m.topic == "/robot/control":
+                self.pending = [_Period(st, cmd) for st, cmd in reversed(m.control_block())]
+                return self.next(expected)
             if m.topic in _BOUNDARY:
                 self._absorb_ground_truth()
+                self.last_ns = m.log_time_ns
                 return m
         raise ReplayDivergence(self.last_time(), self.stage, expected, "end of recording",
                                expected, "the pipeline asked for more than was recorded")
@@ -85,7 +109,7 @@ class _Cursor:
             self.i += 1
 
     def last_time(self) -> int:
-        return self.messages[self.i - 1].log_time_ns if self.i else 0
+        return self.last_ns
 
 
 class ReplayRobot:
@@ -123,22 +147,23 @@ class ReplayRobot:
         self._expect_event("motion_start", "control_joint_velocities()")
         period = 0.0
         while True:
-            m = self._c.next("/robot/state")
-            if m.topic == "/robot/event":
-                e = m.json()
+            item = self._c.next("/robot/period")
+            if item.topic == "/robot/event":
+                e = item.json()
                 if e["event"] == "control_exception":
                     raise ControlException(e["reason"], e["message"] + " (replayed)")
-                raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, e["event"],
+                raise ReplayDivergence(item.log_time_ns, self._c.stage, item.topic, e["event"],
                                        "a control period")
-            if m.topic != "/robot/state":
-                raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, m.topic,
+            if item.topic != "/robot/period":
+                raise ReplayDivergence(item.log_time_ns, self._c.stage, item.topic, item.topic,
                                        "a control period")
-            state = codec.decode_state(m.json())
+            state, rec = item.state, item.command
             cmd = callback(state, period)
             period = 1e-3
-            rec_msg = self._expect("/robot/command", "a command")
-            rec = codec.decode_command(rec_msg.json())
-            self._compare(rec_msg.log_time_ns, rec, cmd)
+            if rec is None:
+                raise ReplayDivergence(item.log_time_ns, self._c.stage, "/robot/control",
+                                       "the recorded controller raised here", cmd)
+            self._compare(item.log_time_ns, rec, cmd)
             self.commands_checked += 1
             self._last = state
             if rec.motion_finished:
@@ -160,10 +185,10 @@ class ReplayRobot:
         same = (np.array_equal(dq, rec.dq) if self.atol == 0.0
                 else dq.shape == rec.dq.shape and bool(np.all(np.abs(dq - rec.dq) <= self.atol)))
         if not same:
-            raise ReplayDivergence(t, self._c.stage, "/robot/command", rec.dq, dq,
+            raise ReplayDivergence(t, self._c.stage, "/robot/control", rec.dq, dq,
                                    "joint velocity command differs")
         if bool(cmd.motion_finished) != rec.motion_finished:
-            raise ReplayDivergence(t, self._c.stage, "/robot/command",
+            raise ReplayDivergence(t, self._c.stage, "/robot/control",
                                    f"motion_finished={rec.motion_finished}",
                                    f"motion_finished={bool(cmd.motion_finished)}")
 
@@ -238,4 +263,5 @@ class ReplayBackend(BackendBase):
 
     def remaining(self) -> list[str]:
         """Boundary messages the replay has not consumed (a run that did less than recorded)."""
-        return [m.topic for m in self.messages[self.cursor.i:] if m.topic in _BOUNDARY]
+        return ([p.topic for p in self.cursor.pending]
+                + [m.topic for m in self.messages[self.cursor.i:] if m.topic in _BOUNDARY])

@@ -69,15 +69,6 @@ def decode_state(m: dict) -> RobotState:
         raise RecordingError(f"malformed peghole.RobotState message: {exc}") from None
 
 
-def encode_command(time_ns: int, cmd: JointVelocities) -> dict:
-    return {"time_ns": int(time_ns), "dq": _floats(cmd.dq),
-            "motion_finished": bool(cmd.motion_finished)}
-
-
-def decode_command(m: dict) -> JointVelocities:
-    return JointVelocities(np.array(m["dq"], dtype=float), bool(m["motion_finished"]))
-
-
 # ----------------------------------------------------------------------------- camera
 
 
@@ -201,3 +192,76 @@ def to_jsonable(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return obj.item()
     return obj
+
+
+# ----------------------------------------------------------------------------- control blocks
+#
+# The 1 kHz traffic (a state and a command per period) is the bulk of a recording.  It is
+# written in blocks of up to BLOCK_PERIODS periods: float64 columns, byte-shuffled (all first
+# bytes of every value, then all second bytes, ...) so that MCAP's zstd chunks compress them
+# ~2x better than per-period JSON.  Values stay bit-exact.  Layout of one message:
+#   uint32 LE header length | JSON header | shuffled float64 matrix (n x F) | shuffled int64 (n x I)
+# float columns: q(7) dq(7) tau_J(7) dq_d(7) O_T_EE(16, column-major) cmd_dq(7)
+# int columns:   time_ns, robot_mode index, motion_finished (0/1; -1: no command returned)
+
+BLOCK_PERIODS = 1000
+_MODES = list(RobotMode)
+_FLOAT_COLS = 7 * 4 + 16 + 7
+_INT_COLS = 3
+CONTROL_BLOCK_LAYOUT = ("q7 dq7 tau_J7 dq_d7 O_T_EE16(col-major) cmd_dq7 | "
+                        "time_ns robot_mode motion_finished")
+
+
+def _shuffle(a: np.ndarray) -> bytes:
+    b = np.ascontiguousarray(a).view(np.uint8).reshape(-1, 8)
+    return np.ascontiguousarray(b.T).tobytes()
+
+
+def _unshuffle(data: bytes, n_values: int, dtype) -> np.ndarray:
+    planes = np.frombuffer(data, dtype=np.uint8).reshape(8, n_values)
+    return np.ascontiguousarray(planes.T).view(dtype).reshape(-1)
+
+
+def encode_control_block(periods: list[tuple[RobotState, JointVelocities | None]]) -> bytes:
+    n = len(periods)
+    F = np.empty((n, _FLOAT_COLS))
+    I = np.empty((n, _INT_COLS), dtype=np.int64)
+    for k, (s, cmd) in enumerate(periods):
+        F[k, 0:7] = s.q
+        F[k, 7:14] = s.dq
+        F[k, 14:21] = s.tau_J
+        F[k, 21:28] = s.dq_d
+        F[k, 28:44] = np.asarray(s.O_T_EE, dtype=float).T.ravel()
+        F[k, 44:51] = np.nan if cmd is None else cmd.dq
+        I[k] = (s.time_ns, _MODES.index(RobotMode(s.robot_mode)),
+                -1 if cmd is None else int(bool(cmd.motion_finished)))
+    header = json.dumps({"version": 1, "n": n, "float_cols": _FLOAT_COLS, "int_cols": _INT_COLS,
+                         "layout": CONTROL_BLOCK_LAYOUT}).encode()
+    return len(header).to_bytes(4, "little") + header + _shuffle(F) + _shuffle(I)
+
+
+def decode_control_block(data: bytes) -> list[tuple[RobotState, JointVelocities | None]]:
+    try:
+        hlen = int.from_bytes(data[:4], "little")
+        header = json.loads(data[4:4 + hlen])
+        n, fc, ic = int(header["n"]), int(header["float_cols"]), int(header["int_cols"])
+        if header.get("version") != 1 or fc != _FLOAT_COLS or ic != _INT_COLS:
+            raise ValueError(f"unsupported control block layout {header}")
+        off = 4 + hlen
+        fbytes = n * fc * 8
+        if len(data) != off + fbytes + n * ic * 8:
+            raise ValueError("control block has the wrong length")
+        F = _unshuffle(data[off:off + fbytes], n * fc, np.float64).reshape(n, fc)
+        I = _unshuffle(data[off + fbytes:], n * ic, np.int64).reshape(n, ic)
+    except (ValueError, KeyError, TypeError, UnicodeDecodeError) as exc:
+        raise RecordingError(f"malformed peghole.ControlBlock message: {exc}") from None
+    out = []
+    for k in range(n):
+        f = F[k]
+        s = RobotState(time_ns=int(I[k, 0]), q=f[0:7].copy(), dq=f[7:14].copy(),
+                       tau_J=f[14:21].copy(), dq_d=f[21:28].copy(),
+                       O_T_EE=f[28:44].reshape(4, 4).T.copy(), robot_mode=_MODES[int(I[k, 1])])
+        fin = int(I[k, 2])
+        cmd = None if fin < 0 else JointVelocities(f[44:51].copy(), bool(fin))
+        out.append((s, cmd))
+    return out

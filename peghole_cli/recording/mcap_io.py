@@ -50,7 +50,7 @@ class RecordingWriter:
                     name=t.schema_name, encoding="jsonschema",
                     data=json.dumps(t.schema).encode())
                 self._schemas[t.schema_name] = sid
-            cid = self._writer.register_channel(topic=name, message_encoding="json",
+            cid = self._writer.register_channel(topic=name, message_encoding=t.encoding,
                                                 schema_id=sid)
             self._channels[name] = cid
         return cid
@@ -86,6 +86,11 @@ class RecordedMessage:
     log_time_ns: int
     sequence: int
     data: bytes
+
+    def control_block(self) -> list:
+        from peghole_cli.recording.codec import decode_control_block
+
+        return decode_control_block(self.data)
 
     def json(self) -> dict:
         try:
@@ -176,3 +181,9 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
 
 def replace_atomically(tmp: Path, final: Path) -> None:
     os.replace(tmp, final)
+
+
+def iter_control_periods(path: str | Path, *, partial: bool = False):
+    """Every recorded control period as ``(state, command or None)``, in order."""
+    for m in iter_messages(path, ["/robot/control"], partial=partial):
+        yield from m.control_block()

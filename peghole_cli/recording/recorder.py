@@ -1,6 +1,7 @@
 """A Backend wrapper that writes everything crossing the backend boundary to a recording.
 
-Per control period: the `RobotState` handed to the controller and the command it returned.  Per
+Per control period: the `RobotState` handed to the controller and the command it returned, in
+binary blocks of up to 1000 periods on ``/robot/control``.  Per
 capture: both images (PNG in foxglove.CompressedImage) and the flange pose as a /tf message.
 Once: the device calibration and, in simulation, the ground truth (again whenever the
 calibration target moves).  Time stamps are robot/sim time, never the wall clock.
@@ -54,20 +55,37 @@ class RecordingRobot:
         self._state(s, "read_once")
         return s
 
+    def _flush(self, block: list) -> None:
+        if block:
+            t0 = int(block[0][0].time_ns)
+            self._w.write_raw("/robot/control", codec.encode_control_block(block), t0)
+            block.clear()
+
     def control_joint_velocities(self, callback: ControlCallback) -> RobotState:
+        block: list = []
+
         def recorded(state: RobotState, period_s: float) -> JointVelocities:
-            self._state(state, "control")
+            self._clock.time_ns = int(state.time_ns)
+            for hook in self.state_hooks:
+                hook(state)
+            block.append((state, None))
             cmd = callback(state, period_s)
-            self._w.write("/robot/command", codec.encode_command(state.time_ns, cmd),
-                          state.time_ns)
+            block[-1] = (state, cmd)
+            if len(block) >= codec.BLOCK_PERIODS:
+                self._flush(block)
             return cmd
 
         self._event("motion_start")
         try:
             final = self._inner.control_joint_velocities(recorded)
         except ControlException as exc:
+            self._flush(block)
             self._event("control_exception", exc.reason, exc.message)
             raise
+        except BaseException:
+            self._flush(block)
+            raise
+        self._flush(block)
         self._state(final, "final")
         self._event("motion_end")
         return final

@@ -1,6 +1,8 @@
 """Topic and schema table of a peghole recording (DESIGN §6).
 
-Messages are JSON (MCAP message encoding ``json``, schema encoding ``jsonschema``).  Images,
+Messages are JSON (MCAP message encoding ``json``, schema encoding ``jsonschema``), except the
+1 kHz control traffic: ``/robot/control`` carries blocks of periods in a compact binary layout
+(`codec.encode_control_block`), which halves a recording.  Images,
 camera calibration and transforms use Foxglove's well-known schemas so that Foxglove opens a
 recording as it is; peghole's own types are ``peghole.*``.  Binary fields are base64 strings, as
 Foxglove's JSON encoding expects.  Floats are written with Python's shortest round-trip repr, so
@@ -90,19 +92,18 @@ ROBOT_STATE = {
     },
 }
 
-JOINT_VELOCITY_COMMAND = {
-    "title": "peghole.JointVelocityCommand",
-    "type": "object",
-    "properties": {"time_ns": {"type": "integer"}, "dq": _NUMS,
-                   "motion_finished": {"type": "boolean"}},
-}
-
 ROBOT_EVENT = {
     "title": "peghole.RobotEvent",
     "description": "motion_start / motion_end / control_exception / stop / error_recovery",
     "type": "object",
     "properties": {"time_ns": {"type": "integer"}, "event": {"type": "string"},
                    "reason": {"type": "string"}, "message": {"type": "string"}},
+}
+
+CONTROL_BLOCK = {
+    "title": "peghole.ControlBlock",
+    "description": ("Up to 1000 control periods (state + command each), byte-shuffled float64 "
+                    "columns; binary, see peghole_cli/recording/codec.py"),
 }
 
 STEREO_CALIBRATION = {
@@ -144,6 +145,8 @@ GENERIC = {"title": "peghole.Json", "type": "object"}
 class Topic:
     name: str
     schema: dict
+    encoding: str = "json"
+    """MCAP message encoding; ``json`` for all but the binary control blocks."""
 
     @property
     def schema_name(self) -> str:
@@ -154,7 +157,7 @@ TOPICS: dict[str, Topic] = {
     t.name: t
     for t in (
         Topic("/robot/state", ROBOT_STATE),
-        Topic("/robot/command", JOINT_VELOCITY_COMMAND),
+        Topic("/robot/control", CONTROL_BLOCK, "peghole.control-block/1"),
         Topic("/robot/event", ROBOT_EVENT),
         Topic("/camera/left/image", FOXGLOVE_COMPRESSED_IMAGE),
         Topic("/camera/right/image", FOXGLOVE_COMPRESSED_IMAGE),

@@ -14,6 +14,7 @@ from peghole_cli.config import Config
 from peghole_cli.interfaces import GroundTruth
 
 STATE_TOPIC = "/robot/state"
+CONTROL_TOPIC = "/robot/control"
 TRUTH_TOPIC = "/ground_truth"
 STAGE_TOPIC = "/pipeline/stage"
 
@@ -131,11 +132,22 @@ def _read_recording(art: RunArtefacts, fps: float, states: bool = True) -> None:
         art.note("no recording.mcap: no robot motion, no ground truth")
         return
     step_ns = int(1e9 / fps)
-    next_ns, last = None, None
+    next_ns, last, last_state = None, None, None
     times, qs, starts = [], [], {}
-    topics = [STATE_TOPIC, TRUTH_TOPIC, STAGE_TOPIC] if states else [TRUTH_TOPIC, STAGE_TOPIC]
+    topics = ([STATE_TOPIC, CONTROL_TOPIC, TRUTH_TOPIC, STAGE_TOPIC] if states
+              else [TRUTH_TOPIC, STAGE_TOPIC])
     try:
         for m in iter_messages(path, topics, partial=partial):
+            if m.topic == CONTROL_TOPIC:  # a block of 1 kHz periods: decimate inside it
+                for s, _cmd in m.control_block():
+                    if next_ns is not None and s.time_ns < next_ns:
+                        last_state = s
+                        continue
+                    next_ns = s.time_ns + step_ns
+                    times.append(s.time_ns)
+                    qs.append(s.q)
+                    last_state = None
+                continue
             if m.topic == STATE_TOPIC:
                 # Decimate on the log time before decoding: most of a 1 kHz log is never parsed.
                 last = m
@@ -157,6 +169,9 @@ def _read_recording(art: RunArtefacts, fps: float, states: bool = True) -> None:
                     art.stages[stage] = (starts.pop(stage), m.log_time_ns)
     except (RecordingError, KeyError, TypeError) as exc:
         art.note(f"{path}: read up to a broken record ({exc})")
+    if last_state is not None and last is None:
+        times.append(last_state.time_ns)
+        qs.append(last_state.q)
     if last is not None:  # always end on the final recorded configuration
         try:
             s = codec.decode_state(last.json())
