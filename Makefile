@@ -1,6 +1,8 @@
 # `make run` and `make test` set everything up themselves on a fresh machine:
 # the virtual environment at .venv, the package with its dependencies, and the Debian packages
 # MuJoCo's offscreen renderer (Mesa EGL) and the viz test (Chromium) need.
+# constraints.txt pins the exact versions the tests and the committed recordings were made with
+# (a replay is bit-exact only with the same numerics); regenerate it with `pip freeze`.
 SHELL := /bin/bash
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -14,8 +16,8 @@ $(PY):
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 
-$(STAMP): pyproject.toml | $(PY)
-	$(PY) -m pip install -q -e '.[dev]'
+$(STAMP): pyproject.toml constraints.txt | $(PY)
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
 # Mesa EGL for MuJoCo's offscreen renderer; Chromium renders the viz page in its test.

@@ -1,5 +1,5 @@
-# The config of the committed full-pipeline recording (recordings/small.mcap): the default task at
-# half camera resolution, noise-free images, 8 calibration views and brisker motions, so that a
+# The config of the committed full-pipeline recording (recordings/small.mcap): the default task with
+# noise-free images, 8 calibration views and brisker motions, so that a
 # whole run -- every 1 kHz state and command, every image -- fits in a few MB. Not the benchmark
 # config: its figures are in the README under configs/default.yaml.
 backend:
@@ -7,10 +7,6 @@ backend:
 scene:
   seed: 7
 camera:
-  width_px: 640
-  height_px: 360
-  fx_px: 320.0
-  fy_px: 320.0
   noise_sigma_gl: 0.0
 calibrate:
   n_views: 8
@@ -18,12 +14,13 @@ calibrate:
   speed_scale: 1.0
   settle_s: 0.02
 scan:
-  image_margin_px: 15.0
   speed_scale: 1.0
   settle_s: 0.05
 approach:
   duration_s: 2.0
   final_duration_s: 1.0
+  alignment_tolerance: 1.0e-5
+  position_tolerance_m: 1.0e-4
 insert:
   duration_s: 3.0
   hold_s: 0.2
