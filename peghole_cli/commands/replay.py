@@ -14,7 +14,9 @@ import click
 @click.option("--atol", type=float, default=0.0, show_default=True,
               help="Tolerance for commands when replaying on another platform (0 = bit-exact).")
 @click.option("--info", is_flag=True, help="Only list what the recording holds (works on a cut file).")
-def replay_cmd(recording, run_dir, atol, info):
+@click.option("--set", "overrides", multiple=True, metavar="KEY.PATH=VALUE",
+              help="Change the recorded config before re-executing (e.g. a gain): what-if replay.")
+def replay_cmd(recording, run_dir, atol, info, overrides):
     """Re-execute a recorded run against its recording and report the first divergence."""
     from peghole_cli.recording.inspect import describe
 
@@ -23,6 +25,6 @@ def replay_cmd(recording, run_dir, atol, info):
         return 0
     from peghole_cli.recording.replay import replay
 
-    report = replay(recording, run_dir=run_dir, atol=atol)
+    report = replay(recording, run_dir=run_dir, atol=atol, overrides=overrides)
     click.echo(report.text())
     return 0

@@ -13,9 +13,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
+from pydantic import ValidationError
 
 from peghole_cli.config import Config
-from peghole_cli.errors import RecordingError
+from peghole_cli.errors import ConfigError, RecordingError
 from peghole_cli.pipeline.graph import STAGES
 from peghole_cli.pipeline.runner import read_manifest
 from peghole_cli.recording.mcap_io import iter_messages, read_metadata
@@ -38,14 +39,25 @@ class ReplayReport:
                 f"bit-identical, {self.frames_served} frames served, {self.wall_s:.1f} s")
 
 
-def recorded_config(path: Path) -> Config:
+def recorded_config(path: Path, overrides: tuple[str, ...] = ()) -> Config:
+    """The config the recording was made with, optionally changed by ``--set`` overrides."""
+    from peghole_cli.config import _set_path, parse_override
+
     meta = read_metadata(path).get("peghole")
     if not meta or "config" not in meta:
         raise RecordingError(f"{path}: no peghole metadata (config) in this recording")
+    data = yaml.safe_load(meta["config"])
+    for ov in overrides:
+        key, value = parse_override(ov)
+        if key.split(".")[0] == "backend":
+            raise ConfigError(f"--set {key}: a replay always runs on the replay backend")
+        _set_path(data, key, value, "--set")
     try:
-        return Config.model_validate(yaml.safe_load(meta["config"]))
-    except Exception as exc:  # noqa: BLE001 - any schema drift is a user-facing error
-        raise RecordingError(f"{path}: the recorded config is not valid for this version: {exc}") from None
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        from peghole_cli.config import _format_validation_error
+
+        raise ConfigError(_format_validation_error(exc, f"{path} (recorded config)")) from None
 
 
 def recorded_stage_events(path: Path) -> dict[str, dict]:
@@ -59,13 +71,14 @@ def recorded_stage_events(path: Path) -> dict[str, dict]:
     return {k: events[k] for k in order if k in events}
 
 
-def replay(path: str | Path, run_dir: Path | None = None, atol: float = 0.0) -> ReplayReport:
+def replay(path: str | Path, run_dir: Path | None = None, atol: float = 0.0,
+           overrides: tuple[str, ...] = ()) -> ReplayReport:
     from backends.replay.backend import ReplayBackend, ReplayDivergence
     from peghole_cli.config import ReplayBackendConfig
     from peghole_cli.pipeline.session import Invocation, execute
 
     path = Path(path)
-    cfg = recorded_config(path)
+    cfg = recorded_config(path, tuple(overrides))
     events = recorded_stage_events(path)
     if not events:
         raise RecordingError(f"{path}: the recording holds no completed stage")
