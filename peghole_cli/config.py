@@ -254,7 +254,7 @@ class InsertConfig(Section):
 
 class RecordingConfig(Section):
     enabled: bool = Field(True, description="Write RUN_DIR/recording.mcap.")
-    chunk_size_bytes: int = Field(4 * 1024 * 1024, ge=1024, description="MCAP chunk size [bytes].")
+    chunk_size_bytes: int = Field(1024 * 1024, ge=1024, description="MCAP chunk size [bytes]; smaller chunks leave more of a cut recording readable.")
 
 
 class Config(Section):

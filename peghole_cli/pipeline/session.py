@@ -94,7 +94,7 @@ def _finish_recording(run_dir: Path, partial: Path, ran_any: bool) -> None:
     os.replace(partial, final)
 
 
-def execute(inv: Invocation, backend_factory=None) -> RunResult:
+def execute(inv: Invocation, backend_factory=None, on_event=None) -> RunResult:
     """Run the invocation's stages; the recording is finalised even when a stage fails."""
     from backends import create_backend
     from peghole_cli.recording.recorder import RecordingBackend
@@ -141,9 +141,14 @@ def execute(inv: Invocation, backend_factory=None) -> RunResult:
         b = clock.get("backend")
         return b.clock.time_ns if b is not None else 0
 
-    def on_event(event: dict) -> None:
+    def events(event: dict) -> None:
         if writer is not None:
-            writer.write("/pipeline/stage", codec.to_jsonable(event), now())
+            # Metrics stay out of the recording: some are wall-clock timings, and a recording
+            # must be byte-identical for the same seed. They are in the manifests.
+            recorded = {k: v for k, v in event.items() if k != "metrics"}
+            writer.write("/pipeline/stage", codec.to_jsonable(recorded), now())
+        if on_event is not None:
+            on_event(event)
         if viewer is not None and event["event"] == "end":
             viewer.show_run_dir(inv.run_dir)
 
@@ -152,7 +157,7 @@ def execute(inv: Invocation, backend_factory=None) -> RunResult:
             writer.write(topic, codec.to_jsonable(message), now())
 
     runner = Runner(inv.config, inv.run_dir, backend_factory=open_backend,
-                    resume_command=resume_command(inv), events=on_event, record=on_record)
+                    resume_command=resume_command(inv), events=events, record=on_record)
     ran_any = True
     try:
         result = runner.run(inv.targets, force=inv.force, from_stage=inv.from_stage,

@@ -30,7 +30,7 @@ LIBRARY = "peghole-recorder/1"
 class RecordingWriter:
     """Writes JSON messages to an MCAP file; a context manager."""
 
-    def __init__(self, path: str | Path, chunk_size: int = 4 * 1024 * 1024):
+    def __init__(self, path: str | Path, chunk_size: int = 1024 * 1024):
         self.path = Path(path)
         self._fh = open(self.path, "wb")
         self._writer = Writer(self._fh, chunk_size=chunk_size, compression=CompressionType.ZSTD)

@@ -18,7 +18,6 @@ from pydantic import ValidationError
 from peghole_cli.config import Config
 from peghole_cli.errors import ConfigError, RecordingError
 from peghole_cli.pipeline.graph import STAGES
-from peghole_cli.pipeline.runner import read_manifest
 from peghole_cli.recording.mcap_io import iter_messages, read_metadata
 
 
@@ -99,18 +98,26 @@ def replay(path: str | Path, run_dir: Path | None = None, atol: float = 0.0,
     targets = tuple(events)
     inv = Invocation(verb="replay", targets=targets, config=cfg, config_path=None,
                      run_dir=run_dir, force=True)
-    t0 = time.perf_counter()
-    execute(inv, backend_factory=factory)
-    wall = time.perf_counter() - t0
-    compared = 0
-    for name, e in events.items():
-        m = read_manifest(run_dir / name) or {}
-        rec, now = e.get("outputs", {}), m.get("outputs", {})
+    compared = [0]
+
+    def check_stage(event: dict) -> None:
+        """Each stage's outputs against the recorded ones as soon as it ends: the first stage
+        that differs is reported, not a later one that merely consumed its outputs."""
+        if event["event"] != "end" or event["stage"] not in events:
+            return
+        name = event["stage"]
+        rec, now = events[name].get("outputs", {}), event.get("outputs", {})
         for file in sorted(set(rec) | set(now)):
             if rec.get(file) != now.get(file):
-                raise ReplayDivergence(0, name, f"{name}/{file}", rec.get(file, "absent"),
+                b = holder.get("backend")
+                t = b.cursor.last_time() if b is not None else 0
+                raise ReplayDivergence(t, name, f"{name}/{file}", rec.get(file, "absent"),
                                        now.get(file, "absent"), "stage output differs")
-            compared += 1
+            compared[0] += 1
+
+    t0 = time.perf_counter()
+    execute(inv, backend_factory=factory, on_event=check_stage)
+    wall = time.perf_counter() - t0
     backend = holder.get("backend")
     commands = frames = 0
     if backend is not None:
@@ -121,4 +128,4 @@ def replay(path: str | Path, run_dir: Path | None = None, atol: float = 0.0,
                                    "the pipeline did less than was recorded")
         commands = backend.robot.commands_checked
         frames = sum(1 for m in backend.messages if m.topic == "/camera/left/image")
-    return ReplayReport(path, run_dir, list(targets), commands, frames, wall, compared)
+    return ReplayReport(path, run_dir, list(targets), commands, frames, wall, compared[0])

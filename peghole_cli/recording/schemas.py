@@ -121,7 +121,7 @@ STAGE_EVENT = {
         "event": {"type": "string", "enum": ["start", "end", "skip", "fail"]},
         "stage": {"type": "string"}, "key": {"type": "string"},
         "outputs": {"type": "object", "additionalProperties": {"type": "string"}},
-        "metrics": {"type": "object"}, "error": {"type": "string"},
+        "error": {"type": "string"},
     },
 }
 
