@@ -353,6 +353,82 @@ def export_onnx(model, meta: ModelMeta, path: Path) -> None:
     onnx.save(om, str(path))
 
 
+# ---------------------------------------------------------------------------- warm start
+
+CBL_NAMES = ("b0", "b1", "b2", "b3", "b4", "b5", "b6", "b7", "b8", "b9", "b10")
+
+
+def infer_width(init: Path) -> float:
+    """The channel multiplier of a model written by `export_onnx` (from its first conv)."""
+    import onnx
+    from onnx import numpy_helper
+
+    inits = {t.name: t for t in onnx.load(str(init)).graph.initializer}
+    c0 = numpy_helper.to_array(inits["b0.w"]).shape[0]
+    return c0 / 16.0
+
+
+def init_from_onnx(model, path: Path, calib_x=None) -> None:
+    """Rebuild the torch model from an ONNX file written by `export_onnx` (BN folded).
+
+    The folded conv weight W and bias b go into conv (no bias) + BN.  If ``calib_x`` (a batch)
+    is given, the BN running statistics are set to the measured per-channel mean/variance of
+    W x and gamma = sqrt(var + eps), beta = mean + b: the eval-mode function is exactly the ONNX
+    one and the first training-mode batches (batch statistics ≈ those) change it little.
+    """
+    import onnx
+    import torch
+    from onnx import numpy_helper
+
+    inits = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(path)).graph.initializer}
+    with torch.no_grad():
+        for name in CBL_NAMES:
+            conv, bn = getattr(model, name)[0], getattr(model, name)[1]
+            w, b = inits[f"{name}.w"], inits[f"{name}.b"]
+            if tuple(conv.weight.shape) != w.shape:
+                raise SystemExit(f"--init {path}: {name} has shape {w.shape}, the model "
+                                 f"{tuple(conv.weight.shape)} (wrong --width?)")
+            conv.weight.copy_(torch.from_numpy(w))
+            bn.running_mean.zero_()
+            bn.running_var.fill_(1.0 - bn.eps)
+            bn.weight.fill_(1.0)
+            bn.bias.copy_(torch.from_numpy(b))
+        for name in ("h16", "h32"):
+            h = getattr(model, name)
+            h.weight.copy_(torch.from_numpy(inits[f"{name}.w"]))
+            h.bias.copy_(torch.from_numpy(inits[f"{name}.b"]))
+        if calib_x is None:
+            return
+        stats, hooks = {}, []
+        for name in CBL_NAMES:
+            def hook(_m, _i, out, name=name):
+                o = out.double()
+                stats[name] = (o.mean((0, 2, 3)), o.var((0, 2, 3), unbiased=False))
+            hooks.append(getattr(model, name)[0].register_forward_hook(hook))
+        model.eval()
+        model(calib_x)
+        for h in hooks:
+            h.remove()
+        for name in CBL_NAMES:
+            bn = getattr(model, name)[1]
+            mu, var = stats[name]
+            bn.running_mean.copy_(mu.float())
+            bn.running_var.copy_(var.float())
+            bn.weight.copy_(torch.sqrt(var + bn.eps).float())
+            bn.bias.add_(mu.float())
+
+
+def load_init(model, init: Path, calib_x):
+    """``--init``: a .pt state dict (``--save-pt``) or an ONNX model from `export_onnx`."""
+    import torch
+
+    if init.suffix == ".pt":
+        ck = torch.load(str(init), map_location="cpu")
+        model.load_state_dict(ck["model"])
+    else:
+        init_from_onnx(model, init, calib_x)
+
+
 # ---------------------------------------------------------------------------- main
 
 
@@ -367,6 +443,16 @@ def main(argv=None) -> int:
     ap.add_argument("--lr", type=float, default=3e-3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--init", type=Path, default=None,
+                    help="Warm start: a .pt checkpoint (--save-pt) or an ONNX model written by this "
+                         "script (weights rebuilt from its initializers; its anchors are kept).")
+    ap.add_argument("--save-pt", type=Path, default=None,
+                    help="Also write a torch checkpoint (state dict + anchors) here.")
+    ap.add_argument("--warmup", type=int, default=50, help="Linear lr warm-up steps.")
+    ap.add_argument("--tilt-weight", type=float, default=1.0,
+                    help="Sampling weight of training images holding a labelled hole tilted "
+                         ">= --tilt-deg (grazing views are where the misses are); 1 = uniform.")
+    ap.add_argument("--tilt-deg", type=float, default=55.0)
     a = ap.parse_args(argv)
 
     import torch
@@ -380,10 +466,29 @@ def main(argv=None) -> int:
     meta0 = ModelMeta(NET_VGA, STRIDES, {s: np.ones((3, 2)) for s in STRIDES}, ("hole",),
                       ds["sha256"], "center", a.image_scale, 114)
     t_load = time.perf_counter()
-    imgs, pos, ign, _ = load_split(a.data, "train", meta0)
+    imgs, pos, ign, index = load_split(a.data, "train", meta0)
     wh = np.concatenate([p[:, 2:] - p[:, :2] for p in pos])
-    anchors_all = kmeans_anchors(wh, 6)
-    anchors = {16: anchors_all[:3], 32: anchors_all[3:]}
+    if a.init is not None and a.init.suffix != ".pt":
+        from peghole_cli.vision.detector import load_session, parse_meta
+
+        init_meta = parse_meta(load_session(a.init, 1).get_modelmeta().custom_metadata_map, str(a.init))
+        anchors = {s: np.asarray(init_meta.anchors[s], dtype=np.float64) for s in STRIDES}
+        anchors_all = np.concatenate([anchors[s] for s in STRIDES])
+        a.width = infer_width(a.init)
+    elif a.init is not None:
+        import torch as _t
+
+        ck = _t.load(str(a.init), map_location="cpu")
+        anchors = {int(k): np.asarray(v, dtype=np.float64) for k, v in ck["anchors"].items()}
+        anchors_all = np.concatenate([anchors[s] for s in STRIDES])
+        a.width = float(ck["width"])
+    else:
+        anchors_all = kmeans_anchors(wh, 6)
+        anchors = {16: anchors_all[:3], 32: anchors_all[3:]}
+    tilt = np.array([max([h["tilt_deg"] for h in r["holes"] if h["status"] in ("full", "truncated")],
+                         default=0.0) for r in index["images"]])
+    weights = np.where(tilt >= a.tilt_deg, a.tilt_weight, 1.0)
+    weights = weights / weights.sum()
     meta = ModelMeta(NET_VGA, STRIDES, anchors, ("hole",), ds["sha256"], "center", a.image_scale, 114,
                      extra={"network": f"yolov3-tiny width {a.width}, 1 grey channel",
                             "train_images": str(len(imgs))})
@@ -391,11 +496,18 @@ def main(argv=None) -> int:
           f"anchors (network px) {np.round(anchors_all, 1).tolist()}", flush=True)
 
     model = build_torch_model(a.width)
+    init_note = ""
+    if a.init is not None:
+        calib_idx = rng.choice(len(imgs), 64, replace=False)
+        calib_x, _, _ = sample_batch(imgs, pos, ign, calib_idx, np.random.default_rng(a.seed + 1), meta)
+        load_init(model, a.init, torch.from_numpy(calib_x))
+        init_note = f"{a.init.name} sha256 {hashlib.sha256(a.init.read_bytes()).hexdigest()[:16]}"
+        print(f"warm start from {a.init} (width {a.width}, anchors kept)", flush=True)
     n_par = sum(p.numel() for p in model.parameters())
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=5e-4)
     budget = a.minutes * 60.0
     t0 = time.perf_counter()
-    step, warm = 0, 50
+    step, warm = 0, max(1, a.warmup)
     log = []
     # The schedule runs on wall-clock time, not steps: on a shared machine the step time varies.
     while True:
@@ -405,7 +517,7 @@ def main(argv=None) -> int:
         lr = a.lr * min(1.0, (step + 1) / warm) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * frac)))
         for g in opt.param_groups:
             g["lr"] = lr
-        idx = rng.choice(len(imgs), a.batch, replace=False)
+        idx = rng.choice(len(imgs), a.batch, replace=False, p=weights)
         xb, bx, ig = sample_batch(imgs, pos, ign, idx, rng, meta)
         model.train()
         loss, parts = yolo_loss(model(torch.from_numpy(xb)), bx, ig, anchors)
@@ -423,12 +535,20 @@ def main(argv=None) -> int:
     model.eval()
     meta.extra.update({"train_seconds": f"{train_s:.0f}", "train_steps": str(step),
                        "batch": str(a.batch), "parameters": str(n_par)})
+    if init_note:
+        meta.extra["init"] = init_note
+    if a.save_pt is not None:
+        a.save_pt.parent.mkdir(parents=True, exist_ok=True)
+        torch.save({"model": model.state_dict(), "width": a.width,
+                    "anchors": {str(k): v.tolist() for k, v in anchors.items()}}, str(a.save_pt))
     export_onnx(model, meta, a.out)
     report = {"train_seconds": round(train_s, 1), "steps": step, "batch": a.batch,
               "epochs": round(step * a.batch / len(imgs), 2), "width": a.width,
               "image_scale": a.image_scale, "parameters": n_par, "threads": a.threads,
               "anchors": {str(k): v.round(2).tolist() for k, v in anchors.items()},
               "dataset_sha256": ds["sha256"], "train_images": len(imgs), "log": log,
+              "init": init_note or None, "lr": a.lr, "warmup_steps": warm,
+              "tilt_weight": a.tilt_weight, "tilt_deg": a.tilt_deg,
               "onnx_sha256": hashlib.sha256(a.out.read_bytes()).hexdigest(),
               "onnx_bytes": a.out.stat().st_size}
     (a.out.parent / "training.json").write_text(json.dumps(report, indent=1) + "\n")
