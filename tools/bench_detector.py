@@ -68,6 +68,17 @@ def match(boxes: np.ndarray, scores: np.ndarray, holes: list[dict], iou_thr: flo
     return flag, which, full
 
 
+TILT_BINS = ((0.0, 50.0), (50.0, 62.0), (62.0, 90.0))
+
+
+def tilt_bin(tilt_deg: float) -> str:
+    """The tilt class of a hole (degrees between the view ray and the hole axis)."""
+    for lo, hi in TILT_BINS:
+        if lo <= tilt_deg < hi:
+            return f"{lo:02.0f}-{hi:02.0f}"
+    return "other"
+
+
 def pct(v, q):
     return float(np.percentile(v, q)) if len(v) else None
 
@@ -97,6 +108,10 @@ def main(argv=None) -> int:
     lat: dict[str, list[float]] = {}
     lat_full: dict[str, list[float]] = {}
     n_fp_op = 0
+    tilt_pos: dict[str, int] = {}
+    tilt_hit: dict[str, int] = {}
+    missed_tilts: list[float] = []
+    err_by_tilt: dict[str, list[float]] = {}
     for rec in recs:
         img = cv2.imread(str(a.data / "test" / rec["file"]), cv2.IMREAD_GRAYSCALE)
         size = f"{rec['width']}x{rec['height']}"
@@ -119,6 +134,14 @@ def main(argv=None) -> int:
         op = scores >= thr
         n_fp_op += int(np.sum(op & (flag == 0)))
         hits_size[size] = hits_size.get(size, 0) + int(np.sum(op & (flag == 1)))
+        found = set(int(which[d]) for d in np.nonzero(op & (flag == 1))[0])
+        for j, h in enumerate(full):
+            tb = tilt_bin(h["tilt_deg"])
+            tilt_pos[tb] = tilt_pos.get(tb, 0) + 1
+            if j in found:
+                tilt_hit[tb] = tilt_hit.get(tb, 0) + 1
+            else:
+                missed_tilts.append(float(h["tilt_deg"]))
         t2 = time.perf_counter()
         det.detect(img)  # timing at the operating threshold
         t2b = time.perf_counter()
@@ -130,6 +153,7 @@ def main(argv=None) -> int:
                 n_cen_fail += 1
                 continue
             err_c.append(float(np.hypot(*(dets[d].centroid_xy - h["centre_xy"]))))
+            err_by_tilt.setdefault(tilt_bin(h["tilt_deg"]), []).append(err_c[-1])
             err_e.append(float(np.hypot(*(dets[d].centroid_xy - h["ellipse_centre_xy"]))))
             sig.append(dets[d].centroid_sigma_px)
         for h in full:  # the centre method alone, on the true boxes
@@ -157,6 +181,14 @@ def main(argv=None) -> int:
                             "median": pct(err_c, 50), "p95": pct(err_c, 95),
                             "max": round(float(err_c.max()), 4) if len(err_c) else None,
                             "n": len(err_c), "failed": n_cen_fail},
+        "recall_by_tilt_deg": {k: round(tilt_hit.get(k, 0) / max(v, 1), 5)
+                               for k, v in sorted(tilt_pos.items())},
+        "positives_by_tilt_deg": dict(sorted(tilt_pos.items())),
+        "missed": len(missed_tilts),
+        "missed_tilt_deg_median": pct(missed_tilts, 50),
+        "centre_error_by_tilt_deg": {k: {"mean": round(float(np.mean(v)), 4), "median": pct(v, 50),
+                                         "p95": pct(v, 95), "n": len(v)}
+                                     for k, v in sorted(err_by_tilt.items())},
         "centre_error_vs_rim_ellipse_px": {"mean": round(float(err_e.mean()), 4) if len(err_e) else None,
                                            "p95": pct(err_e, 95)},
         "centre_error_on_true_boxes_px": {"mean": round(float(np.mean(err_o)), 4) if err_o else None,
