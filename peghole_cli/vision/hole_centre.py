@@ -3,7 +3,9 @@ centroids computation").
 
 Inside a detector box the hole is a dark disc/ellipse; the speckle pattern around it has dark
 dots too, many touching the rim (at 50 % ink coverage, about half the rim).  So:
-  1. Otsu threshold of the box's neighbourhood → dark pixels; the dark component at the box centre;
+  1. Otsu threshold of the box's neighbourhood → dark pixels, cut to the box grown by 15 % (the
+     hole's ellipse touches its box's four sides, so darker pixels beyond are speckle or
+     background); the dark component at the box centre;
   2. morphological opening by an ellipse homothetic to the hole (0.6 x its axes, from the
      component's second moments after a first opening by a disc): the opening of a convex set by
      a smaller homothetic copy is the set itself, while speckles clinging to the rim, narrower
@@ -13,13 +15,18 @@ dots too, many touching the rim (at 50 % ink coverage, about half the rim).  So:
      agrees with the mask's ellipse and, when the speckle ink is measurably lighter than the hole
      (the sim paints it so; a real through-hole shows the shadowed table), where the profile goes
      from the hole straight to paper, not through ink (a touching speckle moves the crossing out);
-  4. a least-squares ellipse through the kept points, re-gated at 3 sigma; its centre is the hole
-     centre, the rim residuals give its uncertainty.  With too few clean rim points the mask's
-     centroid is returned with a larger uncertainty.
+  4. a least-squares ellipse through the kept points, re-gated asymmetrically (a speckle only
+     pushes a crossing outward: 1.2 sigma outside, 3 sigma inside); its centre is the hole
+     centre, the rim residuals give its uncertainty;
+  5. the fit must agree with the box it was asked about (centre within 30 % of the box's smaller
+     side, bounding box 0.6-1.5 x the box's): otherwise the rays are cast again from the box
+     centre with the box as the prior; failing that, the mask's centroid (if it agrees with the
+     box) or the box centre is returned with a larger uncertainty.  This removes the gross
+     failures (a speckle cluster or a neighbouring dark region taken for the hole: errors of
+     10-160 px before).
 
-Known limit: with dense speckle (coverage 0.5) clinging to the rim, step 2 does not cut every
-cluster and step 3 does not reject every touched ray; see the detector's MODEL_CARD.md for the
-measured centre error.
+Known limit: with dense speckle (coverage 0.5) clinging to the rim and blur, step 3 does not
+reject every touched ray; see the detector's MODEL_CARD.md for the measured centre error.
 """
 
 from __future__ import annotations
@@ -33,6 +40,15 @@ N_RAYS = 120
 RAY_STEP_PX = 0.25
 SHAPE_FRACTION = 0.6
 SIGMA_FLOOR_PX = 0.15
+BOX_GROW_PX = 2.0  # dark pixels further than this (or the fraction of the box) outside the box
+BOX_GROW_FRACTION = 0.15  # are not hole
+# A rim fit must agree with the box it was asked about: centre within this fraction of the box's
+# smaller side (at least BOX_CENTRE_PX) of the box centre, its bounding box of similar size.
+BOX_CENTRE_FRACTION = 0.3
+BOX_CENTRE_PX = 1.5
+BOX_SIZE_RATIO = (0.6, 1.5)
+RIM_BOX_GROW_PX = 1.0  # rim points further outside the box than this (or the fraction of its
+RIM_BOX_GROW_FRACTION = 0.1  # larger side) are speckle-shifted
 
 
 @dataclass(frozen=True)
@@ -93,6 +109,13 @@ def hole_mask(roi: np.ndarray, box_local: np.ndarray):
     blur = cv2.GaussianBlur(roi, (3, 3), 0)
     _, bw = cv2.threshold(blur, 0, 255, cv2.THRESH_BINARY_INV | cv2.THRESH_OTSU)
     bw_w, bw_h = box_local[2] - box_local[0], box_local[3] - box_local[1]
+    # The hole's ellipse touches the four sides of its box: dark pixels beyond the box (grown for
+    # a network box's error) are speckle or background, never hole.
+    g = max(BOX_GROW_PX, BOX_GROW_FRACTION * max(bw_w, bw_h))
+    inside = np.zeros_like(bw)
+    inside[max(int(np.floor(box_local[1] - g)), 0):max(int(np.ceil(box_local[3] + g)) + 1, 0),
+           max(int(np.floor(box_local[0] - g)), 0):max(int(np.ceil(box_local[2] + g)) + 1, 0)] = 255
+    bw = cv2.bitwise_and(bw, inside)
     c_box = np.array([(box_local[0] + box_local[2]) / 2, (box_local[1] + box_local[3]) / 2])
     k = int(np.clip(0.45 * min(bw_w, bw_h), 3, 31)) | 1
     first = cv2.morphologyEx(bw, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k)))
@@ -150,12 +173,20 @@ def _residuals(pts: np.ndarray, ell) -> np.ndarray:
     return rho - _ellipse_radius(np.arctan2(v, u), max(w / 2, 1e-6), max(h / 2, 1e-6), 0.0)
 
 
-def _fit_rim(roi_f, smooth, c0, prior, mid, ink_level, gate_px):
+def _fit_rim(roi_f, smooth, c0, prior, mid, ink_level, gate_px, box_local=None):
     """Rays from c0 → clean rim points → gated least-squares ellipse; (ell, sigma, n) or None."""
     a, b, ang = prior
     r_max = 1.6 * max(a, b) + 4
     th, rr = _rim_crossings(roi_f, c0, r_max, mid)
     keep = np.abs(rr - _ellipse_radius(th, a, b, ang)) < gate_px
+    if box_local is not None:
+        # The rim lies in its box: crossings beyond it (grown for a network box's error) were
+        # pushed out by a speckle touching the rim.
+        g = max(RIM_BOX_GROW_PX, RIM_BOX_GROW_FRACTION * max(box_local[2] - box_local[0],
+                                                            box_local[3] - box_local[1]))
+        px, py = c0[0] + np.cos(th) * rr, c0[1] + np.sin(th) * rr
+        keep &= ((px >= box_local[0] - g) & (px <= box_local[2] + g)
+                 & (py >= box_local[1] - g) & (py <= box_local[3] + g))
     if ink_level is not None:
         th_l, rr_l = _rim_crossings(smooth, c0, r_max, ink_level)
         rl = dict(zip(np.round(th_l, 6), rr_l))
@@ -175,7 +206,7 @@ def _fit_rim(roi_f, smooth, c0, prior, mid, ink_level, gate_px):
         res = _residuals(pts, ell)
         sig = 1.4826 * np.median(np.abs(res[keep] - np.median(res[keep])))
         # A speckle only ever pushes a crossing outward: gate the outside harder.
-        new = (res < max(2.0 * sig, 0.1)) & (res > -max(3.0 * sig, 0.12))
+        new = (res < max(1.2 * sig, 0.1)) & (res > -max(3.0 * sig, 0.12))
         if np.array_equal(new, keep):
             break
         keep = new
@@ -184,6 +215,21 @@ def _fit_rim(roi_f, smooth, c0, prior, mid, ink_level, gate_px):
     # Centre of a least-squares ellipse fit: sigma ~ sigma_rim sqrt(2 / n) per coordinate.
     sigma = float(np.sqrt(np.mean(res**2)) * np.sqrt(2.0 / max(n - 5, 1)))
     return ell, sigma, n
+
+
+def _agrees_with_box(ell, box_local: np.ndarray) -> bool:
+    """Whether a cv2 RotatedRect ellipse is plausibly the hole of ``box_local`` (ROI px)."""
+    (cx, cy), (w, h), ang = ell
+    bw, bh = box_local[2] - box_local[0], box_local[3] - box_local[1]
+    tol = max(BOX_CENTRE_PX, BOX_CENTRE_FRACTION * min(bw, bh))
+    bc = 0.5 * (box_local[:2] + box_local[2:])
+    if not (np.isfinite(cx) and np.isfinite(cy)) or np.hypot(cx - bc[0], cy - bc[1]) > tol:
+        return False
+    t = np.deg2rad(ang)
+    ex = np.hypot(0.5 * w * np.cos(t), 0.5 * h * np.sin(t)) * 2
+    ey = np.hypot(0.5 * w * np.sin(t), 0.5 * h * np.cos(t)) * 2
+    lo, hi = BOX_SIZE_RATIO
+    return bool(lo * bw - 2 <= ex <= hi * bw + 2 and lo * bh - 2 <= ey <= hi * bh + 2)
 
 
 def hole_centre(gray: np.ndarray, box_xyxy: np.ndarray, grow: float = 0.35) -> HoleCentre | None:
@@ -222,7 +268,30 @@ def hole_centre(gray: np.ndarray, box_xyxy: np.ndarray, grow: float = 0.35) -> H
         (fx, fy), (fw, fh), fang = fit[0]
         fit2 = _fit_rim(roi_f, smooth, np.array([fx, fy]), (fw / 2, fh / 2, np.deg2rad(fang)),
                         mid, ink_level, gate_px=0.8)
-        fit = fit2 or fit
+        fit = fit2 if fit2 is not None and _agrees_with_box(fit2[0], box_local) else fit
+    if fit is not None and not _agrees_with_box(fit[0], box_local):
+        fit = None
+    if fit is None:
+        # The mask misled the rays (speckle merged with it): seed them from the box instead.
+        bc = 0.5 * (box_local[:2] + box_local[2:])
+        ba, bb = 0.5 * (box_local[2] - box_local[0]), 0.5 * (box_local[3] - box_local[1])
+        fit = _fit_rim(roi_f, smooth, bc, (ba, bb, 0.0), mid, ink_level,
+                       gate_px=max(2.0, 0.25 * min(ba, bb) * 2))
+        if fit is not None:
+            (fx, fy), (fw, fh), fang = fit[0]
+            fit2 = _fit_rim(roi_f, smooth, np.array([fx, fy]), (fw / 2, fh / 2, np.deg2rad(fang)),
+                            mid, ink_level, gate_px=0.8)
+            fit = fit2 if fit2 is not None and _agrees_with_box(fit2[0], box_local) else fit
+        if fit is not None and not _agrees_with_box(fit[0], box_local):
+            fit = None
+    if fit is None and not _agrees_with_box(((c0[0], c0[1]), (2 * a, 2 * b), np.degrees(ang)),
+                                            box_local):
+        # Neither the rim nor the mask agrees with the box: the box centre, a loose sigma.
+        bc = 0.5 * (box_local[:2] + box_local[2:])
+        bw_, bh_ = box_local[2] - box_local[0], box_local[3] - box_local[1]
+        centre = bc + [x0, y0]
+        return HoleCentre(centre, 0.25 * min(bw_, bh_), ((centre[0], centre[1]), (bw_, bh_), 0.0),
+                          mask, (x0, y0), 0)
     if fit is None:
         # Too few clean rim points (a rim crowded by speckles): the mask's centroid, with
         # an uncertainty of a quarter of its minor semi-axis.
