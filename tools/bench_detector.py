@@ -176,6 +176,11 @@ def main(argv=None) -> int:
         "recall": round(n_tp_op / max(n_pos, 1), 5),
         "precision": round(n_tp_op / max(n_tp_op + n_fp_op, 1), 5),
         "false_positives": n_fp_op,
+        "recall_precision_at_threshold": {
+            f"{t:.2f}": [round(int(np.sum((scores >= t) & (flags == 1))) / max(n_pos, 1), 5),
+                         round(int(np.sum((scores >= t) & (flags == 1)))
+                               / max(int(np.sum((scores >= t) & (flags >= 0))), 1), 5)]
+            for t in (0.1, 0.2, 0.3, 0.4, 0.5)},
         "recall_by_size": {k: round(hits_size[k] / max(v, 1), 5) for k, v in n_pos_size.items()},
         "centre_error_px": {"mean": round(float(err_c.mean()), 4) if len(err_c) else None,
                             "median": pct(err_c, 50), "p95": pct(err_c, 95),
