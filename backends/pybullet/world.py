@@ -1,0 +1,252 @@
+"""Build the pybullet world: the shared Panda URDF plus the tool, the table, the workpiece and the
+calibration target of the backend-neutral `Scene`.
+
+The robot description string is the one the controller's pinocchio model reads; two pybullet
+adaptations are made to the copy written into the temp dir: links without an ``<inertial>`` get an
+explicit zero one (pybullet would give them 1 kg), and the tool the scene puts on the flange (peg,
+camera housing and support) is appended as fixed links without mass (the configured load already
+stands for them).  The arm never collides with itself (pybullet's default for one multibody).
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pybullet as p
+from scipy.spatial import ConvexHull
+from scipy.spatial.transform import Rotation
+
+from peghole_cli.scene.peg import peg_vertices_pegtip
+from peghole_cli.scene.robot_description import ARM_JOINTS, FLANGE_LINK
+from peghole_cli.scene.target import PLATE_THICKNESS_M
+from peghole_cli.scene.tool import T_left_right, pose
+from peghole_cli.scene.world import Scene
+
+PEG_LINK = "peg"
+STEEL_FRICTION = 0.3
+TARGET_AWAY_M = np.array([0.0, 0.0, -2.0])
+
+
+@dataclass(frozen=True)
+class World:
+    """Body and link ids of what the backend touches after building."""
+
+    robot: int
+    arm_joints: tuple[int, ...]
+    flange_link: int
+    peg_link: int
+    workpiece: int
+    target: int
+
+
+def xyzw(R: np.ndarray) -> list[float]:
+    """Rotation matrix → pybullet quaternion (x, y, z, w)."""
+    return list(Rotation.from_matrix(R).as_quat())
+
+
+def _rpy(R: np.ndarray) -> str:
+    return " ".join(f"{a:.12g}" for a in Rotation.from_matrix(R).as_euler("xyz"))
+
+
+def _xyz(v) -> str:
+    return " ".join(f"{a:.12g}" for a in v)
+
+
+def write_obj(path: Path, verts: np.ndarray, faces: np.ndarray) -> None:
+    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in verts]
+    lines += [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in faces]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _zero_inertial(link: ET.Element) -> None:
+    el = ET.SubElement(link, "inertial")
+    ET.SubElement(el, "origin", xyz="0 0 0", rpy="0 0 0")
+    ET.SubElement(el, "mass", value="0")
+    ET.SubElement(el, "inertia", ixx="0", ixy="0", ixz="0", iyy="0", iyz="0", izz="0")
+
+
+def _tool_link(root: ET.Element, name: str, shapes, rgba) -> None:
+    """A massless link fixed to the flange; ``shapes`` are (T_flange_shape, geometry element)."""
+    link = ET.SubElement(root, "link", name=name)
+    _zero_inertial(link)
+    for T, geom in shapes:
+        for tag in ("visual", "collision"):
+            el = ET.SubElement(link, tag)
+            ET.SubElement(el, "origin", xyz=_xyz(T[:3, 3]), rpy=_rpy(T[:3, :3]))
+            el.append(geom)
+            if tag == "visual":
+                mat = ET.SubElement(el, "material", name=f"{name}_mat")
+                ET.SubElement(mat, "color", rgba=_xyz(rgba))
+    joint = ET.SubElement(root, "joint", name=f"{name}_joint", type="fixed")
+    ET.SubElement(joint, "parent", link=FLANGE_LINK)
+    ET.SubElement(joint, "child", link=name)
+    ET.SubElement(joint, "origin", xyz="0 0 0", rpy="0 0 0")
+
+
+def _box(half) -> ET.Element:
+    return ET.Element("box", size=_xyz(2.0 * np.asarray(half)))
+
+
+def _mesh(path: Path) -> ET.Element:
+    geom = ET.Element("geometry")
+    ET.SubElement(geom, "mesh", filename=str(path), scale="1 1 1")
+    return geom
+
+
+def _geometry(child: ET.Element) -> ET.Element:
+    geom = ET.Element("geometry")
+    geom.append(child)
+    return geom
+
+
+def pybullet_urdf(urdf: str, scene: Scene, tmp: Path) -> Path:
+    """The shared URDF with zero inertials on massless links and the tool appended; its path."""
+    root = ET.fromstring(urdf)
+    for mj in root.findall("mujoco"):
+        root.remove(mj)
+    for link in root.findall("link"):
+        if link.find("inertial") is None:
+            _zero_inertial(link)
+    peg = scene.config.scene.peg
+    v_tip = peg_vertices_pegtip(peg)
+    v_fl = (scene.T_flange_pegtip[:3, :3] @ v_tip.T).T + scene.T_flange_pegtip[:3, 3]
+    write_obj(tmp / "peg.obj", v_fl, ConvexHull(v_fl).simplices)
+    _tool_link(root, PEG_LINK, [(np.eye(4), _mesh(tmp / "peg.obj"))], (0.55, 0.56, 0.58, 1.0))
+    # Camera housing 90 x 25 x 25 mm and its support plate, as in the MuJoCo scene.
+    cam = scene.config.camera
+    T_fl = scene.T_flange_camera
+    T_case = T_fl @ pose(np.eye(3), np.array([cam.baseline_m / 2, 0.0, -0.0125]))
+    pos = T_fl[:3, 3]
+    R_sup = Rotation.from_euler("z", np.arctan2(pos[1], pos[0]) + np.pi / 2).as_matrix()
+    T_sup = pose(R_sup, np.array([pos[0] * 0.9, pos[1] * 0.9, pos[2] / 2]))
+    _tool_link(root, "camera_case", [(T_case, _geometry(_box((0.045, 0.0125, 0.0125))))],
+               (0.1, 0.1, 0.1, 1.0))
+    _tool_link(root, "camera_support", [(T_sup, _geometry(_box((0.012, 0.003, pos[2] / 2))))],
+               (0.15, 0.3, 0.7, 1.0))
+    path = tmp / "panda_peghole.urdf"
+    path.write_text(ET.tostring(root, encoding="unicode"))
+    return path
+
+
+def _texture(c: int, tmp: Path, name: str, grey: np.ndarray) -> int:
+    path = tmp / f"{name}.png"
+    cv2.imwrite(str(path), grey)
+    return p.loadTexture(str(path), physicsClientId=c)
+
+
+def _textured_body(c: int, verts, faces, uv, normals, tex: int, collision: int, T: np.ndarray) -> int:
+    vis = p.createVisualShape(p.GEOM_MESH, vertices=np.asarray(verts).tolist(),
+                              indices=np.asarray(faces).ravel().tolist(),
+                              uvs=np.asarray(uv).tolist(), normals=np.asarray(normals).tolist(),
+                              physicsClientId=c)
+    body = p.createMultiBody(0.0, collision, vis, T[:3, 3].tolist(), xyzw(T[:3, :3]),
+                             physicsClientId=c)
+    p.changeVisualShape(body, -1, textureUniqueId=tex, rgbaColor=(1, 1, 1, 1), physicsClientId=c)
+    return body
+
+
+def _vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    n = np.zeros_like(verts, dtype=float)
+    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    for k in range(3):
+        np.add.at(n, faces[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def add_workpiece(c: int, scene: Scene, tmp: Path) -> int:
+    """Collision boxes (chords, hole rings, flanges) and the speckled top surface, one body."""
+    wp = scene.workpiece
+    boxes = wp.boxes
+    coll = p.createCollisionShapeArray(
+        [p.GEOM_BOX] * len(boxes), halfExtents=[b.half_size_m.tolist() for b in boxes],
+        collisionFramePositions=[b.T_workpiece_box[:3, 3].tolist() for b in boxes],
+        collisionFrameOrientations=[xyzw(b.T_workpiece_box[:3, :3]) for b in boxes],
+        physicsClientId=c)
+    tex = _texture(c, tmp, "speckle", wp.texture)
+    verts = np.asarray(wp.vertices_m, dtype=float)
+    faces = np.asarray(wp.faces, dtype=int)
+    body = _textured_body(c, verts, faces, wp.texcoords, _vertex_normals(verts, faces), tex, coll,
+                          scene.T_base_workpiece)
+    p.changeDynamics(body, -1, lateralFriction=STEEL_FRICTION, physicsClientId=c)
+    # The end flanges are seen (plain white); the other boxes are collision only.
+    legs = [boxes[i] for i in wp.leg_boxes]
+    vis = p.createVisualShapeArray(
+        [p.GEOM_BOX] * len(legs), halfExtents=[b.half_size_m.tolist() for b in legs],
+        visualFramePositions=[b.T_workpiece_box[:3, 3].tolist() for b in legs],
+        visualFrameOrientations=[xyzw(b.T_workpiece_box[:3, :3]) for b in legs],
+        rgbaColors=[(0.85, 0.85, 0.85, 1.0)] * len(legs), physicsClientId=c)
+    T = scene.T_base_workpiece
+    p.createMultiBody(0.0, -1, vis, T[:3, 3].tolist(), xyzw(T[:3, :3]), physicsClientId=c)
+    return body
+
+
+def add_table(c: int, scene: Scene) -> int:
+    z = scene.config.scene.table_height_m
+    coll = p.createCollisionShape(p.GEOM_PLANE, physicsClientId=c)
+    vis = p.createVisualShape(p.GEOM_BOX, halfExtents=(2.0, 2.0, 0.005),
+                              visualFramePosition=(0, 0, -0.005), rgbaColor=(0.22, 0.22, 0.22, 1),
+                              physicsClientId=c)
+    body = p.createMultiBody(0.0, coll, vis, (0.0, 0.0, z), physicsClientId=c)
+    p.changeDynamics(body, -1, lateralFriction=STEEL_FRICTION, physicsClientId=c)
+    return body
+
+
+def add_target(c: int, scene: Scene, tmp: Path) -> int:
+    """The checkerboard plate, parked below the table until it is placed."""
+    tg = scene.target
+    (x0, x1), (y0, y1) = tg.x_range_m, tg.y_range_m
+    verts = np.array([(x0, y0, 0.0), (x1, y0, 0.0), (x1, y1, 0.0), (x0, y1, 0.0)])
+    uv = [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)]
+    faces = np.array([(0, 1, 2), (0, 2, 3)])
+    t = PLATE_THICKNESS_M
+    ctr = tg.centre_target_m
+    coll = p.createCollisionShape(p.GEOM_BOX, halfExtents=((x1 - x0) / 2, (y1 - y0) / 2, t / 2),
+                                  collisionFramePosition=(ctr[0], ctr[1], -t / 2 - 1e-5),
+                                  physicsClientId=c)
+    tex = _texture(c, tmp, "checker", tg.texture)
+    normals = np.tile((0.0, 0.0, 1.0), (4, 1))
+    body = _textured_body(c, verts, faces, uv, normals, tex, coll, pose(np.eye(3), TARGET_AWAY_M))
+    p.changeDynamics(body, -1, lateralFriction=STEEL_FRICTION, physicsClientId=c)
+    return body
+
+
+def _link_indices(c: int, robot: int) -> dict[str, int]:
+    """Child link name → link (= joint) index."""
+    out = {}
+    for j in range(p.getNumJoints(robot, physicsClientId=c)):
+        info = p.getJointInfo(robot, j, physicsClientId=c)
+        out[info[12].decode()] = j
+        out["joint:" + info[1].decode()] = j
+    return out
+
+
+def load_robot(c: int, urdf_path: Path) -> tuple[int, tuple[int, ...], int, int]:
+    """Fixed-base arm with the URDF inertias, no damping, default motors off."""
+    robot = p.loadURDF(str(urdf_path), useFixedBase=True, flags=p.URDF_USE_INERTIA_FROM_FILE,
+                       physicsClientId=c)
+    idx = _link_indices(c, robot)
+    arm = tuple(idx["joint:" + name] for name in ARM_JOINTS)
+    for j in range(-1, p.getNumJoints(robot, physicsClientId=c)):
+        p.changeDynamics(robot, j, linearDamping=0.0, angularDamping=0.0, jointDamping=0.0,
+                         lateralFriction=STEEL_FRICTION, physicsClientId=c)
+    # pybullet's default velocity motors would hold the joints: switch them off for torque control.
+    p.setJointMotorControlArray(robot, arm, p.VELOCITY_CONTROL, forces=[0.0] * len(arm),
+                                physicsClientId=c)
+    return robot, arm, idx[FLANGE_LINK], idx[PEG_LINK]
+
+
+def build_world(c: int, scene: Scene, urdf: str, tmp: Path) -> World:
+    cfg = scene.config
+    p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
+    p.setTimeStep(cfg.backend.timestep_s, physicsClientId=c)
+    p.setPhysicsEngineParameter(numSubSteps=0, deterministicOverlappingPairs=1,
+                                physicsClientId=c)
+    robot, arm, flange, peg = load_robot(c, pybullet_urdf(urdf, scene, tmp))
+    add_table(c, scene)
+    wp = add_workpiece(c, scene, tmp)
+    target = add_target(c, scene, tmp)
+    return World(robot, arm, flange, peg, wp, target)
