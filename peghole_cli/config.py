@@ -63,7 +63,16 @@ class MujocoBackendConfig(Section):
 
 class PybulletBackendConfig(Section):
     kind: Literal["pybullet"] = "pybullet"
-    timestep_s: float = Field(0.001, gt=0.0, le=0.001, description="Physics time step [s].")
+    timestep_s: float = Field(0.001, gt=0.0, le=0.001, description="Physics time step [s]; the 1 ms control period is an integer number of steps.")
+    velocity_gain_Nm_s_per_rad: Vec7 = Field(
+        (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0),
+        description="Gains of the emulated internal joint-velocity loop of the Panda [N m s/rad] (evaluated implicitly: pybullet has no rotor inertia).",
+    )
+    position_gain_Nm_per_rad: Vec7 = Field(
+        (3000.0, 3000.0, 3000.0, 3000.0, 1250.0, 750.0, 250.0),
+        description="Gains on the integral of the joint-velocity error of the emulated internal loop [N m/rad]; 0 gives a pure velocity loop.",
+    )
+    reflex_contact_force_N: float = Field(150.0, ge=0.0, description="Cartesian reflex: abort a motion when the true contact force on the peg exceeds this (0 = off) [N].")
     perturbation: Perturbation = Field(default_factory=Perturbation, description="Plant/model mismatch.")
 
 
