@@ -139,9 +139,12 @@ def _texture(c: int, tmp: Path, name: str, grey: np.ndarray) -> int:
 
 
 def _textured_body(c: int, verts, faces, uv, normals, tex: int, collision: int, T: np.ndarray) -> int:
+    """A static body with a textured mesh; ``uv`` as the scene gives them (row 0 of the texture
+    image at v = 0), flipped in v for TinyRenderer, which puts the last image row at v = 0."""
+    uv_gl = np.asarray(uv, dtype=float) * (1.0, -1.0) + (0.0, 1.0)
     vis = p.createVisualShape(p.GEOM_MESH, vertices=np.asarray(verts).tolist(),
                               indices=np.asarray(faces).ravel().tolist(),
-                              uvs=np.asarray(uv).tolist(), normals=np.asarray(normals).tolist(),
+                              uvs=uv_gl.tolist(), normals=np.asarray(normals).tolist(),
                               physicsClientId=c)
     body = p.createMultiBody(0.0, collision, vis, T[:3, 3].tolist(), xyzw(T[:3, :3]),
                              physicsClientId=c)
