@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from peghole_cli.scene.peg import peg_vertices_pegtip
 from peghole_cli.scene.robot_description import ARM_JOINTS, FLANGE_LINK
 from peghole_cli.scene.target import PLATE_THICKNESS_M
-from peghole_cli.scene.tool import T_left_right, pose
+from peghole_cli.scene.tool import pose
 from peghole_cli.scene.world import Scene
 
 PEG_LINK = "peg"
