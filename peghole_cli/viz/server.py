@@ -237,6 +237,11 @@ class MeshcatServer:
         server gone: a viewer must never break the control loop that feeds it)."""
         if self._dead:
             return False
+        if self.proc.poll() is not None:
+            # Gone, even if a process it left behind still holds the pipe open (the write would
+            # then succeed into the void).
+            self._dead = True
+            return False
         try:
             os.write(self._stdin_fd, payload)
         except BlockingIOError:
