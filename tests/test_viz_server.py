@@ -228,6 +228,9 @@ def test_live_viewer_pushes_decimated_configurations_and_cleans_up(run_dir):
         # The server dying (or being killed) never breaks the control loop that feeds it.
         os.kill(server, signal.SIGKILL)
         assert wait_gone(server)
+        deadline = time.monotonic() + 10
+        while viewer.server.alive() and time.monotonic() < deadline:  # the kernel's exit notice
+            time.sleep(0.05)
         viewer._next_ns = 0
         for k in range(3):
             viewer.on_state(RobotState(k, q, z, z, z, np.eye(4)))
