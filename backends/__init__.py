@@ -36,7 +36,8 @@ BUILTIN: dict[str, BackendEntry] = {
         BackendEntry("pybullet", "backends.pybullet.backend:PybulletBackend", "pybullet",
                      ("pybullet", "pinocchio"), "pybullet simulation"),
         BackendEntry("libfranka_stub", "backends.libfranka_stub.backend:LibfrankaStubBackend",
-                     "franka", ("pinocchio",), "real Panda + D435 through a libfranka-shaped API"),
+                     "franka", ("pinocchio",),
+                     "real Panda + D435 via libfranka/librealsense (driver: emulated FCI by default; hardware drivers not verified)"),
         BackendEntry("replay", "backends.replay.backend:ReplayBackend", None, ("mcap",),
                      "serves a recording and checks every command against it"),
     )

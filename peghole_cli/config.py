@@ -78,6 +78,8 @@ class PybulletBackendConfig(Section):
 
 class LibfrankaStubConfig(Section):
     kind: Literal["libfranka_stub"] = "libfranka_stub"
+    driver: Literal["emulated", "pylibfranka"] = Field("emulated", description="'pylibfranka': a real Panda through libfranka's Python bindings (not verified on hardware yet); 'emulated': an in-process kinematic FCI stand-in for dry runs of the hardware code path.")
+    camera: Literal["emulated", "realsense"] = Field("emulated", description="'realsense': a D435 through pyrealsense2 (IR pair, Y8, emitter off; not verified on hardware yet); 'emulated': seeded speckle frames for dry runs.")
     robot_ip: str = Field("172.16.0.2", description="Address of the Panda's control box (FCI).")
     camera_serial: str | None = Field(None, description="Serial number of the D435 to open; the first one found if unset.")
 

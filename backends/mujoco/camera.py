@@ -11,20 +11,12 @@ import mujoco
 import numpy as np
 
 from peghole_cli.config import CameraConfig
-from peghole_cli.interfaces import CameraIntrinsics, Extrinsics, StereoCalibration, StereoFrame
-from peghole_cli.scene.tool import T_left_right
+from peghole_cli.interfaces import StereoCalibration, StereoFrame
+from peghole_cli.scene.tool import nominal_calibration
 
 from .world import HIDDEN_GROUP, LEFT_CAM, RIGHT_CAM
 
 LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
-
-
-def nominal_calibration(cam: CameraConfig) -> StereoCalibration:
-    """Pinhole, no distortion, principal point at the image centre (OpenCV pixel centres)."""
-    intr = CameraIntrinsics(cam.width_px, cam.height_px, cam.fx_px, cam.fy_px,
-                            (cam.width_px - 1) / 2.0, (cam.height_px - 1) / 2.0)
-    T_right_left = np.linalg.inv(T_left_right(cam))
-    return StereoCalibration(intr, intr, Extrinsics(T_right_left[:3, :3], T_right_left[:3, 3]))
 
 
 class MujocoStereoCamera:

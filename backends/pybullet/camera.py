@@ -13,8 +13,8 @@ import numpy as np
 import pybullet as p
 
 from peghole_cli.config import CameraConfig
-from peghole_cli.interfaces import CameraIntrinsics, Extrinsics, StereoCalibration, StereoFrame
-from peghole_cli.scene.tool import T_left_right
+from peghole_cli.interfaces import CameraIntrinsics, StereoCalibration, StereoFrame
+from peghole_cli.scene.tool import T_left_right, nominal_calibration
 
 LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 R_CV_GL = np.diag([1.0, -1.0, -1.0])
@@ -24,14 +24,6 @@ LIGHT = {"lightDirection": (0.0, 0.0, 1.0), "lightColor": (1.0, 1.0, 1.0),
          "lightAmbientCoeff": 0.55, "lightDiffuseCoeff": 0.40, "lightSpecularCoeff": 0.0,
          "shadow": 0}
 """Room light from above, soft, no shadows (the IR emitter is off), as the MuJoCo scene's."""
-
-
-def nominal_calibration(cam: CameraConfig) -> StereoCalibration:
-    """Pinhole, no distortion, principal point at the image centre (OpenCV pixel centres)."""
-    intr = CameraIntrinsics(cam.width_px, cam.height_px, cam.fx_px, cam.fy_px,
-                            (cam.width_px - 1) / 2.0, (cam.height_px - 1) / 2.0)
-    T_right_left = np.linalg.inv(T_left_right(cam))
-    return StereoCalibration(intr, intr, Extrinsics(T_right_left[:3, :3], T_right_left[:3, 3]))
 
 
 def gl_projection(intr: CameraIntrinsics, near: float = Z_NEAR_M, far: float = Z_FAR_M) -> list[float]:

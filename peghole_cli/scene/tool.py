@@ -11,6 +11,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from peghole_cli.config import CameraConfig, PegConfig
+from peghole_cli.interfaces import CameraIntrinsics, Extrinsics, StereoCalibration
 
 HAND_YAW_RAD = -np.pi / 4
 """The hand frame is turned by -45° about the flange z axis (URDF ``panda_hand_joint``)."""
@@ -62,3 +63,12 @@ def nominal_T_flange_camera(camera: CameraConfig) -> np.ndarray:
 def T_left_right(camera: CameraConfig) -> np.ndarray:
     """Right imager's optical frame in the left one: ``baseline_m`` along the left x axis."""
     return pose(np.eye(3), np.array([camera.baseline_m, 0.0, 0.0]))
+
+
+def nominal_calibration(camera: CameraConfig) -> StereoCalibration:
+    """The device (factory) calibration a simulated or emulated D435 reports: pinhole, no
+    distortion, principal point at the image centre (OpenCV pixel centres), the nominal baseline."""
+    intr = CameraIntrinsics(camera.width_px, camera.height_px, camera.fx_px, camera.fy_px,
+                            (camera.width_px - 1) / 2.0, (camera.height_px - 1) / 2.0)
+    T_right_left = np.linalg.inv(T_left_right(camera))
+    return StereoCalibration(intr, intr, Extrinsics(T_right_left[:3, :3], T_right_left[:3, 3]))
