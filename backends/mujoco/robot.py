@@ -21,20 +21,15 @@ link side instead (tau_J then also contains tau_f(dq)).
 
 from __future__ import annotations
 
-from collections import deque
-
 import mujoco
 import numpy as np
 
+from backends.simloop import SimulatedPandaLoop
 from peghole_cli.config import Config
 from peghole_cli.control.limits import JointLimitChecker
 from peghole_cli.interfaces import (
     CONTROL_PERIOD_NS,
     CONTROL_PERIOD_S,
-    CommandException,
-    ControlCallback,
-    ControlException,
-    RobotMode,
     RobotState,
 )
 from peghole_cli.scene.robot_description import FLANGE_LINK, PandaDynamics
@@ -44,7 +39,7 @@ from . import kernels
 LOG_LENGTH = 50
 
 
-class MujocoRobot:
+class MujocoRobot(SimulatedPandaLoop):
     """`peghole_cli.interfaces.Robot` on a MuJoCo model/data pair owned by the backend."""
 
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, config: Config,
@@ -65,12 +60,9 @@ class MujocoRobot:
         self.flange_id = model.body(FLANGE_LINK).id
         self.checker = JointLimitChecker()
         self.time_ns = 0
-        self.mode = RobotMode.IDLE
-        self.dq_d = np.zeros(7)
+        self._init_loop(LOG_LENGTH)
         self.q_d = data.qpos[:7].copy()
         self.tau_J = np.zeros(7)
-        self._log: deque[RobotState] = deque(maxlen=LOG_LENGTH)
-        self._stop_requested = False
         if model.nv != 7 or model.nu != 7:
             raise ValueError("the plant must have exactly the 7 arm joints and actuators")
         self._kp_over_kv = self.kp / self.kv
@@ -129,58 +121,11 @@ class MujocoRobot:
 
     # ------------------------------------------------------------------ control
 
-    def _abort(self, reason: str, message: str) -> ControlException:
-        self.mode = RobotMode.REFLEX
-        self.d.qvel[:] = 0.0  # the brakes engage
-        self.dq_d = np.zeros(7)
-        return ControlException(reason, message, tuple(self._log))
+    def _brake(self) -> None:
+        self.d.qvel[:] = 0.0
 
-    def _check_reflex(self) -> None:
-        if self._contact_force_N is None or self.reflex_force_N <= 0:
-            return
-        f = self._contact_force_N()
-        if f > self.reflex_force_N:
-            raise self._abort("cartesian_reflex",
-                              f"contact force {f:.1f} N above the reflex threshold {self.reflex_force_N:.1f} N")
-
-    def control_joint_velocities(self, callback: ControlCallback) -> RobotState:
-        if self.mode == RobotMode.REFLEX:
-            raise CommandException("the robot is in reflex mode: call automatic_error_recovery()")
-        self._stop_requested = False
-        self.checker.reset(self.dq_d)
-        self.q_d = self.d.qpos[:7].copy()
-        self.mode = RobotMode.MOVE
-        state, period = self.read_once(), 0.0
-        while True:
-            self._log.append(state)
-            cmd = callback(state, period)
-            if self._stop_requested:
-                raise self._abort("motion_aborted_by_stop", "stop() was called during the motion")
-            try:
-                self.checker.check(cmd.dq)
-            except ControlException as exc:
-                raise self._abort(exc.reason, exc.message) from None
-            self.dq_d = np.asarray(cmd.dq, dtype=float).copy()
-            self._advance(self.dq_d)
-            self._check_reflex()
-            state, period = self.read_once(), CONTROL_PERIOD_S
-            if cmd.motion_finished:
-                break
-        self.mode = RobotMode.IDLE
-        state = self.read_once()
-        self._log.append(state)
-        return state
-
-    def stop(self) -> None:
-        """Preempt a running motion (it ends with a `ControlException`); no-op when idle."""
-        if self.mode == RobotMode.MOVE:
-            self._stop_requested = True
-
-    def automatic_error_recovery(self) -> None:
-        if self.mode == RobotMode.REFLEX:
-            self.mode = RobotMode.IDLE
-            self.dq_d = np.zeros(7)
-            self.checker.reset(self.dq_d)
+    def _measured_q(self) -> np.ndarray:
+        return self.d.qpos[:7].copy()
 
     # ------------------------------------------------------------------ test helpers
 

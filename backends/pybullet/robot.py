@@ -24,20 +24,15 @@ torque applied to the joints: it is reported as such, averaged over the physics 
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 import pybullet as p
 
+from backends.simloop import SimulatedPandaLoop
 from peghole_cli.config import Config
 from peghole_cli.control.limits import JointLimitChecker
 from peghole_cli.interfaces import (
     CONTROL_PERIOD_NS,
     CONTROL_PERIOD_S,
-    CommandException,
-    ControlCallback,
-    ControlException,
-    RobotMode,
     RobotState,
 )
 from peghole_cli.scene.robot_description import PandaDynamics
@@ -55,7 +50,7 @@ def gaz_friction_and_slope(dq: np.ndarray, phi1, phi2, phi3) -> tuple[np.ndarray
     return tau_f, phi1 * phi2 * s * (1.0 - s)
 
 
-class PybulletRobot:
+class PybulletRobot(SimulatedPandaLoop):
     """`peghole_cli.interfaces.Robot` on the pybullet client owned by the backend."""
 
     def __init__(self, client: int, world: World, config: Config, dynamics: PandaDynamics,
@@ -75,12 +70,9 @@ class PybulletRobot:
         self._zeros = [0.0] * 7
         self.checker = JointLimitChecker()
         self.time_ns = 0
-        self.mode = RobotMode.IDLE
-        self.dq_d = np.zeros(7)
+        self._init_loop(LOG_LENGTH)
         self.q_d = np.zeros(7)
         self.tau_J = np.zeros(7)
-        self._log: deque[RobotState] = deque(maxlen=LOG_LENGTH)
-        self._stop_requested = False
         self.set_joint_positions(np.array(config.robot.q_home_rad))
 
     # ------------------------------------------------------------------ state
@@ -146,58 +138,11 @@ class PybulletRobot:
         for j, qi in zip(self.joints, q):
             p.resetJointState(self.w.robot, j, qi, 0.0, physicsClientId=self.c)
 
-    def _abort(self, reason: str, message: str) -> ControlException:
-        self.mode = RobotMode.REFLEX
-        self._hold_still()  # the brakes engage
-        self.dq_d = np.zeros(7)
-        return ControlException(reason, message, tuple(self._log))
+    def _brake(self) -> None:
+        self._hold_still()
 
-    def _check_reflex(self) -> None:
-        if self._contact_force_N is None or self.reflex_force_N <= 0:
-            return
-        f = self._contact_force_N()
-        if f > self.reflex_force_N:
-            raise self._abort("cartesian_reflex",
-                              f"contact force {f:.1f} N above the reflex threshold {self.reflex_force_N:.1f} N")
-
-    def control_joint_velocities(self, callback: ControlCallback) -> RobotState:
-        if self.mode == RobotMode.REFLEX:
-            raise CommandException("the robot is in reflex mode: call automatic_error_recovery()")
-        self._stop_requested = False
-        self.checker.reset(self.dq_d)
-        self.q_d = self._q_dq()[0]
-        self.mode = RobotMode.MOVE
-        state, period = self.read_once(), 0.0
-        while True:
-            self._log.append(state)
-            cmd = callback(state, period)
-            if self._stop_requested:
-                raise self._abort("motion_aborted_by_stop", "stop() was called during the motion")
-            try:
-                self.checker.check(cmd.dq)
-            except ControlException as exc:
-                raise self._abort(exc.reason, exc.message) from None
-            self.dq_d = np.asarray(cmd.dq, dtype=float).copy()
-            self._advance(self.dq_d)
-            self._check_reflex()
-            state, period = self.read_once(), CONTROL_PERIOD_S
-            if cmd.motion_finished:
-                break
-        self.mode = RobotMode.IDLE
-        state = self.read_once()
-        self._log.append(state)
-        return state
-
-    def stop(self) -> None:
-        """Preempt a running motion (it ends with a `ControlException`); no-op when idle."""
-        if self.mode == RobotMode.MOVE:
-            self._stop_requested = True
-
-    def automatic_error_recovery(self) -> None:
-        if self.mode == RobotMode.REFLEX:
-            self.mode = RobotMode.IDLE
-            self.dq_d = np.zeros(7)
-            self.checker.reset(self.dq_d)
+    def _measured_q(self) -> np.ndarray:
+        return self._q_dq()[0]
 
     # ------------------------------------------------------------------ test helpers
 
