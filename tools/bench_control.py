@@ -3,6 +3,7 @@ true contact forces, observer error against the simulator's contact wrench, and 
 compute time per 1 ms period.
 
     python tools/bench_control.py [--seeds 20] [--lateral-mm 0] [--out .bench/control.json]
+                                  [--set insert.KEY=VALUE ...]
 
 Each seed is a new random workpiece placement; the target hole cycles through the holes (seed mod
 n_holes).  Hole frames come from ground truth (perfect localisation) plus an optional lateral
@@ -41,11 +42,15 @@ def holes_doc(gt, target: int, lateral_m: float) -> dict:
     return {"target": target, "holes": holes}
 
 
-def one(seed: int, lateral_m: float, workdir: Path) -> dict:
+def one(seed: int, lateral_m: float, workdir: Path, overrides: tuple[str, ...] = ()) -> dict:
     from backends.mujoco.backend import MujocoBackend
+    from peghole_cli.config import _set_path, parse_override
     from peghole_cli.stages import approach, insert
 
-    cfg = Config.model_validate({"scene": {"seed": seed}, "camera": SMALL_CAMERA})
+    data: dict = {"scene": {"seed": seed}, "camera": dict(SMALL_CAMERA)}
+    for text in overrides:
+        _set_path(data, *parse_override(text), "--set")
+    cfg = Config.model_validate(data)
     b = MujocoBackend(cfg)
     gt = b.ground_truth()
     target = seed % len(gt.holes)
@@ -101,11 +106,13 @@ def main() -> int:
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--lateral-mm", type=float, default=0.0)
     ap.add_argument("--out", default=str(ROOT / ".bench" / "control.json"))
+    ap.add_argument("--set", action="append", default=[], metavar="KEY.PATH=VALUE",
+                    help="config override, e.g. --set insert.K_o=[10,10,10,10,15,15,15] (repeatable)")
     args = ap.parse_args()
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for seed in range(args.first_seed, args.first_seed + args.seeds):
-            r = one(seed, args.lateral_mm * 1e-3, Path(tmp))
+            r = one(seed, args.lateral_mm * 1e-3, Path(tmp), tuple(args.set))
             m = r["insert"]
             print(f"seed {seed:3d} hole {r['hole']}: success={m['success']!s:5} "
                   f"depth={m['insertion_depth_mm']:6.2f} mm  F_peg={m.get('max_force_N', 0):6.2f} N  "
@@ -116,6 +123,7 @@ def main() -> int:
             runs.append(r)
     summary = summarise(runs)
     summary["lateral_error_mm"] = args.lateral_mm
+    summary["overrides"] = list(args.set)
     per_run = [{"seed": r["seed"], "hole": r["hole"], "insert": r["insert"],
                 "approach": r["approach"]} for r in runs]
     out = Path(args.out)
