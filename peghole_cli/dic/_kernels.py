@@ -35,8 +35,11 @@ NO_INITIAL = 6
 
 MAX_DRIFT_PX = 3.0
 
-# no "nnan"/"ninf": NaN marks a missing initial guess and must survive
-FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
+# Strict IEEE arithmetic, on purpose. With LLVM's fast-math flags (reassociation, FMA
+# contraction) the result of a kernel depended on how it was compiled -- a cold JIT compile,
+# which inlines its callees, and a load from numba's cache gave different last bits -- so the
+# same images reconstructed differently in a fresh checkout and replay could not be bit-exact.
+FAST = False
 _JIT = dict(cache=True, fastmath=FAST, nogil=True)
 
 

@@ -87,7 +87,7 @@ def spline_image(image: np.ndarray, *, prefilter_sigma: float = 0.0) -> SplineIm
     return SplineImage(img, coeffs, gx, gy)
 
 
-@nb.njit(cache=True, fastmath=True, inline="always")
+@nb.njit(cache=True, fastmath=False, inline="always")  # strict IEEE: see dic/_kernels.py
 def _weights(t):
     """Cubic B-spline weights of the four nodes around a point at fraction ``t`` in [0, 1)."""
     t2 = t * t
@@ -99,7 +99,7 @@ def _weights(t):
     return w0, w1, w2, w3
 
 
-@nb.njit(cache=True, fastmath=True, inline="always")
+@nb.njit(cache=True, fastmath=False, inline="always")  # strict IEEE: see dic/_kernels.py
 def _dweights(t):
     """Derivatives of `_weights` with respect to ``t``."""
     t2 = t * t
@@ -110,7 +110,7 @@ def _dweights(t):
     return d0, d1, d2, d3
 
 
-@nb.njit(cache=True, fastmath=True, inline="always")
+@nb.njit(cache=True, fastmath=False, inline="always")  # strict IEEE: see dic/_kernels.py
 def interp(c, x, y):
     """Value of the interpolant with padded coefficients ``c`` at (x, y)."""
     hc = c.shape[0]
@@ -143,7 +143,7 @@ def interp(c, x, y):
     return wy0 * r0 + wy1 * r1 + wy2 * r2 + wy3 * r3
 
 
-@nb.njit(cache=True, fastmath=True, inline="always")
+@nb.njit(cache=True, fastmath=False, inline="always")  # strict IEEE: see dic/_kernels.py
 def interp_grad(c, x, y):
     """Value and gradient (d/dx, d/dy) of the interpolant at (x, y)."""
     hc = c.shape[0]
