@@ -12,11 +12,10 @@ import numpy as np
 
 from peghole_cli.config import CameraConfig
 from peghole_cli.interfaces import StereoCalibration, StereoFrame
+from peghole_cli.scene.sensor import LUMA, to_y8
 from peghole_cli.scene.tool import nominal_calibration
 
 from .world import HIDDEN_GROUP, LEFT_CAM, RIGHT_CAM
-
-LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
 class MujocoStereoCamera:
@@ -48,10 +47,7 @@ class MujocoStereoCamera:
         return r.render().astype(np.float32) @ LUMA
 
     def _to_y8(self, radiance: np.ndarray) -> np.ndarray:
-        img = radiance * self.cfg.exposure
-        if self.cfg.noise_sigma_gl > 0:
-            img += self.cfg.noise_sigma_gl * self.rng.standard_normal(img.shape, dtype=np.float32)
-        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        return to_y8(radiance, self.cfg, self.rng)
 
     def capture(self) -> StereoFrame:
         mujoco.mj_kinematics(self.m, self.d)

@@ -14,9 +14,9 @@ import pybullet as p
 
 from peghole_cli.config import CameraConfig
 from peghole_cli.interfaces import CameraIntrinsics, StereoCalibration, StereoFrame
+from peghole_cli.scene.sensor import LUMA, to_y8
 from peghole_cli.scene.tool import T_left_right, nominal_calibration
 
-LUMA = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 R_CV_GL = np.diag([1.0, -1.0, -1.0])
 """OpenCV optical frame (z forward, y down) → OpenGL camera frame (-z forward, y up)."""
 Z_NEAR_M, Z_FAR_M = 0.005, 20.0
@@ -81,10 +81,7 @@ class PybulletStereoCamera:
         return rgb.astype(np.float32) @ LUMA
 
     def _to_y8(self, radiance: np.ndarray) -> np.ndarray:
-        img = radiance * self.cfg.exposure
-        if self.cfg.noise_sigma_gl > 0:
-            img += self.cfg.noise_sigma_gl * self.rng.standard_normal(img.shape, dtype=np.float32)
-        return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        return to_y8(radiance, self.cfg, self.rng)
 
     def capture(self) -> StereoFrame:
         T_base_flange = self.flange_pose()
