@@ -5,7 +5,9 @@ of the emulated internal velocity loop), ``_brake()`` (stop the arm where it is)
 ``_measured_q()``; and the attributes ``checker`` (JointLimitChecker), ``reflex_force_N`` and
 ``_contact_force_N`` (a callable or None).  This class owns the libfranka semantics: the
 callback's first period is 0 s, each command passes the limit check before it is applied, a
-violation, a contact reflex or ``stop()`` aborts with a `ControlException` carrying the last
+violation, a joint leaving the Panda's position range (``joint_position_limits_violation``: the
+URDF's ranges, where the simulated joint stops sit, are wider), a contact reflex or ``stop()``
+aborts with a `ControlException` carrying the last
 states, and reflex mode refuses motions until ``automatic_error_recovery()``.
 """
 
@@ -59,6 +61,17 @@ class SimulatedPandaLoop:
         self.dq_d = np.zeros(7)
         return ControlException(reason, message, tuple(self._log))
 
+    def _check_position_limits(self, q: np.ndarray) -> None:
+        lim = self.checker.limits
+        if lim.position_min_rad is None or lim.position_max_rad is None:
+            return
+        low, high = q < lim.position_min_rad, q > lim.position_max_rad
+        if low.any() or high.any():
+            j = int(np.argmax(low | high))
+            bound = lim.position_min_rad[j] if low[j] else lim.position_max_rad[j]
+            raise self._abort("joint_position_limits_violation",
+                              f"joint {j + 1} at {q[j]:.4f} rad, beyond its limit {bound:.4f} rad")
+
     def _check_reflex(self) -> None:
         if self._contact_force_N is None or self.reflex_force_N <= 0:
             return
@@ -88,6 +101,7 @@ class SimulatedPandaLoop:
             self._advance(self.dq_d)
             self._check_reflex()
             state, period = self.read_once(), CONTROL_PERIOD_S
+            self._check_position_limits(state.q)
             if cmd.motion_finished:
                 break
         self.mode = RobotMode.IDLE

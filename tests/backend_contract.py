@@ -189,6 +189,25 @@ class SimulatedBackendContract(BackendContract):
         np.testing.assert_array_equal(f1.right, f2.right)
         np.testing.assert_array_equal(g1.T_base_workpiece, g2.T_base_workpiece)
 
+    def test_leaving_the_panda_joint_range_aborts(self, backend):
+        """The simulated joint stops sit at the URDF's wider range; the robot's own limit is
+        2.8973 rad on joint 7, and a motion beyond it ends in joint_position_limits_violation."""
+        robot = backend.robot
+        q_home = robot.read_once().q
+        q = q_home.copy()
+        q[6] = 2.85
+        robot.set_joint_positions(q)
+        with pytest.raises(ControlException) as info:
+            run_for(robot, 1000, smooth_bump(np.array([0, 0, 0, 0, 0, 0, 0.3]), 1.0))
+        assert info.value.reason == "joint_position_limits_violation"
+        assert "joint 7" in info.value.message
+        last = robot.read_once().q[6]
+        assert 2.8973 < last < 2.91
+        robot.automatic_error_recovery()
+        robot.set_joint_positions(q_home)
+        _, final = run_for(robot, 5)
+        assert final.robot_mode != RobotMode.REFLEX
+
     def test_different_seeds_give_different_placements(self, make_backend):
         T = [make_backend(s).ground_truth().T_base_workpiece for s in (11, 12)]
         assert np.abs(T[0] - T[1]).max() > 1e-4

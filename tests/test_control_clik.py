@@ -87,35 +87,70 @@ def test_clik_aligns_below_1e6_while_tracking_p1(model):
     assert np.all(np.diff(sig[:12000]) <= 1e-12)
 
 
-def test_finger_task_turns_the_gripper_without_disturbing_eq8(model):
-    """The lowest-priority finger task drives y_p . x_h to 0 inside the null space of both tasks."""
+def _finger_run(model, q, x_h, n=6000, q7_range=(-2.7973, 2.7973)):
     from peghole_cli.control.clik import (
-        finger_alignment_error,
-        finger_alignment_jacobian,
+        choose_finger_direction,
+        finger_angle,
+        finger_angle_jacobian,
         tertiary_velocity,
     )
 
     dt, k, K = 1e-3, 1.0, np.full(3, 150.0)
-    q = Q_HOME.copy()
     T0 = peg_tip_pose(model.fk_flange(q), T_FP)
-    a_target = T0[:3, 2]                      # already aligned: sigma1 = 0
-    p_d = T0[:3, 3].copy()                    # and at the goal
-    x_h = unit([1.0, 1.0, 0.0])               # y_p starts at 45 deg from the goal
-    x_h = x_h - (x_h @ a_target) * a_target
-    x_h /= np.linalg.norm(x_h)
-    s3 = []
-    for _ in range(6000):
+    a_target, p_d = T0[:3, 2], T0[:3, 3].copy()   # already aligned (sigma1 = 0) and at the goal
+    s3, sign = [], 0.0
+    for _ in range(n):
         Tp = peg_tip_pose(model.fk_flange(q), T_FP)
         J = model.jacobian(q, T_FP)
         a_p, y_p = Tp[:3, 2], Tp[:3, 1]
         s1 = alignment_error(a_target, a_p)
         J1 = alignment_jacobian(a_target, a_p, J[3:])
         dq = task_priority_velocity(s1, J1, J[:3], p_d, np.zeros(3), Tp[:3, 3], k, K)
-        s3.append(finger_alignment_error(y_p, x_h))
-        dq += tertiary_velocity(J1, J[:3], s3[-1], finger_alignment_jacobian(y_p, x_h, J[3:]), 1.0)
+        axis_sign = 1.0 if a_p @ J[3:, 6] >= 0 else -1.0
+        d, sign = choose_finger_direction(y_p, a_p, x_h, q[6], axis_sign, *q7_range, prefer=sign)
+        s3.append(finger_angle(y_p, a_p, d))
+        dq += tertiary_velocity(J1, J[:3], s3[-1], finger_angle_jacobian(a_p, J[3:]), 1.0)
         q = q + dt * dq
     Tp = peg_tip_pose(model.fk_flange(q), T_FP)
-    assert abs(s3[0]) > 0.3
-    np.testing.assert_allclose(s3[-1] / s3[0], np.exp(-6.0), rtol=0.05)  # d(sigma3)/dt = -k3 sigma3
+    return q, np.array(s3), Tp, a_target, p_d
+
+
+def _x_h_at(model, q, angle_rad):
+    """A hole x axis whose finger target is ``angle_rad`` about the peg axis from y_p."""
+    T0 = peg_tip_pose(model.fk_flange(q), T_FP)
+    a, y = T0[:3, 2], T0[:3, 1]
+    x0 = np.cross(y, a)           # perpendicular to the fingers: aligned for x_h = x0
+    return np.cos(angle_rad) * x0 + np.sin(angle_rad) * np.cross(a, x0)
+
+
+def test_finger_task_turns_the_gripper_without_disturbing_eq8(model):
+    """The lowest-priority finger task turns y_p perpendicular to x_h inside the null space of
+    both tasks of eq. (8), with d(sigma3)/dt = -k3 sigma3."""
+    q0 = Q_HOME.copy()
+    x_h = _x_h_at(model, q0, np.deg2rad(45.0))
+    q, s3, Tp, a_target, p_d = _finger_run(model, q0, x_h)
+    assert abs(s3[0]) == pytest.approx(np.deg2rad(45.0), abs=1e-6)
+    np.testing.assert_allclose(s3[-1] / s3[0], np.exp(-6.0), rtol=0.05)
+    assert abs(Tp[:3, 1] @ x_h) < 1e-2                        # fingers perpendicular to x_h
     assert alignment_error(a_target, Tp[:3, 2]) < 1e-8      # the axis did not move
     assert np.linalg.norm(Tp[:3, 3] - p_d) < 1e-5             # nor the tip
+
+
+def test_finger_task_turns_the_long_way_when_the_short_one_leaves_joint_7_range(model):
+    """With joint 7 near its upper limit, the nearer finger direction (70 deg further up) is out
+    of range: the task turns 110 deg the other way."""
+    q0 = Q_HOME.copy()
+    q0[6] = 2.5
+    near = _x_h_at(model, q0, np.deg2rad(70.0))
+    q, s3, _, _, _ = _finger_run(model, q0, near, n=10, q7_range=(-10.0, 10.0))
+    if q[6] < q0[6]:  # this x_h's nearer direction is down: mirror it so that it is up
+        near = _x_h_at(model, q0, np.deg2rad(-70.0))
+    q, s3, _, _, _ = _finger_run(model, q0, near, n=10, q7_range=(-10.0, 10.0))
+    assert abs(s3[0]) == pytest.approx(np.deg2rad(70.0), abs=1e-6)   # unconstrained: the near one
+    assert q[6] > q0[6]
+    q, s3, Tp, a_target, p_d = _finger_run(model, q0, near, n=9000)
+    assert abs(s3[0]) == pytest.approx(np.deg2rad(110.0), abs=1e-6)
+    assert q[6] < q0[6] - 1.0          # the long way down (the other joints share the turn)
+    assert abs(s3[-1]) < 1e-3
+    assert abs(Tp[:3, 1] @ near) < 1e-3
+    assert np.linalg.norm(Tp[:3, 3] - p_d) < 1e-5

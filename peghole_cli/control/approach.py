@@ -17,12 +17,14 @@ import numpy as np
 from peghole_cli.control.clik import (
     alignment_error,
     alignment_jacobian,
-    finger_alignment_error,
-    finger_alignment_jacobian,
+    choose_finger_direction,
+    finger_angle,
+    finger_angle_jacobian,
     task_priority_velocity,
     tertiary_velocity,
 )
 from peghole_cli.control.fastlimit import FastRateLimiter as RateLimiter
+from peghole_cli.control.limits import panda_limits
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.motion import SoftStop
 from peghole_cli.control.terms import ArmTerms
@@ -50,14 +52,19 @@ class ApproachController:
       tol_sigma1, tol_position_m: convergence tolerances at P1.
       settle_timeout_s: how long after the last segment to wait for convergence.
       x_hole, k_finger: optional tertiary task (`clik.tertiary_velocity`): turn the gripper about
-        the peg axis until its finger direction is perpendicular to ``x_hole``.
+        the peg axis until its finger direction is perpendicular to ``x_hole``, to whichever of
+        the two such directions (half a turn apart) the last joint reaches with
+        ``last_joint_margin_rad`` to spare (`clik.choose_finger_direction`): the nearest one can
+        lie beyond joint 7's range, and a motion that ends pressed against a joint stop leaves a
+        constraint torque that the insertion's observer would read as a contact.
     """
 
     def __init__(self, model: PandaModel, T_flange_pegtip: np.ndarray, a_insert: np.ndarray,
                  waypoints: list[tuple[np.ndarray, float]], *, k: float = 1.0,
                  K: np.ndarray = (150.0, 150.0, 150.0), tol_sigma1: float = 1e-6,
                  tol_position_m: float = 1e-4, settle_timeout_s: float = 20.0,
-                 x_hole: np.ndarray | None = None, k_finger: float = 0.0):
+                 x_hole: np.ndarray | None = None, k_finger: float = 0.0,
+                 last_joint_margin_rad: float = 0.1):
         self.terms = ArmTerms(model, T_flange_pegtip)
         self.a_insert = np.asarray(a_insert, dtype=float) / np.linalg.norm(a_insert)
         self.waypoints = [(np.asarray(p, dtype=float), float(T)) for p, T in waypoints]
@@ -70,6 +77,10 @@ class ApproachController:
         self.x_hole = None if x_hole is None else np.asarray(x_hole, dtype=float)
         self.k_finger = float(k_finger)
         self.sigma3 = 0.0
+        self._finger_sign = 0.0
+        lim = panda_limits()  # the robot's range (narrower than the URDF's)
+        self._q7_range = (float(lim.position_min_rad[6]) + last_joint_margin_rad,
+                          float(lim.position_max_rad[6]) - last_joint_margin_rad)
         self.stopper = SoftStop(self.limiter)
         self.segments: list[tuple[float, Quintic]] = []
         self.t = 0.0
@@ -128,10 +139,7 @@ class ApproachController:
             J1 = alignment_jacobian(self.a_insert, a_p, tm.J[3:])
             dq = task_priority_velocity(self.sigma1, J1, tm.J[:3], p_d, dp_d, p_tip, self.k, self.K)
             if self.x_hole is not None and self.k_finger > 0.0:
-                y_p = tm.T_base_frame[:3, 1]
-                self.sigma3 = finger_alignment_error(y_p, self.x_hole)
-                J3 = finger_alignment_jacobian(y_p, self.x_hole, tm.J[3:])
-                dq = dq + tertiary_velocity(J1, tm.J[:3], self.sigma3, J3, self.k_finger)
+                dq = dq + self._finger_velocity(state.q[6], a_p, J1)
             cmd = self.stopper() if self.stopping else JointVelocities(self.limiter(dq))
         i = self.n
         if i < len(self._log["t_s"]):
@@ -142,6 +150,21 @@ class ApproachController:
             lg["step_us"][i] = (time.perf_counter() - tic) * 1e6
         self.n += 1
         return cmd
+
+    def _finger_velocity(self, q7: float, a_p: np.ndarray, J1: np.ndarray) -> np.ndarray:
+        """Tertiary task: turn about a_p to the reachable finger direction (see class doc)."""
+        tm = self.terms
+        y_p = tm.T_base_frame[:3, 1]
+        axis_sign = 1.0 if a_p @ tm.J[3:, 6] >= 0.0 else -1.0
+        choice = choose_finger_direction(y_p, a_p, self.x_hole, q7, axis_sign, *self._q7_range,
+                                         prefer=self._finger_sign)
+        if choice is None:
+            self.sigma3 = 0.0
+            return np.zeros(7)
+        d, self._finger_sign = choice
+        self.sigma3 = finger_angle(y_p, a_p, d)
+        J3 = finger_angle_jacobian(a_p, tm.J[3:])
+        return tertiary_velocity(J1, tm.J[:3], self.sigma3, J3, self.k_finger)
 
     def result(self) -> ApproachResult:
         n = min(self.n, len(self._log["t_s"]))

@@ -52,16 +52,50 @@ def task_priority_velocity(sigma1: float, J1: np.ndarray, J_P: np.ndarray, p_d: 
     return J1_pinv[:, 0] * (-k * sigma1) + N1 @ (J2_pinv @ (dp_d + K * (p_d - p_p)))
 
 
-def finger_alignment_error(y_p: np.ndarray, x_h: np.ndarray) -> float:
-    """Tertiary task (beyond the paper): ``sigma3 = y_p . x_h``, zero when the gripper's finger
-    direction y_p is perpendicular to the hole frame's x axis (the surface's curved direction,
-    when the localisation provides it), so that the fingers land along the straight direction."""
-    return float(y_p @ x_h)
+def finger_angle(y_p: np.ndarray, a_p: np.ndarray, d: np.ndarray) -> float:
+    """Signed angle [rad] about the peg axis a_p from the target finger direction d to y_p.
+
+    ``d(angle)/dt = a_p . w`` (a rotation about a_p turns y_p by the same angle), so the angle
+    task's Jacobian is `finger_angle_jacobian`.  Tertiary task (beyond the paper): the gripper's
+    finger direction y_p turned perpendicular to the hole frame's x axis x_h (the surface's curved
+    direction, when the localisation provides it), so that the fingers land along the straight
+    direction.  Unlike ``sigma3 = y_p . x_h``, whose gradient always leads to the NEAREST of its
+    two zeros, the angle reaches the chosen one of the two directions ±d, half a turn apart
+    (see `choose_finger_direction`).
+    """
+    return float(np.arctan2(np.cross(d, y_p) @ a_p, d @ y_p))
 
 
-def finger_alignment_jacobian(y_p: np.ndarray, x_h: np.ndarray, J_O: np.ndarray) -> np.ndarray:
-    """``J3 = -x_h^T S(y_p) J_O``, (1, n): ``d sigma3/dt = x_h . (w x y_p)``."""
-    return (-(x_h @ skew(y_p)) @ J_O)[None, :]
+def finger_angle_jacobian(a_p: np.ndarray, J_O: np.ndarray) -> np.ndarray:
+    """``J3 = a_p^T J_O``, (1, n): the rate of `finger_angle`."""
+    return (a_p @ J_O)[None, :]
+
+
+def choose_finger_direction(y_p: np.ndarray, a_p: np.ndarray, x_h: np.ndarray, q_last: float,
+                            axis_sign: float, q_lo: float, q_hi: float,
+                            prefer: float = 0.0) -> tuple[np.ndarray, float] | None:
+    """Which of the two finger directions ±(a_p × x_h) to turn to, within the last joint's range.
+
+    Both put the fingers perpendicular to x_h (the gripper is symmetric, so they are equivalent);
+    turning to one needs the last joint to move by ``-axis_sign * angle`` (the last joint turns
+    the flange about a_p, ``axis_sign`` = sign of a_p along that joint's axis).  Picks the smaller
+    turn whose end stays inside [q_lo, q_hi]; ``prefer`` (+1/-1, the sign chosen before) keeps the
+    choice unless it has become infeasible, so it never flips back and forth.  None when a_p is
+    (nearly) parallel to x_h.  Returns (d, its sign).
+    """
+    c = np.cross(a_p, x_h)
+    n = np.linalg.norm(c)
+    if n < 1e-6:
+        return None
+    c = c / n
+    options = []
+    for sign in (1.0, -1.0):
+        d = sign * c
+        q_end = q_last - axis_sign * finger_angle(y_p, a_p, d)
+        feasible = q_lo <= q_end <= q_hi
+        options.append((not feasible, sign != prefer, abs(finger_angle(y_p, a_p, d)), sign, d))
+    options.sort(key=lambda o: o[:3])
+    return options[0][4], options[0][3]
 
 
 def tertiary_velocity(J1: np.ndarray, J_P: np.ndarray, sigma3: float, J3: np.ndarray,

@@ -24,6 +24,8 @@ class JointLimits:
     velocity_rad_s: np.ndarray
     acceleration_rad_s2: np.ndarray
     jerk_rad_s3: np.ndarray
+    position_min_rad: np.ndarray | None = None
+    position_max_rad: np.ndarray | None = None
 
 
 @lru_cache(maxsize=1)
@@ -39,6 +41,8 @@ def panda_limits() -> JointLimits:
         velocity_rad_s=np.array(lim["joint_velocity_rad_s"], dtype=float),
         acceleration_rad_s2=np.array(lim["joint_acceleration_rad_s2"], dtype=float),
         jerk_rad_s3=np.array(lim["joint_jerk_rad_s3"], dtype=float),
+        position_min_rad=np.array(lim["joint_position_min_rad"], dtype=float),
+        position_max_rad=np.array(lim["joint_position_max_rad"], dtype=float),
     )
 
 
