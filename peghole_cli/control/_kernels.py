@@ -4,6 +4,8 @@ calls in the loop).  The public, documented functions live in `observer`, `filte
 
 from __future__ import annotations
 
+import math
+
 import numba as nb
 import numpy as np
 
@@ -227,3 +229,23 @@ def insertion_act(use_admittance, h_dz, T_phi, a0, a1, a2, b0, b1, b2, adm_dx, a
         out_x_r[:] = x_d
     JA = analytic_jacobian(J, R_h, R0, T_phi)
     return dls_apply(JA, dx_r + Lambda * (out_x_r - x), lam2)
+
+
+@nb.njit(**_JIT)
+def insertion_safety(h, x, f_max, mu_max, lateral_max, z_bottom, z_top, tilt_max):
+    """The insertion's reflex checks on one period: 0 = fine, 1 = force, 2 = moment,
+    3 = workspace (lateral or axial), 4 = tilt; with the offending value."""
+    f = math.sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2])
+    if f > f_max:
+        return 1, f
+    mu = math.sqrt(h[3] * h[3] + h[4] * h[4] + h[5] * h[5])
+    if mu > mu_max:
+        return 2, mu
+    lat = math.sqrt(x[0] * x[0] + x[1] * x[1])
+    if lat > lateral_max or not (z_bottom <= x[2] <= z_top):
+        return 3, lat
+    tilt = math.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
+    if tilt > tilt_max:
+        return 4, tilt
+    return 0, 0.0
+

@@ -181,20 +181,19 @@ class InsertionController:
 
     def _check_safety(self, h: np.ndarray, x: np.ndarray) -> str:
         s = self.safety
-        f = math.sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2])
-        mu = math.sqrt(h[3] * h[3] + h[4] * h[4] + h[5] * h[5])
-        if f > s.max_force_N:
-            return f"force reflex: |f_hat| = {f:.1f} N > {s.max_force_N} N"
-        if mu > s.max_moment_Nm:
-            return f"moment reflex: |mu_hat| = {mu:.2f} N m > {s.max_moment_Nm} N m"
         z_top = self.traj.path.start[2] + s.workspace_margin_m
         z_bottom = -self.delta2_m - s.workspace_margin_m
-        if math.hypot(x[0], x[1]) > s.workspace_lateral_m or not z_bottom <= x[2] <= z_top:
+        code, value = K.insertion_safety(h, x, s.max_force_N, s.max_moment_Nm,
+                                         s.workspace_lateral_m, z_bottom, z_top, s.max_tilt_rad)
+        if code == 0:
+            return ""
+        if code == 1:
+            return f"force reflex: |f_hat| = {value:.1f} N > {s.max_force_N} N"
+        if code == 2:
+            return f"moment reflex: |mu_hat| = {value:.2f} N m > {s.max_moment_Nm} N m"
+        if code == 3:
             return f"workspace: tip at {np.round(x[:3] * 1e3, 2)} mm in the hole frame"
-        tilt = math.sqrt(x[3] * x[3] + x[4] * x[4] + x[5] * x[5])
-        if tilt > s.max_tilt_rad:
-            return f"workspace: tilt {math.degrees(tilt):.1f} deg"
-        return ""
+        return f"workspace: tilt {math.degrees(value):.1f} deg"
 
     # ------------------------------------------------------------------ the callback
 
