@@ -27,7 +27,9 @@ from peghole_cli.scene.tool import nominal_T_flange_pegtip
 CFG = Config()
 Q_HOME = np.array(CFG.robot.q_home_rad)
 T_FP = nominal_T_flange_pegtip(CFG.scene.peg)
-K_O = np.array(CFG.insert.K_o, dtype=float)
+# Table I's gains (K_o dt << 1, where the discrete observer is eq. (11) sampled to < 2 %); the
+# default config's are 10x higher (see InsertConfig.K_o), where the 1 ms step shows by ~3 %.
+K_O = np.array((10, 10, 10, 10, 15, 15, 15), dtype=float)
 SUBSTEPS = 10
 
 

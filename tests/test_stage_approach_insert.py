@@ -148,3 +148,24 @@ def test_rigid_insertion_with_1mm_error_fails_where_admittance_succeeds(world):
     adm_reflex, adm_depth = out["admittance"]
     assert rigid_reflex or rigid_depth < 0.002, out
     assert not adm_reflex and adm_depth >= cfg.scene.peg.length_m - 5e-4, out
+
+
+@pytest.mark.slow
+def test_insert_with_0p2mm_lateral_error_keeps_the_true_peg_force_under_20N(world, tmp_path):
+    """A 0.2 mm error of the hole frame (twice the 0.1 mm radial clearance): the peg meets the
+    rim, and the TRUE contact force on it (simulator) must stay <= 20 N while it goes in."""
+    from backends.mujoco.backend import MujocoBackend
+    from peghole_cli.stages import approach, insert
+
+    cfg, _, _ = world
+    b = MujocoBackend(cfg)
+    try:
+        (tmp_path / "localize").mkdir()
+        doc = holes_doc(b.ground_truth(), 0, lateral_error_m=0.0002)
+        (tmp_path / "localize" / "holes.json").write_text(json.dumps(doc))
+        assert approach.run(make_ctx("approach", cfg, b, tmp_path))["converged"]
+        m = insert.run(make_ctx("insert", cfg, b, tmp_path))
+    finally:
+        b.close()
+    assert m["success"], m
+    assert m["max_force_N"] <= 20.0, m
