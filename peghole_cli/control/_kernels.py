@@ -146,14 +146,27 @@ def analytic_jacobian(J, R_h, R0, T_phi):
 
 
 @nb.njit(**_JIT)
-def shift_jacobian(J_flange, R, p_ff, J_out):
-    """Linear rows moved from the flange to a point ``R p_ff`` away: v = v_f + w x r."""
-    r = R @ p_ff
+def frame_terms(T_flange, T_ff, J_flange, p_ff, T_flange_out, T_frame_out, J_out):
+    """The flange pose copied, the frame pose ``T_flange T_ff`` and the frame's Jacobian (linear
+    rows moved from the flange to the frame origin ``r = R p_ff`` away: v = v_f + w x r), in one
+    call."""
+    for i in range(4):
+        for j in range(4):
+            T_flange_out[i, j] = T_flange[i, j]
+    for i in range(4):
+        for j in range(4):
+            s = 0.0
+            for k in range(4):
+                s += T_flange[i, k] * T_ff[k, j]
+            T_frame_out[i, j] = s
+    r0 = T_flange[0, 0] * p_ff[0] + T_flange[0, 1] * p_ff[1] + T_flange[0, 2] * p_ff[2]
+    r1 = T_flange[1, 0] * p_ff[0] + T_flange[1, 1] * p_ff[1] + T_flange[1, 2] * p_ff[2]
+    r2 = T_flange[2, 0] * p_ff[0] + T_flange[2, 1] * p_ff[1] + T_flange[2, 2] * p_ff[2]
     for j in range(J_flange.shape[1]):
         wx, wy, wz = J_flange[3, j], J_flange[4, j], J_flange[5, j]
-        J_out[0, j] = J_flange[0, j] - (r[1] * wz - r[2] * wy)
-        J_out[1, j] = J_flange[1, j] - (r[2] * wx - r[0] * wz)
-        J_out[2, j] = J_flange[2, j] - (r[0] * wy - r[1] * wx)
+        J_out[0, j] = J_flange[0, j] - (r1 * wz - r2 * wy)
+        J_out[1, j] = J_flange[1, j] - (r2 * wx - r0 * wz)
+        J_out[2, j] = J_flange[2, j] - (r0 * wy - r1 * wx)
         J_out[3, j], J_out[4, j], J_out[5, j] = wx, wy, wz
 
 
@@ -179,6 +192,17 @@ def limit_rate(dq_cmd, dq_last, ddq_last, J, A, V, dt):
         safe_min = max(J[i] / A[i] * (-V[i] - dq_last[i]), -A[i])
         acc = min(max(acc, safe_min), safe_max)
         out[i] = dq_last[i] + acc * dt
+    return out
+
+
+@nb.njit(**_JIT)
+def limit_rate_step(dq_cmd, dq_last, ddq_last, J, A, V, dt):
+    """`limit_rate`, then the limiter's state (last command and acceleration) updated in place;
+    returns the new command (a new array)."""
+    out = limit_rate(dq_cmd, dq_last, ddq_last, J, A, V, dt)
+    for i in range(out.shape[0]):
+        ddq_last[i] = (out[i] - dq_last[i]) / dt
+        dq_last[i] = out[i]
     return out
 
 

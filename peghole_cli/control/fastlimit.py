@@ -21,8 +21,5 @@ class FastRateLimiter(RateLimiter):
         self._V = margin * lim.velocity_rad_s
 
     def __call__(self, dq_cmd: np.ndarray) -> np.ndarray:
-        dq = K.limit_rate(np.asarray(dq_cmd, dtype=float), self.dq_last, self.ddq_last,
-                          self._J, self._A, self._V, self.dt_s)
-        self.ddq_last = (dq - self.dq_last) / self.dt_s
-        self.dq_last = dq
-        return dq
+        return K.limit_rate_step(np.asarray(dq_cmd, dtype=float), self.dq_last, self.ddq_last,
+                                 self._J, self._A, self._V, self.dt_s)

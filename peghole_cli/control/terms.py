@@ -40,15 +40,11 @@ class ArmTerms:
     def update(self, q: np.ndarray, dq: np.ndarray | None = None, dynamics: bool = False) -> None:
         pm, d = self.pm, self.data
         pin.computeJointJacobians(pm, d, q)
-        pin.updateFramePlacement(pm, d, self.fid)
-        oMf = d.oMf[self.fid]
-        R = oMf.rotation
-        self.T_base_flange[:3, :3] = R
-        self.T_base_flange[:3, 3] = oMf.translation
-        np.matmul(self.T_base_flange, self.T_ff, out=self.T_base_frame)
+        T_flange = pin.updateFramePlacement(pm, d, self.fid).homogeneous
         J = pin.getFrameJacobian(pm, d, self.fid, _LWA)
-        # Shift the linear rows from the flange to the frame origin: v = v_f + w x r.
-        K.shift_jacobian(J, R, self._p_ff, self.J)
+        # Frame pose, and the linear rows shifted from the flange to the frame origin.
+        K.frame_terms(T_flange, self.T_ff, J, self._p_ff, self.T_base_flange, self.T_base_frame,
+                      self.J)
         if dynamics:
             K.symmetrize_upper(pin.crba(pm, d, q), self.M)  # crba fills the upper triangle
             self.C[:] = pin.computeCoriolisMatrix(pm, d, q, dq)
