@@ -74,6 +74,15 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         click.echo("interrupted", err=True)
         return 130
+    except Exception as exc:
+        from peghole_cli.interfaces import FrankaException
+
+        if not isinstance(exc, FrankaException):
+            raise
+        # A reflex or limit violation of the robot (libfranka's ControlException and kin): the
+        # task failed, the robot is in a defined state; not a bug, so no traceback.
+        click.echo(f"failed: the robot stopped: {exc}", err=True)
+        return 1
     return rv if isinstance(rv, int) else 0
 
 

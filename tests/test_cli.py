@@ -86,3 +86,26 @@ def test_unknown_verb_exits_2():
 def test_replay_of_missing_file_exits_2(tmp_path):
     r = peghole("replay", str(tmp_path / "nope.mcap"))
     assert r.returncode == 2 and "not found" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_robot_reflex_is_a_failed_task_without_traceback(monkeypatch, capsys):
+    """A reflex or limit violation (libfranka's ControlException) that ends a stage is reported
+    in one line with exit 1, like any failed task; other exceptions still propagate."""
+    from peghole_cli import cli as cli_mod
+    from peghole_cli.interfaces import ControlException
+
+    def reflex(**kwargs):
+        raise ControlException("joint_position_limits_violation", "joint 7 at 2.9000 rad")
+
+    monkeypatch.setattr(cli_mod.cli, "main", reflex)
+    assert cli_mod.main(["run"]) == 1
+    err = capsys.readouterr().err
+    assert err.strip() == ("failed: the robot stopped: joint_position_limits_violation: "
+                           "joint 7 at 2.9000 rad")
+
+    def bug(**kwargs):
+        raise ZeroDivisionError("a bug")
+
+    monkeypatch.setattr(cli_mod.cli, "main", bug)
+    with pytest.raises(ZeroDivisionError):
+        cli_mod.main(["run"])
