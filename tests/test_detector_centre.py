@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
-from peghole_cli.vision.hole_centre import hole_centre
+from peghole_cli.vision.hole_centre import fit_grey_rim, grey_rim_model, hole_centre
 
 SS = 8
 ROOT = Path(__file__).resolve().parents[1]
@@ -75,6 +75,63 @@ def test_box_off_by_a_few_pixels_still_finds_the_rim():
     assert err(img, box + [2.0, -1.5, 2.0, -1.5], centre) < 0.15
 
 
+def thin_holes_with_ink(n, seed=5):
+    """Grazing-view holes (thin ellipses) with four ink dots nearly as dark as the hole (grey 40)
+    merged with the rim at random places; yields (image, box, true centre)."""
+    rng = np.random.default_rng(seed)
+    for k in range(n):
+        c = (31.0 + rng.uniform(-1, 1), 30.0 + rng.uniform(-1, 1))
+        ang = rng.uniform(0, 180)
+        ax = (rng.uniform(8, 12), rng.uniform(2.2, 4))
+        t = np.deg2rad(ang)
+        blobs = []
+        for _ in range(4):
+            phi = rng.uniform(0, 2 * np.pi)
+            u, v = (ax[0] + 1.2) * np.cos(phi), (ax[1] + 1.2) * np.sin(phi)
+            blobs.append((c[0] + np.cos(t) * u - np.sin(t) * v, c[1] + np.sin(t) * u + np.cos(t) * v,
+                          rng.uniform(1.5, 2.5), 40))
+        img, box = render(c, ax, ang, blobs, blur=rng.uniform(0.3, 1.0), noise=2.0, seed=k)
+        yield img, box, c
+
+
+def test_grazing_holes_with_merged_ink_centre_within_a_third_of_a_pixel():
+    # The rim-crossing fit alone (before the grey-level model) gave mean 0.59 px, p90 2.0 px
+    # on these; with the grey-level rim model 0.31 / 0.9.
+    e = np.array([err(img, box, c) for img, box, c in thin_holes_with_ink(40)])
+    assert e.mean() < 0.4 and np.median(e) < 0.15 and np.percentile(e, 90) < 1.2
+
+
+def test_grey_rim_model_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(1)
+    xs, ys = rng.uniform(0, 30, 300), rng.uniform(0, 20, 300)
+    p = np.array([15.2, 10.1, np.log(8.0), np.log(3.0), 0.4, 30.0, 200.0, np.log(0.9)])
+    _, d, J = grey_rim_model(p, xs, ys, jac=True)
+    for k in range(8):
+        dp = np.zeros(8)
+        dp[k] = 1e-6
+        num = (grey_rim_model(p + dp, xs, ys)[0] - grey_rim_model(p - dp, xs, ys)[0]) / 2e-6
+        assert np.abs(J[:, k] - num).max() < 1e-5 * max(1.0, np.abs(num).max())
+    # d is the signed distance to the rim to first order: on the rim 0, outside > 0
+    t = np.linspace(0, 2 * np.pi, 50)
+    ex = 15.2 + 8 * np.cos(t) * np.cos(0.4) - 3 * np.sin(t) * np.sin(0.4)
+    ey = 10.1 + 8 * np.cos(t) * np.sin(0.4) + 3 * np.sin(t) * np.cos(0.4)
+    assert np.abs(grey_rim_model(p, ex, ey)[1]).max() < 1e-9
+    assert grey_rim_model(p, np.array([15.2 + 9 * np.cos(0.4)]), np.array([10.1 + 9 * np.sin(0.4)]))[1][0] \
+        == pytest.approx(1.0, abs=1e-9)
+
+
+def test_grey_rim_fit_shrinks_a_seed_grown_over_paper():
+    centre, axes, ang = (31.3, 30.7), (9.0, 4.0), 20.0
+    img, _ = render(centre, axes, ang, blur=0.7, noise=1.5)
+    seed = ((centre[0] + 0.8, centre[1] - 0.6), (2 * axes[0] + 3.0, 2 * axes[1] + 2.0), ang + 6.0)
+    fit = fit_grey_rim(img.astype(np.float32), seed, 25.0, 220.0, 1.5)
+    assert fit is not None
+    (cx, cy), (w, h), a = fit[0]
+    assert np.hypot(cx - centre[0], cy - centre[1]) < 0.05
+    assert abs(w - 2 * axes[0]) < 0.15 and abs(h - 2 * axes[1]) < 0.15 and abs(a - ang) < 1.0
+    assert 0 < fit[1] < 0.05
+
+
 def test_warm_start_from_onnx_reproduces_the_shipped_network(tmp_path):
     torch = pytest.importorskip("torch")
     pytest.importorskip("onnx")
@@ -94,3 +151,15 @@ def test_warm_start_from_onnx_reproduces_the_shipped_network(tmp_path):
     b = load_session(out, 1).run(None, {"images": x})
     for p, q in zip(a, b):
         assert np.abs(p - q).max() < 1e-4
+
+
+def test_warm_start_at_another_image_scale_scales_the_anchors():
+    sys.path.insert(0, str(ROOT / "tools"))
+    import train_detector as td
+
+    assert td.vga_input_size(0.5) == (320, 256)
+    assert td.vga_input_size(0.6) == (384, 288)
+    assert td.vga_input_size(0.75) == (480, 384)
+    assert td.anchor_rescale(0.5, 0.6) == pytest.approx(1.2)
+    assert td.anchor_rescale(None, 0.75) == pytest.approx(1.5)
+    assert td.anchor_rescale(0.6, 0.6) == 1.0

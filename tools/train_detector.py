@@ -43,11 +43,27 @@ from peghole_cli.vision.detector import (  # noqa: E402
 )
 
 STRIDES = (16, 32)
-NET_VGA = (320, 256)  # network input of a 640 x 480 frame at image scale 0.5 (w, h)
+VGA = (640, 480)  # the camera frame (w, h) whose network size goes into ``input_size``
 CROP = (256, 192)  # training crop in network px (w, h): fully convolutional, so crops suffice
 
 
 # ---------------------------------------------------------------------------- anchors
+
+
+def vga_input_size(image_scale: float) -> tuple[int, int]:
+    """Network input (w, h) of a 640 x 480 frame at ``image_scale``, padded to a multiple of 32."""
+    m = max(STRIDES)
+    return tuple(int(math.ceil(round(v * image_scale) / m) * m) for v in VGA)
+
+
+def anchor_rescale(init_scale: float | None, new_scale: float) -> float:
+    """Factor for a warm start's anchors (network px) when the image scale changes.
+
+    A model without a recorded scale (an old checkpoint) is taken to have been trained at 0.5,
+    the scale of every model this script wrote before the scale was recorded.
+    """
+    return float(new_scale) / float(0.5 if init_scale is None else init_scale)
+
 
 
 def kmeans_anchors(wh: np.ndarray, k: int = 6, iters: int = 100, seed: int = 0) -> np.ndarray:
@@ -463,7 +479,8 @@ def main(argv=None) -> int:
     # The dataset hash covers what the network saw: the training index (it holds every image's
     # sha256 and every label).
     ds = {"sha256": hashlib.sha256((a.data / "train" / "index.json").read_bytes()).hexdigest()}
-    meta0 = ModelMeta(NET_VGA, STRIDES, {s: np.ones((3, 2)) for s in STRIDES}, ("hole",),
+    net_vga = vga_input_size(a.image_scale)
+    meta0 = ModelMeta(net_vga, STRIDES, {s: np.ones((3, 2)) for s in STRIDES}, ("hole",),
                       ds["sha256"], "center", a.image_scale, 114)
     t_load = time.perf_counter()
     imgs, pos, ign, index = load_split(a.data, "train", meta0)
@@ -472,14 +489,20 @@ def main(argv=None) -> int:
         from peghole_cli.vision.detector import load_session, parse_meta
 
         init_meta = parse_meta(load_session(a.init, 1).get_modelmeta().custom_metadata_map, str(a.init))
-        anchors = {s: np.asarray(init_meta.anchors[s], dtype=np.float64) for s in STRIDES}
+        # Anchors are in network px: a changed --image-scale scales them with the boxes.
+        k = anchor_rescale(init_meta.image_scale, a.image_scale)
+        anchors = {s: k * np.asarray(init_meta.anchors[s], dtype=np.float64) for s in STRIDES}
+        if k != 1.0:
+            print(f"--init {a.init}: image scale {init_meta.image_scale} -> {a.image_scale}, "
+                  f"anchors x {k:.4g}", flush=True)
         anchors_all = np.concatenate([anchors[s] for s in STRIDES])
         a.width = infer_width(a.init)
     elif a.init is not None:
         import torch as _t
 
         ck = _t.load(str(a.init), map_location="cpu")
-        anchors = {int(k): np.asarray(v, dtype=np.float64) for k, v in ck["anchors"].items()}
+        k = anchor_rescale(ck.get("image_scale"), a.image_scale)
+        anchors = {int(s): k * np.asarray(v, dtype=np.float64) for s, v in ck["anchors"].items()}
         anchors_all = np.concatenate([anchors[s] for s in STRIDES])
         a.width = float(ck["width"])
     else:
@@ -489,7 +512,7 @@ def main(argv=None) -> int:
                          default=0.0) for r in index["images"]])
     weights = np.where(tilt >= a.tilt_deg, a.tilt_weight, 1.0)
     weights = weights / weights.sum()
-    meta = ModelMeta(NET_VGA, STRIDES, anchors, ("hole",), ds["sha256"], "center", a.image_scale, 114,
+    meta = ModelMeta(net_vga, STRIDES, anchors, ("hole",), ds["sha256"], "center", a.image_scale, 114,
                      extra={"network": f"yolov3-tiny width {a.width}, 1 grey channel",
                             "train_images": str(len(imgs))})
     print(f"loaded {len(imgs)} images ({len(wh)} boxes) in {time.perf_counter() - t_load:.0f} s; "
@@ -539,7 +562,7 @@ def main(argv=None) -> int:
         meta.extra["init"] = init_note
     if a.save_pt is not None:
         a.save_pt.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"model": model.state_dict(), "width": a.width,
+        torch.save({"model": model.state_dict(), "width": a.width, "image_scale": a.image_scale,
                     "anchors": {str(k): v.tolist() for k, v in anchors.items()}}, str(a.save_pt))
     export_onnx(model, meta, a.out)
     report = {"train_seconds": round(train_s, 1), "steps": step, "batch": a.batch,
