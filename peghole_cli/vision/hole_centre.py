@@ -303,17 +303,35 @@ def _asymmetric_loss(r: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
     return rho, w
 
 
-def fit_grey_rim(roi_f: np.ndarray, ell, lo: float, hi: float, noise: float):
+def fit_grey_rim(roi_f: np.ndarray, ell, lo: float, hi: float, noise: float,
+                 blur: float = GREY_BLUR0_PX, passes: int = 2):
     """Refine a rim ellipse (cv2 RotatedRect, ROI px) on the grey levels around it.
 
     Robust (`_asymmetric_loss`) Levenberg-Marquardt on the pixels within GREY_BAND_PX of the
-    seed rim.  Returns (RotatedRect, centre sigma [px], n edge pixels kept) or None.
+    seed rim; a second pass re-selects the pixels around the refined rim (the band follows the
+    rim when the seed was off).  Returns (RotatedRect, centre sigma [px], n edge pixels kept,
+    (lo, hi, blur)) or None.
     """
+    best = None
+    for _ in range(passes):
+        res = _fit_grey_once(roi_f, ell, lo, hi, noise, blur)
+        if res is None:
+            return best
+        moved = np.hypot(res[0][0][0] - ell[0][0], res[0][0][1] - ell[0][1])
+        best = res
+        ell, (lo, hi, blur) = res[0], res[3]
+        if moved < 0.02:
+            break
+    return best
+
+
+def _fit_grey_once(roi_f: np.ndarray, ell, lo: float, hi: float, noise: float, blur: float):
+    """One robust LM fit of `grey_rim_model` on the pixels within GREY_BAND_PX of ``ell``."""
     (cx, cy), (w, h), ang = ell
     if not (np.isfinite(cx) and np.isfinite(cy) and w > 0 and h > 0):
         return None
     p = np.array([cx, cy, np.log(max(w / 2, 0.8)), np.log(max(h / 2, 0.8)), np.deg2rad(ang),
-                  lo, hi, np.log(GREY_BLUR0_PX)])
+                  lo, hi, np.log(np.clip(blur, *GREY_BLUR_RANGE_PX))])
     hh, ww = roi_f.shape
     ys, xs = np.mgrid[0:hh, 0:ww]
     xs, ys = xs.ravel().astype(np.float64), ys.ravel().astype(np.float64)
@@ -365,7 +383,7 @@ def fit_grey_rim(roi_f: np.ndarray, ell, lo: float, hi: float, noise: float):
     n_edge = int(np.sum((wt > 0.5) & (np.abs(d) < 1.5)))
     a, b = np.exp(p[2]), np.exp(p[3])
     return ((float(p[0]), float(p[1])), (float(2 * a), float(2 * b)), float(np.degrees(p[4]))), \
-        sigma, n_edge
+        sigma, n_edge, (float(p[5]), float(p[6]), float(np.exp(p[7])))
 
 
 def _agrees_with_box(ell, box_local: np.ndarray) -> bool:
@@ -413,13 +431,9 @@ def hole_centre(gray: np.ndarray, box_xyxy: np.ndarray, grow: float = 0.35) -> H
     # where the two differ by more than the noise (on a copy smoothed by σ = 1 px: noise / 3.5),
     # a level between them tells a rim touched by a speckle from a clean one.
     ink_level = hole_gl + 0.5 * (ink_gl - hole_gl) if ink_gl - hole_gl > 4.0 * noise / 3.5 else None
+    # One pass of rays from the mask: the grey-level model (step 6) refines it (a second pass of
+    # rays from the fitted centre, as before the model, made the result no better, only slower).
     fit = _fit_rim(roi_f, smooth, c0, (a, b, ang), mid, ink_level, gate_px=2.0)
-    if fit is not None:
-        # Second pass from the fitted ellipse: rays from its centre, a tighter gate.
-        (fx, fy), (fw, fh), fang = fit[0]
-        fit2 = _fit_rim(roi_f, smooth, np.array([fx, fy]), (fw / 2, fh / 2, np.deg2rad(fang)),
-                        mid, ink_level, gate_px=0.8)
-        fit = fit2 if fit2 is not None and _agrees_with_box(fit2[0], box_local) else fit
     if fit is not None and not _agrees_with_box(fit[0], box_local):
         fit = None
     if fit is None:
@@ -447,7 +461,7 @@ def hole_centre(gray: np.ndarray, box_xyxy: np.ndarray, grow: float = 0.35) -> H
     seed = fit[0] if fit is not None else ((c0[0], c0[1]), (2 * a, 2 * b), np.degrees(ang))
     grey = fit_grey_rim(roi_f, seed, hole_gl, paper_gl, noise)
     if grey is not None and grey[2] >= 12 and _agrees_with_box(grey[0], box_local):
-        fit = grey
+        fit = grey[:3]
     if fit is None:
         # Too few clean rim points (a rim crowded by speckles): the mask's centroid, with
         # an uncertainty of a quarter of its minor semi-axis.
