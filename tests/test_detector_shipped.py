@@ -55,9 +55,18 @@ def test_shipped_model_metadata():
     det = HoleDetector("builtin", centroids=False)
     m = det.meta
     assert m.names == ("hole",) and m.strides == (16, 32)
-    assert len(m.dataset_sha256) == 64 and m.image_scale == 0.5
+    assert len(m.dataset_sha256) == 64 and m.image_scale == 0.6
+    assert m.input_size == (384, 288)  # a 640 x 480 frame at 0.6, a multiple of 32 already
     assert all(a.shape == (3, 2) for a in m.anchors.values())
     assert BUILTIN_MODEL.stat().st_size < 10e6
+    # training.json beside the model describes this very file
+    import hashlib
+
+    tj = json.loads((BUILTIN_MODEL.parent / "training.json").read_text())
+    assert tj["onnx_sha256"] == hashlib.sha256(BUILTIN_MODEL.read_bytes()).hexdigest()
+    assert tj["image_scale"] == m.image_scale and tj["dataset_sha256"] == m.dataset_sha256
+    for s, a in m.anchors.items():
+        np.testing.assert_allclose(a, tj["anchors"][str(s)], atol=0.01)
 
 
 def test_finds_the_four_holes_of_an_unseen_scan_image(scan_view):
