@@ -113,3 +113,39 @@ def test_fast_rate_limiter_is_bit_identical_to_limit_rate():
     for _ in range(2000):
         c = rng.normal(size=7) * rng.choice([1e-3, 0.1, 3.0])
         np.testing.assert_array_equal(a(c), b(c))
+
+
+def test_fused_act_safety_limit_kernel_equals_its_parts():
+    """`insertion_act_limited` = eq. (13)-(15) + the reflex checks + the rate limiter towards that
+    command (or towards zero when stopping), bit for bit."""
+    from peghole_cli.control import _kernels as K
+    from peghole_cli.control.admittance import AdmittanceFilter
+    from peghole_cli.control.fastlimit import FastRateLimiter
+
+    rng = np.random.default_rng(3)
+    gains = dict(M_p=np.full(6, 10.0), D_p=np.full(6, 500.0), K_p=np.full(6, 45.0))
+    a1, a2 = AdmittanceFilter(**gains), AdmittanceFilter(**gains)
+    l1, l2 = FastRateLimiter(), FastRateLimiter()
+    R_h, R0 = np.eye(3), np.eye(3)
+    limits = (40.0, 4.0, 0.01, -0.04, 0.04, np.deg2rad(10.0))
+    codes = set()
+    for k in range(400):
+        h_dz, h_hat = rng.normal(size=6), rng.normal(size=6) * (30 if k % 7 == 0 else 1)
+        x, x_d, dx_d = rng.normal(size=6) * 1e-3, rng.normal(size=6) * 1e-3, rng.normal(size=6) * 1e-3
+        J, T_phi = rng.normal(size=(6, 7)), np.eye(3) + 0.01 * rng.normal(size=(3, 3))
+        check, stop = k % 5 != 4, k % 11 == 0
+        xr1, xr2 = np.zeros(6), np.zeros(6)
+        dq = K.insertion_act(True, h_dz, T_phi, *a1._a, *a1._b, a1.dx, a1.ddx, x_d, dx_d, x, J,
+                             R_h, R0, np.full(6, 150.0), 1e-6, xr1)
+        code, value = K.insertion_safety(h_hat, x, *limits) if check else (0, 0.0)
+        ref = l1(np.zeros(7) if (code or stop or not check) else dq)
+        got, code2, value2 = K.insertion_act_limited(
+            True, h_dz, T_phi, *a2._a, *a2._b, a2.dx, a2.ddx, x_d, dx_d, x, J, R_h, R0,
+            np.full(6, 150.0), 1e-6, xr2, check, stop, h_hat, *limits, l2.dq_last, l2.ddq_last,
+            l2._J, l2._A, l2._V, l2.dt_s)
+        codes.add(code)
+        np.testing.assert_array_equal(got, ref)
+        np.testing.assert_array_equal(xr1, xr2)
+        np.testing.assert_array_equal(l1.ddq_last, l2.ddq_last)
+        assert (code, value) == (code2, value2)
+    assert {0, 1} <= codes

@@ -273,3 +273,24 @@ def insertion_safety(h, x, f_max, mu_max, lateral_max, z_bottom, z_top, tilt_max
         return 4, tilt
     return 0, 0.0
 
+
+
+@nb.njit(**_JIT)
+def insertion_act_limited(use_admittance, h_dz, T_phi, a0, a1, a2, b0, b1, b2, adm_dx, adm_ddx,
+                          x_d, dx_d, x, J, R_h, R0, Lambda, lam2, out_x_r,
+                          check_safety, stop_anyway, h_hat, f_max, mu_max, lateral_max, z_bottom,
+                          z_top, tilt_max, dq_last, ddq_last, J_lim, A_lim, V_lim, dt):
+    """Steps 4-6 of the insertion period in one call: `insertion_act` (eqs. 13-15), the reflex
+    checks (`insertion_safety`, when ``check_safety``), then the rate limiter towards that
+    command, or towards zero when stopping (a reflex now, ``stop_anyway``, or stopped before:
+    ``check_safety`` False).  Returns (command, reflex code, reflex value)."""
+    dq = insertion_act(use_admittance, h_dz, T_phi, a0, a1, a2, b0, b1, b2, adm_dx, adm_ddx, x_d,
+                       dx_d, x, J, R_h, R0, Lambda, lam2, out_x_r)
+    code, value = 0, 0.0
+    if check_safety:
+        code, value = insertion_safety(h_hat, x, f_max, mu_max, lateral_max, z_bottom, z_top,
+                                       tilt_max)
+    if code != 0 or stop_anyway or not check_safety:
+        for i in range(dq.shape[0]):
+            dq[i] = 0.0
+    return limit_rate_step(dq, dq_last, ddq_last, J_lim, A_lim, V_lim, dt), code, value

@@ -36,7 +36,6 @@ from peghole_cli.control.admittance import (
 from peghole_cli.control.fastlimit import FastRateLimiter
 from peghole_cli.control.filters import LowPass
 from peghole_cli.control.model import PandaModel
-from peghole_cli.control.motion import SoftStop
 from peghole_cli.control.observer import WRENCH_DAMPING, MomentumObserver
 from peghole_cli.control.terms import ArmTerms
 from peghole_cli.control.trajectory import Quintic, SpeedCappedPath
@@ -125,7 +124,6 @@ class InsertionController:
         self.admittance = AdmittanceFilter(gains.M_p, gains.D_p, gains.K_p)
         self.use_admittance = admittance
         self.limiter = FastRateLimiter()
-        self.stopper = SoftStop(self.limiter)
         self.probe = probe
         self.traj: SpeedCappedPath | None = None
         self.speed_zones = list(speed_zones)
@@ -179,12 +177,13 @@ class InsertionController:
         f = math.sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2])
         return min(1.0, max(0.0, (hi - f) / (hi - lo)))
 
-    def _check_safety(self, h: np.ndarray, x: np.ndarray) -> str:
+    def _z_range(self) -> tuple[float, float]:
         s = self.safety
-        z_top = self.traj.path.start[2] + s.workspace_margin_m
-        z_bottom = -self.delta2_m - s.workspace_margin_m
-        code, value = K.insertion_safety(h, x, s.max_force_N, s.max_moment_Nm,
-                                         s.workspace_lateral_m, z_bottom, z_top, s.max_tilt_rad)
+        return (-self.delta2_m - s.workspace_margin_m,
+                self.traj.path.start[2] + s.workspace_margin_m)
+
+    def _reflex_message(self, code: int, value: float, x: np.ndarray) -> str:
+        s = self.safety
         if code == 0:
             return ""
         if code == 1:
@@ -224,19 +223,30 @@ class InsertionController:
             self.seated = True  # guarded end: the seat is felt, stop pushing towards P2
         if (self.traj.done or self.seated) and self.t_done is None:
             self.t_done = self.t
-        adm = self.admittance
-        dq = K.insertion_act(self.use_admittance, h_dz, T_phi, *adm._a, *adm._b, adm.dx, adm.ddx,
-                             x_d, dx_d, x, tm.J, self.R_h, self.R0, g.Lambda,
-                             INVERSION_DAMPING**2, b["x_r"])
+        # Admittance, eq. (15), reflex checks and the rate limiter in one compiled call (see
+        # `_kernels.insertion_act_limited`); the same as
+        # `insertion_act`, then the reflex checks, then the limiter towards dq or towards zero.
+        timeout = not self.stopping and self.t >= self.max_duration_s
+        finished = (not self.stopping and self.t_done is not None
+                    and self.t >= self.t_done + self.hold_s)
+        adm, s, lim = self.admittance, self.safety, self.limiter
+        dq, code, value = K.insertion_act_limited(
+            self.use_admittance, h_dz, T_phi, *adm._a, *adm._b, adm.dx, adm.ddx, x_d, dx_d, x,
+            tm.J, self.R_h, self.R0, g.Lambda, INVERSION_DAMPING**2, b["x_r"],
+            not self.stopping, timeout or finished, h_hat, s.max_force_N, s.max_moment_Nm,
+            s.workspace_lateral_m, *self._z_range(), s.max_tilt_rad,
+            lim.dq_last, lim.ddq_last, lim._J, lim._A, lim._V, lim.dt_s)
         x_r = b["x_r"]
         if not self.stopping:
-            self.reflex = self._check_safety(h_hat, x)
-            finished = self.t_done is not None and self.t >= self.t_done + self.hold_s
-            if not self.reflex and self.t >= self.max_duration_s:
+            self.reflex = self._reflex_message(code, value, x)
+            if not self.reflex and timeout:
                 self.reflex = f"timeout: the insertion took more than {self.max_duration_s} s"
             if self.reflex or finished:
                 self.stopping = True
-        cmd = self.stopper() if self.stopping else JointVelocities(self.limiter(dq))
+        if self.stopping and not dq.any():
+            cmd = JointVelocities.finished(dq)
+        else:
+            cmd = JointVelocities(dq)
         tau_e_hat = obs.tau_e_hat
         self._record(state, tic, cpu0, x, x_d, x_r, h_hat, h_f, h_dz, tau_e_hat, cmd)
         return cmd
