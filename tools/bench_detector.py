@@ -91,6 +91,12 @@ def main(argv=None) -> int:
                     help="Operating score threshold (default: DetectConfig's).")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--limit", type=int, default=0, help="Only the first N test images.")
+    ap.add_argument("--split", default="test", choices=("test", "val"),
+                    help="test: the held-out figures; val: the validation worlds, on which "
+                         "--pick-recall chooses the operating threshold.")
+    ap.add_argument("--pick-recall", type=float, default=None, metavar="R",
+                    help="Also report the highest score threshold whose recall on this split "
+                         "is >= R (run on --split val, then set detect.score_threshold).")
     ap.add_argument("--out", type=Path, default=ROOT / ".bench" / "detector.json")
     a = ap.parse_args(argv)
     from peghole_cli.config import DetectConfig
@@ -98,7 +104,8 @@ def main(argv=None) -> int:
     dc = DetectConfig()
     thr = dc.score_threshold if a.threshold is None else a.threshold
     det = HoleDetector(a.model, score_threshold=thr, nms_iou=dc.nms_iou, threads=a.threads)
-    index = json.loads((a.data / "test" / "index.json").read_text())
+    split_dir = a.data / a.split
+    index = json.loads((split_dir / "index.json").read_text())
     recs = index["images"][: a.limit or None]
     all_scores, all_flags, n_pos = [], [], 0
     raw_scores, raw_flags = [], []
@@ -113,7 +120,7 @@ def main(argv=None) -> int:
     missed_tilts: list[float] = []
     err_by_tilt: dict[str, list[float]] = {}
     for rec in recs:
-        img = cv2.imread(str(a.data / "test" / rec["file"]), cv2.IMREAD_GRAYSCALE)
+        img = cv2.imread(str(split_dir / rec["file"]), cv2.IMREAD_GRAYSCALE)
         size = f"{rec['width']}x{rec['height']}"
         t0 = time.perf_counter()
         boxes_raw, scores_raw, _ = det.raw_detect(img, min_score=0.01)
@@ -203,7 +210,16 @@ def main(argv=None) -> int:
                            "with_centres_median": pct(lat_full[k], 50),
                            "n": len(v)} for k, v in lat.items()},
         "threads": a.threads,
+        "split": a.split,
     }
+    if a.pick_recall is not None:
+        tp = np.sort(scores[flags == 1])[::-1]  # scores of the true detections, best first
+        need = int(np.ceil(a.pick_recall * n_pos))
+        picked = float(tp[need - 1]) if 0 < need <= len(tp) else None
+        out["picked_threshold"] = {"recall_target": a.pick_recall, "threshold": picked,
+                                   "precision": None if picked is None else round(
+                                       int(np.sum((scores >= picked) & (flags == 1)))
+                                       / max(int(np.sum((scores >= picked) & (flags >= 0))), 1), 5)}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=2) + "\n")
     print(json.dumps(out, indent=2))

@@ -38,6 +38,8 @@ sys.path.insert(0, str(ROOT))
 
 TRAIN_SEED0 = 10_000
 TEST_SEED0 = 900_000
+VAL_SEED0 = 800_000
+"""Validation worlds (for choosing the operating threshold; never trained on, never the test)."""
 SIZES = {"vga": (640, 480), "hd": (1280, 720)}
 ARM_AWAY_Q = (2.6, -1.2, 0.0, -2.6, 0.0, 1.6, 0.8)
 """Arm swung round behind its base, out of the free camera's views."""
@@ -253,21 +255,30 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "datasets" / "holes")
     ap.add_argument("--train", type=int, default=3000)
     ap.add_argument("--test", type=int, default=400)
+    ap.add_argument("--val", type=int, default=400,
+                    help="Validation images (other worlds), to choose the operating threshold on.")
     ap.add_argument("--views-per-world", type=int, default=40)
     ap.add_argument("--hd-share", type=float, default=0.15,
                     help="Share of the views rendered as full 1280 x 720 frames.")
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
-    h = hashlib.sha256()
+    meta_path = a.out / "dataset.json"
     meta = {"generator": "tools/make_detection_dataset.py", "splits": {}}
-    for split, n, s0 in (("train", a.train, TRAIN_SEED0), ("test", a.test, TEST_SEED0)):
+    if meta_path.exists():  # rendering one split (e.g. --train 0 --test 0) keeps the others
+        meta["splits"] = json.loads(meta_path.read_text()).get("splits", {})
+    for split, n, s0 in (("train", a.train, TRAIN_SEED0), ("test", a.test, TEST_SEED0),
+                         ("val", a.val, VAL_SEED0)):
         if n <= 0:
             continue
         idx = render_split(a.out, split, n, s0, a.views_per_world, a.hd_share)
-        h.update(json.dumps(idx, sort_keys=True).encode())
-        meta["splits"][split] = {"images": len(idx["images"]), "world_seeds": idx["seeds"]}
+        meta["splits"][split] = {"images": len(idx["images"]), "world_seeds": idx["seeds"],
+                                 "index_sha256": hashlib.sha256(
+                                     json.dumps(idx, sort_keys=True).encode()).hexdigest()}
+    h = hashlib.sha256()
+    for split in sorted(meta["splits"]):
+        h.update(meta["splits"][split].get("index_sha256", "").encode())
     meta["sha256"] = h.hexdigest()
-    (a.out / "dataset.json").write_text(json.dumps(meta, indent=2) + "\n")
+    meta_path.write_text(json.dumps(meta, indent=2) + "\n")
     print(json.dumps(meta, indent=2))
     return 0
 
