@@ -91,9 +91,9 @@ def choose_finger_direction(y_p: np.ndarray, a_p: np.ndarray, x_h: np.ndarray, q
     options = []
     for sign in (1.0, -1.0):
         d = sign * c
-        q_end = q_last - axis_sign * finger_angle(y_p, a_p, d)
-        feasible = q_lo <= q_end <= q_hi
-        options.append((not feasible, sign != prefer, abs(finger_angle(y_p, a_p, d)), sign, d))
+        angle = finger_angle(y_p, a_p, d)
+        feasible = q_lo <= q_last - axis_sign * angle <= q_hi
+        options.append((not feasible, sign != prefer, abs(angle), sign, d))
     options.sort(key=lambda o: o[:3])
     return options[0][4], options[0][3]
 
