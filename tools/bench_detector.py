@@ -8,7 +8,10 @@ holes partly out of view or occluded count neither way, as VOC's "difficult"):
   - recall and precision at the operating score threshold;
   - centre error [px] of the matched detections at the operating threshold: against the
     projected true hole centre (the target) and against the centre of the projected rim ellipse
-    (perspective moves the two apart by up to a few tenths of a pixel at grazing views);
+    (perspective moves the two apart by up to a few tenths of a pixel at grazing views).  The
+    detector is given each image's intrinsics and table normal (base +z in the camera frame), so
+    its centres are perspective-corrected (`hole_centre.perspective_centre`); ``--no-perspective``
+    measures the rim-ellipse centres instead;
   - latency per frame (onnxruntime, ``--threads`` intra-op threads): network + decode + NMS, and
     with the centres; median and 95th percentile, per image size.
 """
@@ -97,6 +100,10 @@ def main(argv=None) -> int:
     ap.add_argument("--pick-recall", type=float, default=None, metavar="R",
                     help="Also report the highest score threshold whose recall on this split "
                          "is >= R (run on --split val, then set detect.score_threshold).")
+    ap.add_argument("--no-perspective", action="store_true",
+                    help="Centres of the rim ellipses, without the perspective correction (the "
+                         "images' intrinsics and table normal are otherwise given to the "
+                         "detector).")
     ap.add_argument("--out", type=Path, default=ROOT / ".bench" / "detector.json")
     a = ap.parse_args(argv)
     from peghole_cli.config import DetectConfig
@@ -112,6 +119,7 @@ def main(argv=None) -> int:
     n_pos_size: dict[str, int] = {}
     hits_size: dict[str, int] = {}
     err_c, err_e, n_cen_fail, sig, err_o = [], [], 0, [], []
+    err_oe, n_resolved = [], 0
     lat: dict[str, list[float]] = {}
     lat_full: dict[str, list[float]] = {}
     n_fp_op = 0
@@ -126,7 +134,12 @@ def main(argv=None) -> int:
         boxes_raw, scores_raw, _ = det.raw_detect(img, min_score=0.01)
         t1 = time.perf_counter()
         # The detector's output: boxes refined by the measured rims, with the hole centres.
-        dets = det.detect(img, min_score=0.01)
+        # The renders are undistorted pinhole images, principal point at the image centre; the
+        # table normal (base +z) in the camera frame is the third row of R_base_cam.
+        intr = None if a.no_perspective else (
+            rec["fx_px"], rec["fy_px"], (rec["width"] - 1) / 2, (rec["height"] - 1) / 2)
+        up = None if a.no_perspective else np.asarray(rec["T_base_cam"])[2, :3]
+        dets = det.detect(img, min_score=0.01, intrinsics=intr, up_cam=up)
         boxes = np.array([d.box_xyxy for d in dets]).reshape(-1, 4)
         scores = np.array([d.score for d in dets])
         flag, which, full = match(boxes, scores, rec["holes"])
@@ -150,7 +163,7 @@ def main(argv=None) -> int:
             else:
                 missed_tilts.append(float(h["tilt_deg"]))
         t2 = time.perf_counter()
-        det.detect(img)  # timing at the operating threshold
+        det.detect(img, intrinsics=intr, up_cam=up)  # timing at the operating threshold
         t2b = time.perf_counter()
         for d in np.nonzero(op)[0]:
             if flag[d] != 1:
@@ -164,9 +177,13 @@ def main(argv=None) -> int:
             err_e.append(float(np.hypot(*(dets[d].centroid_xy - h["ellipse_centre_xy"]))))
             sig.append(dets[d].centroid_sigma_px)
         for h in full:  # the centre method alone, on the true boxes
-            c = hole_centre(img, np.asarray(h["box_xyxy"]))
+            c = hole_centre(img, np.asarray(h["box_xyxy"]), intrinsics=intr, up_cam=up)
             if c is not None:
                 err_o.append(float(np.hypot(*(c.centre_xy - h["centre_xy"]))))
+                if c.ellipse_centre_xy is not None:
+                    err_oe.append(float(np.hypot(*(c.ellipse_centre_xy
+                                                    - h["ellipse_centre_xy"]))))
+                    n_resolved += c.normal_cam is not None
         lat.setdefault(size, []).append((t1 - t0) * 1e3)
         lat_full.setdefault(size, []).append((t2b - t2) * 1e3)
     scores = np.concatenate(all_scores)
@@ -204,7 +221,11 @@ def main(argv=None) -> int:
         "centre_error_vs_rim_ellipse_px": {"mean": round(float(err_e.mean()), 4) if len(err_e) else None,
                                            "p95": pct(err_e, 95)},
         "centre_error_on_true_boxes_px": {"mean": round(float(np.mean(err_o)), 4) if err_o else None,
-                                          "p95": pct(err_o, 95), "n": len(err_o)},
+                                          "p95": pct(err_o, 95), "n": len(err_o),
+                                          "rim_ellipse_centre_vs_ellipse_label_mean": round(
+                                              float(np.mean(err_oe)), 4) if err_oe else None,
+                                          "perspective_resolved": n_resolved},
+        "perspective_correction": not a.no_perspective,
         "centre_sigma_px_median": pct(sig, 50),
         "latency_ms": {k: {"detect_median": pct(v, 50), "detect_p95": pct(v, 95),
                            "with_centres_median": pct(lat_full[k], 50),

@@ -323,8 +323,16 @@ class HoleDetector:
         big = np.minimum(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]) >= self.min_box_px
         return b[big], s[keep][big], c[keep][big]
 
-    def detect(self, gray: np.ndarray, min_score: float | None = None) -> list[Detection]:
-        """Boxes, scores and hole centres; a box whose rim was measured is the rim's box."""
+    def detect(self, gray: np.ndarray, min_score: float | None = None,
+               intrinsics: tuple[float, float, float, float] | None = None,
+               up_cam: np.ndarray | None = None) -> list[Detection]:
+        """Boxes, scores and hole centres; a box whose rim was measured is the rim's box.
+
+        ``intrinsics`` (fx, fy, cx, cy) [px] of the (undistorted) image and ``up_cam`` (the
+        table normal in the camera frame) make each centre the image of the rim circle's centre
+        rather than the centre of its image ellipse (`hole_centre.perspective_centre`); None (a
+        user's image of an unknown camera) keeps the ellipse centre.
+        """
         from peghole_cli.vision.hole_centre import hole_centre
 
         t0 = time.perf_counter()
@@ -332,7 +340,8 @@ class HoleDetector:
         boxes, scores, classes = self.raw_detect(gray, min_score)
         dets = []
         for b, s, c in zip(boxes, scores, classes):
-            cen = hole_centre(gray, b) if self.centroids else None
+            cen = hole_centre(gray, b, intrinsics=intrinsics, up_cam=up_cam) \
+                if self.centroids else None
             if cen is not None and cen.n_rim_points > 0:
                 # The measured rim ellipse bounds the hole better than the network's regression.
                 eb = ellipse_box(cen.ellipse)

@@ -36,6 +36,16 @@ dots too, many touching the rim (at 50 % ink coverage, about half the rim).  So:
      it takes the mean centre error from 0.42 to about 0.3 px and halves the grazing tail.  It
      is kept only when it converges and agrees with the box (step 5's test).
 
+  7. perspective (`perspective_centre`, only when the camera's intrinsics are given): the image
+     of a circle's centre is not the centre of its image ellipse (the nearer half of the rim
+     looks bigger).  From the fitted ellipse's conic and the intrinsics, the two planes that cut
+     the cone of rim rays in a circle (`circle_centre_candidates`) give two candidate centres,
+     the poles of their vanishing lines; the table normal in the camera frame (``up_cam``: the
+     hole axes are within 60 deg of it) picks the hole's.  Without intrinsics (a user's image)
+     or when up cannot tell, the ellipse centre stays.  On the validation split, given the
+     renders' intrinsics and camera poses, it takes the mean centre error from 0.278 to 0.260 px
+     (ellipse centre vs the label's ellipse centre: 0.257, i.e. the perspective part is gone).
+
 Known limit: where ink as dark as the hole merges with a long stretch of a thin (grazing) rim the
 data do not say where the rim is; see the detector's MODEL_CARD.md for the measured centre error.
 """
@@ -72,14 +82,26 @@ GREY_BLUR0_PX = 0.8
 GREY_BLUR_RANGE_PX = (0.3, 4.0)
 
 
+# Perspective (step 7): a hole axis is within this angle of the table normal (the sheet stands on
+# the table, its tilted region bent by at most WorkpieceConfig's 60 deg); two candidate centres
+# closer than PERSPECTIVE_TIE_PX make the ambiguity moot.
+MAX_AXIS_FROM_UP_DEG = 60.0
+PERSPECTIVE_TIE_PX = 0.05
+
+Intrinsics = tuple[float, float, float, float]
+"""(fx, fy, cx, cy) [px] of an undistorted pinhole image, pixel centres at integer coordinates."""
+
+
 @dataclass(frozen=True)
 class HoleCentre:
-    centre_xy: np.ndarray
+    centre_xy: np.ndarray  # the image of the rim circle's centre (step 7), else the ellipse centre
     sigma_px: float
     ellipse: tuple  # cv2 RotatedRect ((cx, cy), (axis, axis), angle_deg), image px
     mask: np.ndarray  # uint8 0/255 over the ROI
     origin_xy: tuple[int, int]  # ROI top-left in the image
     n_rim_points: int
+    ellipse_centre_xy: np.ndarray | None = None  # centre of the fitted rim ellipse, image px
+    normal_cam: np.ndarray | None = None  # the rim plane's unit normal (camera frame), if resolved
 
 
 def _roi(shape: tuple[int, int], box: np.ndarray, grow: float) -> tuple[int, int, int, int]:
@@ -401,8 +423,116 @@ def _agrees_with_box(ell, box_local: np.ndarray) -> bool:
     return bool(lo * bw - 2 <= ex <= hi * bw + 2 and lo * bh - 2 <= ey <= hi * bh + 2)
 
 
-def hole_centre(gray: np.ndarray, box_xyxy: np.ndarray, grow: float = 0.35) -> HoleCentre | None:
-    """The hole's sub-pixel centre in image px (pixel centres at integer coordinates), or None."""
+def ellipse_conic(ell) -> np.ndarray:
+    """The 3 x 3 symmetric conic C of a cv2 RotatedRect ellipse: x^T C x = 0, x = (u, v, 1) [px].
+
+    C = [[A, -A c], [-c^T A, c^T A c - 1]] with A = R diag(a^-2, b^-2) R^T, c the centre, a, b the
+    semi-axes (a along the RotatedRect's angle) and R the rotation by that angle.
+    """
+    (cx, cy), (w, h), ang = ell
+    t = np.deg2rad(ang)
+    R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    A = R @ np.diag([(2.0 / w) ** 2, (2.0 / h) ** 2]) @ R.T
+    c = np.array([cx, cy], dtype=float)
+    C = np.empty((3, 3))
+    C[:2, :2] = A
+    C[:2, 2] = C[2, :2] = -A @ c
+    C[2, 2] = c @ A @ c - 1.0
+    return C
+
+
+def _camera_matrix(intrinsics: Intrinsics) -> np.ndarray:
+    fx, fy, cx, cy = (float(v) for v in intrinsics)
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+
+
+def circle_centre_candidates(ell, intrinsics: Intrinsics):
+    """The two (plane normal, image of the centre) a circle imaged as ``ell`` can have.
+
+    In normalised coordinates (x_n = K^-1 x) the rays through the rim form the cone
+    X^T Q X = 0, Q = K^T C K (C = `ellipse_conic`).  With Q's eigenvalues l1 >= l2 > 0 > l3
+    (eigenvectors e1, e2, e3; Q negated if it has two negative ones), the planes cutting the
+    cone in a circle have the normals
+        n = +-sqrt((l1 - l2) / (l1 - l3)) e1 + sqrt((l2 - l3) / (l1 - l3)) e3
+    (on them (l1 - l2) x1^2 = (l2 - l3) x3^2 up to a linear term, so X^T Q X = l2 |X|^2 + linear:
+    the section lies on a sphere).  The plane's vanishing line is n itself, and the image of the
+    circle's centre is its pole: x_c ~ K Q^-1 n (the ellipse centre is the pole of the image's
+    line at infinity instead, which is why the two differ in perspective).  Which sign is the
+    hole's, a single conic cannot say (`perspective_centre` decides).
+
+    Returns (normals (2, 3), unit, camera frame, each facing the camera; centres (2, 2) [px]),
+    or None for a conic that is not a real ellipse in front of the camera.
+    """
+    K = _camera_matrix(intrinsics)
+    Q = K.T @ ellipse_conic(ell) @ K
+    lam, V = np.linalg.eigh(Q / np.abs(Q).max())
+    if np.sum(lam > 0) == 1:
+        lam = -lam
+    if np.sum(lam > 0) != 2:
+        return None
+    order = np.argsort(-lam)
+    (l1, l2, l3), V = lam[order], V[:, order]
+    p = np.sqrt(max(l1 - l2, 0.0) / (l1 - l3))
+    q = np.sqrt((l2 - l3) / (l1 - l3))
+    Q_inv = np.linalg.inv(Q)
+    normals, centres = [], []
+    for sign in (1.0, -1.0):
+        n = V @ np.array([sign * p, 0.0, q])
+        x = Q_inv @ n
+        if abs(x[2]) < 1e-12:
+            return None
+        x = x / x[2]
+        if n @ x > 0:  # the hole's side faces the camera: n . X_c < 0 for its centre X_c
+            n = -n
+        normals.append(n / np.linalg.norm(n))
+        centres.append((K @ x)[:2])
+    return np.array(normals), np.array(centres)
+
+
+def perspective_centre(ell, intrinsics: Intrinsics, up_cam: np.ndarray | None = None):
+    """The image of the rim circle's centre: (centre_xy [px], normal (camera frame) or None).
+
+    Of the two `circle_centre_candidates`, the hole's is the one whose normal is nearer the
+    table normal ``up_cam`` (the base frame's +z in the camera frame, known on the robot from the
+    flange pose and the hand-eye mount): the sheet stands on the table and its holes' axes are
+    within MAX_AXIS_FROM_UP_DEG of it, while the other candidate is the hole's plane mirrored
+    about the line of sight (on the validation split the nearer-to-up candidate is the one
+    closer to the truth for 95 % of the holes and for all of those tilted by more than 50 deg;
+    the misses are near-frontal views, where both candidates are within hundredths of a pixel).
+    Where the two candidate centres are within PERSPECTIVE_TIE_PX the choice is moot and their
+    mean is returned.  Otherwise, without ``up_cam`` or when neither normal is within
+    MAX_AXIS_FROM_UP_DEG of it, the ambiguity stays and the ellipse centre is returned (with
+    normal None).  Consistency among the holes of one image does not settle it: the two
+    mirrored solutions of coplanar holes agree with one another about as well as the true ones
+    (measured on the validation split: median 17 vs 16 deg between holes of one image).
+    """
+    ell_c = np.array(ell[0], dtype=float)
+    cand = circle_centre_candidates(ell, intrinsics)
+    if cand is None:
+        return ell_c, None
+    normals, centres = cand
+    if np.hypot(*(centres[0] - centres[1])) < PERSPECTIVE_TIE_PX:
+        return centres.mean(axis=0), None
+    if up_cam is None:
+        return ell_c, None
+    up = np.asarray(up_cam, dtype=float) / np.linalg.norm(up_cam)
+    s = normals @ up
+    k = int(np.argmax(s))
+    if s[k] < np.cos(np.deg2rad(MAX_AXIS_FROM_UP_DEG)):
+        return ell_c, None
+    return centres[k], normals[k]
+
+
+def hole_centre(gray: np.ndarray, box_xyxy: np.ndarray, grow: float = 0.35,
+                intrinsics: Intrinsics | None = None,
+                up_cam: np.ndarray | None = None) -> HoleCentre | None:
+    """The hole's sub-pixel centre in image px (pixel centres at integer coordinates), or None.
+
+    With the camera's ``intrinsics`` (an undistorted image) the centre of the fitted rim ellipse
+    is moved to the image of the rim circle's centre (`perspective_centre`, step 7; ``up_cam``
+    resolves its two-fold ambiguity); without them (a user's own image of unknown camera) it is
+    the ellipse centre.
+    """
     x0, y0, x1, y1 = _roi(gray.shape, box_xyxy, grow)
     if x1 - x0 < 5 or y1 - y0 < 5:
         return None
@@ -473,5 +603,9 @@ def hole_centre(gray: np.ndarray, box_xyxy: np.ndarray, grow: float = 0.35) -> H
     # centre of the imaged rim is not the image of the hole centre): a floor in quadrature.
     sigma = float(np.hypot(sigma, SIGMA_FLOOR_PX))
     (cx, cy), axes, angle = ell
-    centre = np.array([cx + x0, cy + y0])
-    return HoleCentre(centre, sigma, ((centre[0], centre[1]), axes, angle), mask, (x0, y0), n)
+    ell_c = np.array([cx + x0, cy + y0])
+    ell_img = ((ell_c[0], ell_c[1]), axes, angle)
+    centre, normal = ell_c, None
+    if intrinsics is not None:
+        centre, normal = perspective_centre(ell_img, intrinsics, up_cam)
+    return HoleCentre(centre, sigma, ell_img, mask, (x0, y0), n, ell_c, normal)
