@@ -12,6 +12,63 @@ import numpy as np
 _JIT = dict(cache=True, nogil=True)
 
 
+# Small dense products written as loops: numba's ``@`` calls BLAS, whose per-call dispatch costs
+# several microseconds when the caches are cold (a dozen such calls a period add up), and these
+# matrices are at most 7x7.
+
+
+@nb.njit(**_JIT)
+def matmul(A, B):
+    """``A B``."""
+    n, m, p = A.shape[0], A.shape[1], B.shape[1]
+    out = np.empty((n, p))
+    for i in range(n):
+        for j in range(p):
+            acc = 0.0
+            for k in range(m):
+                acc += A[i, k] * B[k, j]
+            out[i, j] = acc
+    return out
+
+
+@nb.njit(**_JIT)
+def matTmul(A, B):
+    """``A^T B``."""
+    n, m, p = A.shape[1], A.shape[0], B.shape[1]
+    out = np.empty((n, p))
+    for i in range(n):
+        for j in range(p):
+            acc = 0.0
+            for k in range(m):
+                acc += A[k, i] * B[k, j]
+            out[i, j] = acc
+    return out
+
+
+@nb.njit(**_JIT)
+def matvec(A, v):
+    """``A v``."""
+    out = np.empty(A.shape[0])
+    for i in range(A.shape[0]):
+        acc = 0.0
+        for k in range(A.shape[1]):
+            acc += A[i, k] * v[k]
+        out[i] = acc
+    return out
+
+
+@nb.njit(**_JIT)
+def matTvec(A, v):
+    """``A^T v``."""
+    out = np.empty(A.shape[1])
+    for i in range(A.shape[1]):
+        acc = 0.0
+        for k in range(A.shape[0]):
+            acc += A[k, i] * v[k]
+        out[i] = acc
+    return out
+
+
 @nb.njit(**_JIT)
 def cholesky(A):
     """Lower Cholesky factor of a small SPD matrix."""
@@ -53,7 +110,13 @@ def chol_solve(L, b):
 def gram_damped(A, lam2):
     """``A A^T + lam2 I``."""
     m = A.shape[0]
-    G = A @ A.T
+    G = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            acc = 0.0
+            for k in range(A.shape[1]):
+                acc += A[i, k] * A[j, k]
+            G[i, j] = acc
     for i in range(m):
         G[i, i] += lam2
     return G
@@ -62,25 +125,39 @@ def gram_damped(A, lam2):
 @nb.njit(**_JIT)
 def pinv_transpose_apply(J, tau, lam2):
     """``(J J^T + lam2 I)^-1 J tau``: the damped ``J^{+T} tau``."""
-    return chol_solve(cholesky(gram_damped(J, lam2)), J @ tau)
+    return chol_solve(cholesky(gram_damped(J, lam2)), matvec(J, tau))
 
 
 @nb.njit(**_JIT)
 def dls_apply(A, v, lam2):
     """``A^T (A A^T + lam2 I)^-1 v``: the damped ``A^+ v``."""
-    return A.T @ chol_solve(cholesky(gram_damped(A, lam2)), v)
+    return matTvec(A, chol_solve(cholesky(gram_damped(A, lam2)), v))
 
 
 @nb.njit(**_JIT)
 def observer_step(K_o, M, C, g, dq, tau, nu0, integral, tau_e_hat, dt):
     """Eq. (10), one period; updates ``integral`` in place and returns the new tau_e_hat."""
     n = dq.shape[0]
-    Ctdq = C.T @ dq
-    Mdq = M @ dq
+    Ctdq = matTvec(C, dq)
+    Mdq = matvec(M, dq)
     out = np.empty(n)
     for i in range(n):
         integral[i] += dt * (tau[i] + Ctdq[i] - g[i] + tau_e_hat[i])
         out[i] = K_o[i] * (Mdq[i] - nu0[i] - integral[i])
+    return out
+
+
+@nb.njit(**_JIT)
+def observer_step_ct(K_o, M, Ctdq, g, dq, tau, nu0, integral, tau_e_hat, dt):
+    """`observer_step` given the vector ``C^T dq`` (`chain.chain_dynamics`) instead of C."""
+    n = dq.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        Mdq = 0.0
+        for j in range(n):
+            Mdq += M[i, j] * dq[j]
+        integral[i] += dt * (tau[i] + Ctdq[i] - g[i] + tau_e_hat[i])
+        out[i] = K_o[i] * (Mdq - nu0[i] - integral[i])
     return out
 
 
@@ -117,16 +194,16 @@ def task_pose(R_h, o_h, R0, T_tip):
     """x = [R_h^T (p - o_h); euler_xyz(R0^T R_p)]."""
     x = np.empty(6)
     d = T_tip[:3, 3] - o_h
-    x[:3] = R_h.T @ d
-    x[3:] = euler_xyz(R0.T @ np.ascontiguousarray(T_tip[:3, :3]))
+    x[:3] = matTvec(R_h, d)
+    x[3:] = euler_xyz(matTmul(R0, T_tip[:3, :3]))
     return x
 
 
 @nb.njit(**_JIT)
 def task_wrench(R_h, R0, h):
     out = np.empty(6)
-    out[:3] = R_h.T @ h[:3]
-    out[3:] = R0.T @ h[3:]
+    out[:3] = matTvec(R_h, h[:3])
+    out[3:] = matTvec(R0, h[3:])
     return out
 
 
@@ -134,49 +211,15 @@ def task_wrench(R_h, R0, h):
 def analytic_jacobian(J, R_h, R0, T_phi):
     """diag(R_h^T, T(phi)^-1 R0^T) J."""
     JA = np.empty((6, J.shape[1]))
-    JA[:3] = R_h.T @ J[:3]
+    JA[:3] = matTmul(R_h, J[:3])
     # T(phi)^-1 in closed form (from T's own entries; cos(pitch) > 0 away from the singularity).
     cp = np.sqrt(T_phi[0, 0] ** 2 + T_phi[1, 0] ** 2)
     Ti = np.zeros((3, 3))
     Ti[0, 0], Ti[0, 1] = T_phi[1, 1] / cp, -T_phi[0, 1] / cp
     Ti[1, 0], Ti[1, 1] = T_phi[0, 1], T_phi[1, 1]
     Ti[2, 0], Ti[2, 1], Ti[2, 2] = -T_phi[2, 0] * T_phi[1, 1] / cp, T_phi[2, 0] * T_phi[0, 1] / cp, 1.0
-    JA[3:] = Ti @ (R0.T @ J[3:])
+    JA[3:] = matmul(Ti, matTmul(R0, J[3:]))
     return JA
-
-
-@nb.njit(**_JIT)
-def frame_terms(T_flange, T_ff, J_flange, p_ff, T_flange_out, T_frame_out, J_out):
-    """The flange pose copied, the frame pose ``T_flange T_ff`` and the frame's Jacobian (linear
-    rows moved from the flange to the frame origin ``r = R p_ff`` away: v = v_f + w x r), in one
-    call."""
-    for i in range(4):
-        for j in range(4):
-            T_flange_out[i, j] = T_flange[i, j]
-    for i in range(4):
-        for j in range(4):
-            s = 0.0
-            for k in range(4):
-                s += T_flange[i, k] * T_ff[k, j]
-            T_frame_out[i, j] = s
-    r0 = T_flange[0, 0] * p_ff[0] + T_flange[0, 1] * p_ff[1] + T_flange[0, 2] * p_ff[2]
-    r1 = T_flange[1, 0] * p_ff[0] + T_flange[1, 1] * p_ff[1] + T_flange[1, 2] * p_ff[2]
-    r2 = T_flange[2, 0] * p_ff[0] + T_flange[2, 1] * p_ff[1] + T_flange[2, 2] * p_ff[2]
-    for j in range(J_flange.shape[1]):
-        wx, wy, wz = J_flange[3, j], J_flange[4, j], J_flange[5, j]
-        J_out[0, j] = J_flange[0, j] - (r1 * wz - r2 * wy)
-        J_out[1, j] = J_flange[1, j] - (r2 * wx - r0 * wz)
-        J_out[2, j] = J_flange[2, j] - (r0 * wy - r1 * wx)
-        J_out[3, j], J_out[4, j], J_out[5, j] = wx, wy, wz
-
-
-@nb.njit(**_JIT)
-def symmetrize_upper(M_upper, M_out):
-    n = M_upper.shape[0]
-    for i in range(n):
-        for j in range(i, n):
-            M_out[i, j] = M_upper[i, j]
-            M_out[j, i] = M_upper[i, j]
 
 
 @nb.njit(**_JIT)
@@ -210,7 +253,7 @@ def limit_rate_step(dq_cmd, dq_last, ddq_last, J, A, V, dt):
 def analytic_wrench(h, T_phi):
     out = np.empty(6)
     out[:3] = h[:3]
-    out[3:] = T_phi.T @ h[3:]
+    out[3:] = matTvec(T_phi, h[3:])
     return out
 
 
@@ -221,21 +264,6 @@ def admittance_step(a0, a1, a2, b0, b1, b2, dx, ddx, u):
         x_new = a0[i] * dx[i] + a1[i] * ddx[i] + a2[i] * u[i]
         ddx[i] = b0[i] * dx[i] + b1[i] * ddx[i] + b2[i] * u[i]
         dx[i] = x_new
-
-
-@nb.njit(**_JIT)
-def insertion_sense(K_o, M, C, g, dq, tau, nu0, integral, tau_e_hat, dt, J, lam2_w, R_h, o_h,
-                    R0, T_tip, alpha, h_lp, f_thr, m_thr, out_h_hat, out_h_dz, out_x, out_Tphi):
-    """Steps 2-3 of the insertion period: eq. (10) (tau_e_hat, in place), eq. (12), task axes,
-    low-pass (h_lp in place), dead zone; plus the task pose x and T(phi)."""
-    tau_e_hat[:] = observer_step(K_o, M, C, g, dq, tau, nu0, integral, tau_e_hat, dt)
-    out_h_hat[:] = pinv_transpose_apply(J, tau_e_hat, lam2_w)
-    h_task = task_wrench(R_h, R0, out_h_hat)
-    for i in range(6):
-        h_lp[i] += alpha * (h_task[i] - h_lp[i])
-    out_h_dz[:] = dead_zone6(h_lp, f_thr, m_thr)
-    out_x[:] = task_pose(R_h, o_h, R0, T_tip)
-    out_Tphi[:, :] = euler_rate_matrix(out_x[3:])
 
 
 @nb.njit(**_JIT)

@@ -30,14 +30,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from peghole_cli.control import _kernels as K
-from peghole_cli.control.admittance import (
-    AdmittanceFilter,
-)
+from peghole_cli.control import _period as P
+from peghole_cli.control.admittance import AdmittanceFilter
+from peghole_cli.control.chain import SerialChain
 from peghole_cli.control.fastlimit import FastRateLimiter
 from peghole_cli.control.filters import LowPass
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.observer import WRENCH_DAMPING, MomentumObserver
-from peghole_cli.control.terms import ArmTerms
 from peghole_cli.control.trajectory import Quintic, SpeedCappedPath
 from peghole_cli.interfaces import JointVelocities, RobotState
 
@@ -97,12 +96,17 @@ class InsertionController:
       hold_s: time at P2 before the motion ends.
       friction: passed to the observer (None for link-side tau_J, see `observer`).
       admittance: False gives the rigid (pure position) insertion, for comparison.
-      speed_zones: [(z_lo, z_hi, v_cap)] along the hole axis where the reference is slowed down.
+      speed_zones: [(z_lo, z_hi, v_cap)] along the hole axis where the reference is slowed down
+        (at most `_period.MAX_ZONES`).
       pause_force_N: (lo, hi): the reference slows down and waits while the force is high.
       seat_z_m, seat_force_N: below this z (Σh), a filtered axial force above seat_force_N means
         the peg is seated: the motion then holds for ``hold_s`` and ends (guarded end).
       probe: optional ``() -> None`` called once per period (simulation metrics only, e.g. to
         log the simulator's true contact wrench; never used by the control law).
+
+    The period itself is one compiled call, `_period.insertion_period`, made of the equation
+    kernels above in the order of the module docstring; its constants and state are the
+    structured scalars ``self.P`` (`_period.PARAMS`) and ``self.S`` (`_period.STATE`).
     """
 
     def __init__(self, model: PandaModel, T_flange_pegtip: np.ndarray, T_base_hole: np.ndarray,
@@ -114,158 +118,128 @@ class InsertionController:
                  pause_force_N: tuple[float, float] = (0.0, 0.0),
                  seat_z_m: float | None = None, seat_force_N: float = 3.0,
                  max_duration_s: float = 120.0):
-        self.terms = ArmTerms(model, T_flange_pegtip)
         self.T_h = np.asarray(T_base_hole, dtype=float).copy()
         self.R_h, self.o_h = self.T_h[:3, :3].copy(), self.T_h[:3, 3].copy()
         self.delta2_m, self.duration_s, self.hold_s = delta2_m, duration_s, hold_s
         self.gains, self.safety = gains, safety
-        self.observer = MomentumObserver(gains.K_o, friction)
-        self.lowpass = LowPass(gains.lowpass_cutoff_Hz)
-        self.admittance = AdmittanceFilter(gains.M_p, gains.D_p, gains.K_p)
+        self.friction = friction
         self.use_admittance = admittance
-        self.limiter = FastRateLimiter()
         self.probe = probe
-        self.traj: SpeedCappedPath | None = None
-        self.speed_zones = list(speed_zones)
-        self.pause_force_N = pause_force_N
-        self.seat_z_m, self.seat_force_N = seat_z_m, seat_force_N
-        self.seated = False
-        self.t_done: float | None = None
-        self.R0 = np.eye(3)
-        self.t = 0.0
-        self.n = 0
-        self.stopping = False
-        self.reflex: str = ""
         self.max_duration_s = max_duration_s
-        self._buf = {"h_hat": np.zeros(6), "h_dz": np.zeros(6), "x": np.zeros(6),
-                     "x_r": np.zeros(6), "T_phi": np.eye(3)}
+        self.reflex: str = ""
+        observer = MomentumObserver(gains.K_o)  # validates the gains
+        lowpass = LowPass(gains.lowpass_cutoff_Hz)
+        adm = AdmittanceFilter(gains.M_p, gains.D_p, gains.K_p)
+        lim = FastRateLimiter()
+        path = SpeedCappedPath(Quintic(np.zeros(6), np.zeros(6), duration_s), 2, list(speed_zones))
+        if len(path.zones) > P.MAX_ZONES:
+            raise ValueError(f"at most {P.MAX_ZONES} speed zones, got {len(path.zones)}")
+        chain = SerialChain.from_pinocchio(model.model, model.flange_id)
+        self.P = np.zeros(1, P.PARAMS)
+        p = self.P[0]
+        for name in ("R_pl", "p_pl", "axis", "mass", "com", "I_com", "T_last_flange", "gravity"):
+            p[name] = getattr(chain, name)
+        p["T_ff"] = np.asarray(T_flange_pegtip, dtype=float)
+        p["R_h"], p["o_h"] = self.R_h, self.o_h
+        p["K_o"], p["lam2_wrench"] = observer.K_o, WRENCH_DAMPING**2
+        p["lowpass_alpha"] = lowpass.alpha
+        p["dead_zone_force"], p["dead_zone_moment"] = gains.dead_zone_force_N, gains.dead_zone_moment_Nm
+        p["adm_a"], p["adm_b"] = np.stack(adm._a), np.stack(adm._b)
+        p["use_admittance"] = bool(admittance)
+        p["Lambda"], p["lam2_inversion"] = gains.Lambda, INVERSION_DAMPING**2
+        p["max_force"], p["max_moment"] = safety.max_force_N, safety.max_moment_Nm
+        p["lateral_max"], p["workspace_margin"] = safety.workspace_lateral_m, safety.workspace_margin_m
+        p["tilt_max"], p["delta2"] = safety.max_tilt_rad, delta2_m
+        p["lim_J"], p["lim_A"], p["lim_V"], p["lim_dt"] = lim._J, lim._A, lim._V, lim.dt_s
+        p["duration"], p["ramp_s"] = duration_s, path.ramp_s
+        p["n_zones"] = len(path.zones)
+        for k, z in enumerate(path.zones):
+            p["zones"][k] = z
+        p["pause_lo"], p["pause_hi"] = pause_force_N
+        p["has_seat"] = seat_z_m is not None
+        p["seat_z"] = 0.0 if seat_z_m is None else seat_z_m
+        p["seat_force"], p["hold_s"], p["max_duration"] = seat_force_N, hold_s, max_duration_s
+        self.S = np.zeros(1, P.STATE)
+        self.S[0]["t_done"] = np.nan
+        self.S[0]["R0"] = np.eye(3)
         n_max = int((max_duration_s + hold_s + 1.0) * 1000) + 10
-        z6 = lambda: np.zeros((n_max, 6))  # noqa: E731
-        self._log = {"t_s": np.zeros(n_max), "x": z6(), "x_d": z6(), "x_r": z6(),
-                     "h_hat": z6(), "h_filtered": z6(), "h_dead_zone": z6(),
-                     "q_rad": np.zeros((n_max, 7)), "dq_cmd_rad_s": np.zeros((n_max, 7)),
-                     "tau_e_hat": np.zeros((n_max, 7)), "step_us": np.zeros(n_max),
-                     "step_cpu_us": np.zeros(n_max)}
+        self._log = np.zeros((n_max, P.LOG_WIDTH))
+
+    # ------------------------------------------------------------------ state, read-only views
+
+    @property
+    def t(self) -> float:
+        return float(self.S[0]["t"])
+
+    @property
+    def n(self) -> int:
+        return int(self.S[0]["n"])
+
+    @property
+    def R0(self) -> np.ndarray:
+        """Peg orientation at the start: the reference of the Euler angles of x."""
+        return self.S[0]["R0"].copy()
+
+    @property
+    def seated(self) -> bool:
+        return bool(self.S[0]["seated"])
+
+    @property
+    def stopping(self) -> bool:
+        return bool(self.S[0]["stopping"])
+
+    @property
+    def t_done(self) -> float | None:
+        v = float(self.S[0]["t_done"])
+        return None if math.isnan(v) else v
 
     # ------------------------------------------------------------------ helpers
 
     def task_pose(self, T_base_tip: np.ndarray) -> np.ndarray:
         """x = [p in Σh; XYZ Euler angles of R_0^T R_p]."""
-        return K.task_pose(self.R_h, self.o_h, self.R0, np.ascontiguousarray(T_base_tip))
+        return K.task_pose(self.R_h, self.o_h, self.S[0]["R0"], np.ascontiguousarray(T_base_tip))
 
     def task_wrench(self, h_base: np.ndarray) -> np.ndarray:
         """[f in Σh; mu in Σ0]: the wrench in the axes of x."""
-        return K.task_wrench(self.R_h, self.R0, np.asarray(h_base, dtype=float))
-
-    def _start(self, state: RobotState, T_tip: np.ndarray) -> None:
-        self.limiter.reset(state.dq_d)
-        self.R0 = T_tip[:3, :3].copy()
-        x0 = self.task_pose(T_tip)
-        goal = np.zeros(6)
-        goal[2] = -self.delta2_m
-        self.traj = SpeedCappedPath(Quintic(x0, goal, self.duration_s), 2, self.speed_zones)
-        self.lowpass.reset(np.zeros(6))
-        self.admittance.reset()
-
-    def _progress_scale(self, h_task_filtered: np.ndarray) -> float:
-        """1 below ``pause_force_N[0]``, 0 above ``pause_force_N[1]`` (filtered |f|), linear between:
-        the reference waits while the contact force is high instead of running away from the peg."""
-        lo, hi = self.pause_force_N
-        if hi <= lo:
-            return 1.0
-        h = h_task_filtered
-        f = math.sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2])
-        return min(1.0, max(0.0, (hi - f) / (hi - lo)))
-
-    def _z_range(self) -> tuple[float, float]:
-        s = self.safety
-        return (-self.delta2_m - s.workspace_margin_m,
-                self.traj.path.start[2] + s.workspace_margin_m)
+        return K.task_wrench(self.R_h, self.S[0]["R0"], np.asarray(h_base, dtype=float))
 
     def _reflex_message(self, code: int, value: float, x: np.ndarray) -> str:
         s = self.safety
-        if code == 0:
-            return ""
         if code == 1:
             return f"force reflex: |f_hat| = {value:.1f} N > {s.max_force_N} N"
         if code == 2:
             return f"moment reflex: |mu_hat| = {value:.2f} N m > {s.max_moment_Nm} N m"
         if code == 3:
             return f"workspace: tip at {np.round(x[:3] * 1e3, 2)} mm in the hole frame"
-        return f"workspace: tilt {math.degrees(value):.1f} deg"
+        if code == 4:
+            return f"workspace: tilt {math.degrees(value):.1f} deg"
+        if code == P.TIMEOUT:
+            return f"timeout: the insertion took more than {self.max_duration_s} s"
+        return ""
 
     # ------------------------------------------------------------------ the callback
 
     def __call__(self, state: RobotState, period_s: float) -> JointVelocities:
         tic = time.perf_counter()
         cpu0 = time.thread_time()
-        self.t += period_s
-        tm = self.terms
-        tm.update(state.q, state.dq, dynamics=True)
-        T_tip = tm.T_base_frame
-        if self.traj is None:
-            self._start(state, T_tip)
-        g = self.gains
-        obs = self.observer
-        tau = state.tau_J if obs.friction is None else state.tau_J - obs.friction(state.dq)
-        if not obs.started:
-            obs.reset(tm.M, state.dq)
-        b = self._buf
-        K.insertion_sense(obs.K_o, tm.M, tm.C, tm.g, state.dq, tau, obs.nu0, obs.integral,
-                          obs.tau_e_hat, period_s, tm.J, WRENCH_DAMPING**2, self.R_h, self.o_h,
-                          self.R0, T_tip, self.lowpass.alpha, self.lowpass.y,
-                          g.dead_zone_force_N, g.dead_zone_moment_Nm, b["h_hat"], b["h_dz"],
-                          b["x"], b["T_phi"])
-        h_hat, h_f, h_dz, x, T_phi = b["h_hat"], self.lowpass.y, b["h_dz"], b["x"], b["T_phi"]
-        x_d, dx_d = self.traj.step(period_s, x[2], self._progress_scale(h_f))
-        if (self.seat_z_m is not None and not self.seated and x[2] <= self.seat_z_m
-                and abs(h_f[2]) >= self.seat_force_N):
-            self.seated = True  # guarded end: the seat is felt, stop pushing towards P2
-        if (self.traj.done or self.seated) and self.t_done is None:
-            self.t_done = self.t
-        # Admittance, eq. (15), reflex checks and the rate limiter in one compiled call (see
-        # `_kernels.insertion_act_limited`); the same as
-        # `insertion_act`, then the reflex checks, then the limiter towards dq or towards zero.
-        timeout = not self.stopping and self.t >= self.max_duration_s
-        finished = (not self.stopping and self.t_done is not None
-                    and self.t >= self.t_done + self.hold_s)
-        adm, s, lim = self.admittance, self.safety, self.limiter
-        dq, code, value = K.insertion_act_limited(
-            self.use_admittance, h_dz, T_phi, *adm._a, *adm._b, adm.dx, adm.ddx, x_d, dx_d, x,
-            tm.J, self.R_h, self.R0, g.Lambda, INVERSION_DAMPING**2, b["x_r"],
-            not self.stopping, timeout or finished, h_hat, s.max_force_N, s.max_moment_Nm,
-            s.workspace_lateral_m, *self._z_range(), s.max_tilt_rad,
-            lim.dq_last, lim.ddq_last, lim._J, lim._A, lim._V, lim.dt_s)
-        x_r = b["x_r"]
-        if not self.stopping:
-            self.reflex = self._reflex_message(code, value, x)
-            if not self.reflex and timeout:
-                self.reflex = f"timeout: the insertion took more than {self.max_duration_s} s"
-            if self.reflex or finished:
-                self.stopping = True
-        if self.stopping and not dq.any():
-            cmd = JointVelocities.finished(dq)
-        else:
-            cmd = JointVelocities(dq)
-        tau_e_hat = obs.tau_e_hat
-        self._record(state, tic, cpu0, x, x_d, x_r, h_hat, h_f, h_dz, tau_e_hat, cmd)
-        return cmd
-
-    def _record(self, state, tic, cpu0, x, x_d, x_r, h_hat, h_f, h_dz, tau_e_hat, cmd) -> None:
-        i = self.n
-        self.n += 1
+        tau = state.tau_J if self.friction is None else state.tau_J - self.friction(state.dq)
         lg = self._log
-        if i >= len(lg["t_s"]):
-            return
-        lg["t_s"][i] = self.t
-        lg["x"][i], lg["x_d"][i], lg["x_r"][i] = x, x_d, x_r
-        lg["h_hat"][i], lg["h_filtered"][i], lg["h_dead_zone"][i] = h_hat, h_f, h_dz
-        lg["tau_e_hat"][i], lg["q_rad"][i], lg["dq_cmd_rad_s"][i] = tau_e_hat, state.q, cmd.dq
-        lg["step_us"][i] = (time.perf_counter() - tic) * 1e6
-        lg["step_cpu_us"][i] = (time.thread_time() - cpu0) * 1e6
+        dq, done, code, value, i = P.insertion_period(self.P, self.S, lg, state.q, state.dq, tau,
+                                                      state.dq_d, period_s)
+        if code > 0:
+            self.reflex = self._reflex_message(code, value, self.S[0]["x"])
+        cmd = JointVelocities(dq, done)
+        if i < len(lg):
+            lg[i, P.LOG_STEP_US] = (time.perf_counter() - tic) * 1e6
+            lg[i, P.LOG_STEP_US + 1] = (time.thread_time() - cpu0) * 1e6
         if self.probe is not None:
             self.probe()
+        return cmd
 
     def log(self) -> dict:
-        n = min(self.n, len(self._log["t_s"]))
-        return {k: v[:n].copy() for k, v in self._log.items()}
+        n = min(self.n, len(self._log))
+        out = {}
+        for name, (c, w) in P.LOG_COLUMNS.items():
+            v = self._log[:n, c:c + w]
+            out[name] = (v[:, 0] if w == 1 else v).copy()
+        return out
