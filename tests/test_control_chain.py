@@ -171,3 +171,100 @@ def test_compiled_path_step_equals_speed_capped_path():
         np.testing.assert_allclose(x, xr, rtol=0, atol=1e-15)
         np.testing.assert_allclose(v, vr, rtol=0, atol=1e-15)
     assert ref.done and state[0] == 3.0
+
+
+class _ReferenceApproach:
+    """The approach period written with the `clik` functions and pinocchio (the law of
+    `ApproachController`, kept here as the reference of its compiled period)."""
+
+    def __init__(self, model, a_insert, waypoints, k, K, x_hole, k_finger, q7_range):
+        from peghole_cli.control.fastlimit import FastRateLimiter
+
+        self.model, self.a, self.k, self.K = model, a_insert, k, np.asarray(K, float)
+        self.waypoints, self.x_hole, self.k_finger, self.q7_range = waypoints, x_hole, k_finger, q7_range
+        self.limiter = FastRateLimiter()
+        self.segments, self.t, self.sign, self.sigma3 = [], 0.0, 0.0, 0.0
+
+    def __call__(self, st, dt):
+        from peghole_cli.control import clik
+
+        self.t += dt
+        T = self.model.fk(st.q, T_FP)
+        J = self.model.jacobian(st.q, T_FP)
+        p_tip, a_p, y_p = T[:3, 3], T[:3, 2], T[:3, 1]
+        if not self.segments:
+            self.limiter.reset(st.dq_d)
+            t0, p0 = 0.0, p_tip.copy()
+            for p, D in self.waypoints:
+                self.segments.append((t0, Quintic(p0, p, D)))
+                t0, p0 = t0 + D, p
+        sigma1 = clik.alignment_error(self.a, a_p)
+        p_d, dp_d = self.waypoints[-1][0], np.zeros(3)
+        for t0, seg in self.segments:
+            if self.t < t0 + seg.duration_s:
+                p_d, dp_d, _ = seg.evaluate(self.t - t0)
+                break
+        J1 = clik.alignment_jacobian(self.a, a_p, J[3:])
+        dq = clik.task_priority_velocity(sigma1, J1, J[:3], p_d, dp_d, p_tip, self.k, self.K)
+        axis_sign = 1.0 if a_p @ J[3:, 6] >= 0.0 else -1.0
+        choice = clik.choose_finger_direction(y_p, a_p, self.x_hole, st.q[6], axis_sign,
+                                              *self.q7_range, prefer=self.sign)
+        if choice is not None:
+            d, self.sign = choice
+            self.sigma3 = clik.finger_angle(y_p, a_p, d)
+            J3 = clik.finger_angle_jacobian(a_p, J[3:])
+            dq = dq + clik.tertiary_velocity(J1, J[:3], self.sigma3, J3, self.k_finger)
+        return self.limiter(dq), sigma1
+
+
+def test_compiled_approach_period_equals_the_clik_functions(model):
+    """`ApproachController` against eq. (6)-(8) + the finger task written with `clik`, on a
+    kinematic simulation that turns the peg by 30 deg and moves it 10 cm, period by period."""
+    from peghole_cli.control.approach import ApproachController
+    from peghole_cli.control.limits import panda_limits
+
+    q = np.array(CFG.robot.q_home_rad)
+    T0 = model.fk(q, T_FP)
+    a_ins = T0[:3, :3] @ np.array([np.sin(np.deg2rad(30.0)), 0.0, np.cos(np.deg2rad(30.0))])
+    waypoints = [(T0[:3, 3] + np.array([0.05, 0.03, -0.05]), 1.5),
+                 (T0[:3, 3] + np.array([0.06, 0.03, -0.08]), 0.8)]
+    x_hole = T0[:3, 1] + 0.3 * T0[:3, 0]
+    lim = panda_limits()
+    q7 = (float(lim.position_min_rad[6]) + 0.1, float(lim.position_max_rad[6]) - 0.1)
+    ctl = ApproachController(model, T_FP, a_ins, waypoints, k=8.0, K=(150.0, 150.0, 150.0),
+                             x_hole=x_hole, k_finger=5.0, settle_timeout_s=0.5)
+    ref = _ReferenceApproach(model, ctl.a_insert, ctl.waypoints, 8.0, (150.0,) * 3, x_hole, 5.0, q7)
+    dq_d = np.zeros(7)
+    worst = 0.0
+    for _ in range(2300):  # through both segments (2.3 s), before the settle phase ends
+        st = RobotState(time_ns=0, q=q, dq=dq_d, tau_J=np.zeros(7), dq_d=dq_d,
+                        O_T_EE=model.fk_flange(q), robot_mode=RobotMode.MOVE)
+        cmd = ctl(st, 1e-3)
+        dq_ref, sigma1 = ref(st, 1e-3)
+        assert ctl.sigma1 == pytest.approx(sigma1, rel=1e-9, abs=1e-15)
+        assert ctl.sigma3 == pytest.approx(ref.sigma3, rel=1e-9, abs=1e-12)
+        worst = max(worst, np.abs(cmd.dq - dq_ref).max())
+        if ctl.n == 1:
+            sigma3_first = ctl.sigma3
+        q = q + 1e-3 * cmd.dq
+        dq_d = cmd.dq
+    assert worst < 1e-9, worst
+    assert ctl.sigma1 < 1e-6 and abs(ctl.sigma3) < 0.01  # it did align and turn the fingers
+    assert ctl.position_error_m < 1e-3 and abs(sigma3_first) > 0.1
+
+
+def test_sym_eig_and_null_projector():
+    from peghole_cli.control._period import null_projector, sym_eig
+
+    rng = np.random.default_rng(2)
+    for n in (3, 4, 6):
+        A = rng.normal(size=(n, n))
+        A = A + A.T
+        w, V = sym_eig(A)
+        np.testing.assert_allclose(np.sort(w), np.linalg.eigvalsh(A), atol=1e-12)
+        np.testing.assert_allclose(V @ np.diag(w) @ V.T, A, atol=1e-12)
+    J = rng.normal(size=(4, 7))
+    J[0] *= 1e-8  # a nearly vanishing row (the aligned primary task): dropped as by pinv
+    for rc in (1e-6, 1e-10):
+        np.testing.assert_allclose(null_projector(J, rc),
+                                   np.eye(7) - np.linalg.pinv(J, rcond=rc) @ J, atol=1e-8)

@@ -97,6 +97,9 @@ def summarise(runs: list[dict]) -> dict:
         "control_step_us_max": stat("control_step_us_max"),
         "control_step_cpu_us_p50": stat("control_step_cpu_us_p50"),
         "control_step_cpu_us_p99": stat("control_step_cpu_us_p99"),
+        "approach_control_step_us_p99": {
+            "max": float(max(r["approach"]["control_step_us_p99"] for r in runs)),
+            "mean": float(np.mean([r["approach"]["control_step_us_p99"] for r in runs]))},
     }
 
 

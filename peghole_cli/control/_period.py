@@ -20,7 +20,7 @@ import numba as nb
 import numpy as np
 
 from peghole_cli.control import _kernels as K
-from peghole_cli.control.chain import chain_terms
+from peghole_cli.control.chain import chain_kinematics, chain_terms
 
 _JIT = dict(cache=True, nogil=True)
 
@@ -237,3 +237,301 @@ def insertion_period(P, S, L, q, dq, tau, dq_d, dt):
         if s.dq[k] != 0.0:
             at_rest = False
     return s.dq.copy(), s.stopping and at_rest, result, value, i
+
+
+# --------------------------------------------------------------------------- the approach (CLIK)
+
+MAX_SEGMENTS = 4
+
+APPROACH_PARAMS = np.dtype([
+    ("R_pl", "f8", (7, 3, 3)), ("p_pl", "f8", (7, 3)), ("axis", "i8", (7,)),
+    ("T_last_flange", "f8", (4, 4)), ("T_ff", "f8", (4, 4)),
+    ("a_insert", "f8", (3,)), ("seg_goal", "f8", (MAX_SEGMENTS, 3)),
+    ("seg_T", "f8", (MAX_SEGMENTS,)), ("n_seg", "i8"), ("t_end", "f8"),
+    ("k", "f8"), ("K", "f8", (3,)), ("tol_sigma1", "f8"), ("tol_position", "f8"),
+    ("settle_timeout", "f8"),
+    ("has_finger", "b1"), ("x_hole", "f8", (3,)), ("k_finger", "f8"), ("q7_lo", "f8"),
+    ("q7_hi", "f8"),
+    ("align_damping", "f8"), ("position_damping", "f8"), ("position_threshold", "f8"),
+    ("lim_J", "f8", (7,)), ("lim_A", "f8", (7,)), ("lim_V", "f8", (7,)), ("lim_dt", "f8"),
+])
+
+APPROACH_STATE = np.dtype([
+    ("t", "f8"), ("n", "i8"), ("started", "b1"), ("stopping", "b1"), ("converged", "b1"),
+    ("sigma1", "f8"), ("position_error", "f8"), ("sigma3", "f8"), ("finger_sign", "f8"),
+    ("seg_start", "f8", (MAX_SEGMENTS, 3)),
+    ("T_flange", "f8", (4, 4)), ("T_tip", "f8", (4, 4)), ("J", "f8", (6, 7)),
+    ("R", "f8", (7, 3, 3)), ("p", "f8", (7, 3)),
+    ("dq_last", "f8", (7,)), ("ddq_last", "f8", (7,)), ("dq", "f8", (7,)),
+])
+
+APPROACH_LOG_FIELDS = (("t_s", 1), ("sigma1", 1), ("p_tip_m", 3), ("p_d_m", 3), ("q_rad", 7),
+                       ("dq_cmd_rad_s", 7), ("step_us", 1))
+APPROACH_LOG_COLUMNS: dict[str, tuple[int, int]] = {}
+_c = 0
+for _name, _w in APPROACH_LOG_FIELDS:
+    APPROACH_LOG_COLUMNS[_name] = (_c, _w)
+    _c += _w
+APPROACH_LOG_WIDTH = _c
+assert [APPROACH_LOG_COLUMNS[k][0] for k in ("sigma1", "p_tip_m", "p_d_m", "q_rad",
+                                             "dq_cmd_rad_s", "step_us")] == [1, 2, 5, 8, 15, 22]
+
+
+@nb.njit(**_JIT)
+def sym_eig(A):
+    """Eigenvalues and eigenvectors (columns) of a small symmetric matrix, cyclic Jacobi sweeps
+    (converged to machine precision; no LAPACK call).  Eigenvalues unsorted."""
+    n = A.shape[0]
+    a = A.copy()
+    V = np.eye(n)
+    for _sweep in range(50):
+        off = 0.0
+        scale = 0.0
+        for i in range(n):
+            scale += a[i, i] * a[i, i]
+            for j in range(i + 1, n):
+                off += a[i, j] * a[i, j]
+        if off <= 1e-32 * scale or off == 0.0:
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                if a[p, q] == 0.0:
+                    continue
+                theta = (a[q, q] - a[p, p]) / (2.0 * a[p, q])
+                t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(n):  # A <- A G
+                    akp, akq = a[k, p], a[k, q]
+                    a[k, p], a[k, q] = c * akp - s * akq, s * akp + c * akq
+                for k in range(n):  # A <- G^T A
+                    apk, aqk = a[p, k], a[q, k]
+                    a[p, k], a[q, k] = c * apk - s * aqk, s * apk + c * aqk
+                for k in range(n):
+                    vkp, vkq = V[k, p], V[k, q]
+                    V[k, p], V[k, q] = c * vkp - s * vkq, s * vkp + c * vkq
+    w = np.empty(n)
+    for i in range(n):
+        w[i] = a[i, i]
+    return w, V
+
+
+@nb.njit(**_JIT)
+def damped_pinv_row(a, damping, threshold):
+    """`linalg.damped_pinv` of a 1 x n matrix (the row a): ``a^T / (|a|^2 + lambda^2)`` with the
+    variable damping faded in below ``threshold``."""
+    aa = 0.0
+    for i in range(a.shape[0]):
+        aa += a[i] * a[i]
+    s_min = math.sqrt(aa)
+    lam2 = damping * damping
+    lam2 = 0.0 if s_min >= threshold else (1.0 - (s_min / threshold) ** 2) * lam2
+    return a / (aa + lam2)
+
+
+@nb.njit(**_JIT)
+def damped_pinv_wide(A, damping, threshold):
+    """`linalg.damped_pinv` of a wide m x n matrix (m > 1), variable damping."""
+    m = A.shape[0]
+    G = K.gram_damped(A, 0.0)
+    w, _ = sym_eig(G)
+    s_min = math.sqrt(max(w.min(), 0.0))
+    lam2 = damping * damping
+    lam2 = 0.0 if s_min >= threshold else (1.0 - (s_min / threshold) ** 2) * lam2
+    for i in range(m):
+        G[i, i] += lam2
+    L = K.cholesky(G)
+    out = np.empty((A.shape[1], m))
+    e = np.zeros(m)
+    for j in range(m):  # A^T (G + lam2 I)^-1, column by column
+        e[:] = 0.0
+        e[j] = 1.0
+        col = K.chol_solve(L, e)
+        for i in range(A.shape[1]):
+            acc = 0.0
+            for k in range(m):
+                acc += A[k, i] * col[k]
+            out[i, j] = acc
+    return out
+
+
+@nb.njit(**_JIT)
+def null_projector(A, rcond):
+    """``I - A^+ A`` with ``A^+`` numpy's pinv at ``rcond`` (singular values below rcond x the
+    largest are dropped), from the eigen-decomposition of ``A A^T``."""
+    m, n = A.shape
+    G = K.gram_damped(A, 0.0)
+    w, U = sym_eig(G)
+    lam_max = w.max()
+    N = np.eye(n)
+    for i in range(m):
+        if not w[i] > (rcond * rcond) * lam_max:
+            continue
+        v = np.zeros(n)  # A^T u_i / s_i: a unit right singular vector
+        for j in range(n):
+            acc = 0.0
+            for k in range(m):
+                acc += A[k, j] * U[k, i]
+            v[j] = acc
+        inv = 1.0 / w[i]
+        for r in range(n):
+            for c in range(n):
+                N[r, c] -= v[r] * v[c] * inv
+    return N
+
+
+@nb.njit(**_JIT)
+def task_priority_step(sigma1, J1, J_P, p_d, dp_d, p_p, k, Kp, align_damping, pos_damping,
+                       pos_threshold):
+    """`clik.task_priority_velocity` (eq. 8) compiled; ``J1`` is the row (n,)."""
+    n = J1.shape[0]
+    J1p = damped_pinv_row(J1, align_damping, align_damping)
+    J2p = damped_pinv_wide(J_P, pos_damping, pos_threshold)
+    e = np.empty(3)
+    for i in range(3):
+        e[i] = dp_d[i] + Kp[i] * (p_d[i] - p_p[i])
+    v2 = K.matvec(J2p, e)
+    j1v2 = 0.0
+    for i in range(n):
+        j1v2 += J1[i] * v2[i]
+    out = np.empty(n)
+    for i in range(n):  # J1^+ (-k sigma1) + (I - J1^+ J1) v2
+        out[i] = J1p[i] * (-k * sigma1) + v2[i] - J1p[i] * j1v2
+    return out
+
+
+@nb.njit(**_JIT)
+def finger_step(y_p, a_p, x_h, q7, axis_sign, q_lo, q_hi, prefer, J1, J, k3, align_damping):
+    """`clik.choose_finger_direction`, `finger_angle` and `tertiary_velocity` compiled.
+    Returns (dq (n,), sigma3, chosen sign; 0 when a_p is parallel to x_h)."""
+    n = J.shape[1]
+    c0, c1, c2 = (a_p[1] * x_h[2] - a_p[2] * x_h[1], a_p[2] * x_h[0] - a_p[0] * x_h[2],
+                  a_p[0] * x_h[1] - a_p[1] * x_h[0])
+    cn = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+    if cn < 1e-6:
+        return np.zeros(n), 0.0, 0.0
+    c0, c1, c2 = c0 / cn, c1 / cn, c2 / cn
+    best_key = (2.0, 2.0, np.inf)
+    best_sign, best_angle = 0.0, 0.0
+    for sign in (1.0, -1.0):
+        d0, d1, d2 = sign * c0, sign * c1, sign * c2
+        x0, x1, x2 = d1 * y_p[2] - d2 * y_p[1], d2 * y_p[0] - d0 * y_p[2], d0 * y_p[1] - d1 * y_p[0]
+        angle = math.atan2(x0 * a_p[0] + x1 * a_p[1] + x2 * a_p[2],
+                           d0 * y_p[0] + d1 * y_p[1] + d2 * y_p[2])
+        target = q7 - axis_sign * angle
+        feasible = q_lo <= target <= q_hi
+        key = (0.0 if feasible else 1.0, 0.0 if sign == prefer else 1.0, abs(angle))
+        if key < best_key:
+            best_key, best_sign, best_angle = key, sign, angle
+    sigma3 = best_angle
+    J12 = np.empty((4, n))
+    for j in range(n):
+        J12[0, j] = J1[j]
+        for r in range(3):
+            J12[1 + r, j] = J[r, j]
+    N12 = null_projector(J12, 1e-6)
+    JN = np.empty(n)  # J3 N12 with J3 = a_p^T J_O
+    for j in range(n):
+        acc = 0.0
+        for i in range(n):
+            acc += (a_p[0] * J[3, i] + a_p[1] * J[4, i] + a_p[2] * J[5, i]) * N12[i, j]
+        JN[j] = acc
+    JNp = damped_pinv_row(JN, align_damping, align_damping)
+    out = K.matvec(N12, JNp)
+    for i in range(n):
+        out[i] *= -k3 * sigma3
+    return out, sigma3, best_sign
+
+
+@nb.njit(**_JIT)
+def approach_period(P, S, L, q, dq_d, dt):
+    """One period of the approach (see `approach.ApproachController`).  Returns (command dq (new
+    array), motion finished, log row index)."""
+    p = P[0]
+    s = S[0]
+    s.t += dt
+    chain_kinematics(q, p.R_pl, p.p_pl, p.axis, p.T_last_flange, p.T_ff, s.R, s.p, s.T_flange,
+                     s.T_tip, s.J)
+    p_tip = s.T_tip[:3, 3]
+    a_p = np.empty(3)
+    y_p = np.empty(3)
+    for i in range(3):
+        a_p[i] = s.T_tip[i, 2]
+        y_p[i] = s.T_tip[i, 1]
+    if not s.started:  # ApproachController._start
+        for i in range(7):
+            s.dq_last[i] = dq_d[i]
+            s.ddq_last[i] = 0.0
+        for r in range(3):
+            s.seg_start[0, r] = p_tip[r]
+        for k in range(1, p.n_seg):
+            s.seg_start[k] = p.seg_goal[k - 1]
+        s.started = True
+    e = np.empty(3)
+    s1 = 0.0
+    pe = 0.0
+    P1 = p.seg_goal[p.n_seg - 1]
+    for i in range(3):
+        e[i] = p.a_insert[i] - a_p[i]
+        s1 += e[i] * e[i]
+        pe += (P1[i] - p_tip[i]) ** 2
+    s.sigma1 = s1  # eq. (6)
+    s.position_error = math.sqrt(pe)
+    # desired tip position: the quintic segment at t, P1 after the last one
+    p_d = P1.copy()
+    dp_d = np.zeros(3)
+    t0 = 0.0
+    for k in range(p.n_seg):
+        if s.t < t0 + p.seg_T[k]:
+            quintic_eval(s.seg_start[k], p.seg_goal[k], p.seg_T[k], s.t - t0, p_d, dp_d)
+            break
+        t0 += p.seg_T[k]
+    zero = np.zeros(7)
+    if s.stopping:
+        dq = K.limit_rate_step(zero, s.dq_last, s.ddq_last, p.lim_J, p.lim_A, p.lim_V, p.lim_dt)
+    else:
+        if s.t >= p.t_end:
+            # Half the tolerances: the ramp to a stop must not leave them above.
+            s.converged = (s.sigma1 < 0.5 * p.tol_sigma1
+                           and s.position_error < 0.5 * p.tol_position)
+            if s.converged or s.t >= p.t_end + p.settle_timeout:
+                s.stopping = True
+        # eq. (7): J1 = 2 (a - a_p)^T S(a_p) J_O = 2 (e x a_p)^T J_O
+        w0, w1, w2 = (2.0 * (e[1] * a_p[2] - e[2] * a_p[1]), 2.0 * (e[2] * a_p[0] - e[0] * a_p[2]),
+                      2.0 * (e[0] * a_p[1] - e[1] * a_p[0]))
+        J1 = np.empty(7)
+        for j in range(7):
+            J1[j] = w0 * s.J[3, j] + w1 * s.J[4, j] + w2 * s.J[5, j]
+        dq = task_priority_step(s.sigma1, J1, s.J[:3], p_d, dp_d, p_tip, p.k, p.K,
+                                p.align_damping, p.position_damping, p.position_threshold)
+        if p.has_finger:
+            axis_sign = 1.0 if (a_p[0] * s.J[3, 6] + a_p[1] * s.J[4, 6]
+                                + a_p[2] * s.J[5, 6]) >= 0.0 else -1.0
+            dq3, sigma3, sign = finger_step(y_p, a_p, p.x_hole, q[6], axis_sign, p.q7_lo,
+                                            p.q7_hi, s.finger_sign, J1, s.J, p.k_finger,
+                                            p.align_damping)
+            s.sigma3 = sigma3
+            if sign != 0.0:
+                s.finger_sign = sign
+            for i in range(7):
+                dq[i] += dq3[i]
+        if s.stopping:
+            dq = zero
+        dq = K.limit_rate_step(dq, s.dq_last, s.ddq_last, p.lim_J, p.lim_A, p.lim_V, p.lim_dt)
+    s.dq[:] = dq
+    at_rest = True
+    for k in range(7):
+        if dq[k] != 0.0:
+            at_rest = False
+    done = s.stopping and at_rest
+    i = s.n
+    s.n += 1
+    if i < L.shape[0]:
+        row = L[i]
+        row[0] = s.t
+        row[1] = s.sigma1
+        row[2:5] = p_tip
+        row[5:8] = p_d
+        row[8:15] = q
+        row[15:22] = dq
+    return dq.copy(), done, i

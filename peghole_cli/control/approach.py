@@ -14,21 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from peghole_cli.control.clik import (
-    alignment_error,
-    alignment_jacobian,
-    choose_finger_direction,
-    finger_angle,
-    finger_angle_jacobian,
-    task_priority_velocity,
-    tertiary_velocity,
-)
+from peghole_cli.control import _period as P
+from peghole_cli.control.chain import SerialChain
+from peghole_cli.control.clik import ALIGN_DAMPING, POSITION_DAMPING, POSITION_THRESHOLD
 from peghole_cli.control.fastlimit import FastRateLimiter as RateLimiter
 from peghole_cli.control.limits import panda_limits
 from peghole_cli.control.model import PandaModel
-from peghole_cli.control.motion import SoftStop
-from peghole_cli.control.terms import ArmTerms
-from peghole_cli.control.trajectory import Quintic
 from peghole_cli.interfaces import JointVelocities, RobotState
 
 
@@ -57,6 +48,10 @@ class ApproachController:
         ``last_joint_margin_rad`` to spare (`clik.choose_finger_direction`): the nearest one can
         lie beyond joint 7's range, and a motion that ends pressed against a joint stop leaves a
         constraint torque that the insertion's observer would read as a contact.
+
+    The period is one compiled call, `_period.approach_period`, made of the `clik` equations
+    (tested equal to them period by period in ``tests/test_control_chain.py``); its constants and
+    state are the structured scalars ``self.P`` and ``self.S``.
     """
 
     def __init__(self, model: PandaModel, T_flange_pegtip: np.ndarray, a_insert: np.ndarray,
@@ -65,112 +60,98 @@ class ApproachController:
                  tol_position_m: float = 1e-4, settle_timeout_s: float = 20.0,
                  x_hole: np.ndarray | None = None, k_finger: float = 0.0,
                  last_joint_margin_rad: float = 0.1):
-        self.terms = ArmTerms(model, T_flange_pegtip)
         self.a_insert = np.asarray(a_insert, dtype=float) / np.linalg.norm(a_insert)
         self.waypoints = [(np.asarray(p, dtype=float), float(T)) for p, T in waypoints]
+        if not 1 <= len(self.waypoints) <= P.MAX_SEGMENTS:
+            raise ValueError(f"1 to {P.MAX_SEGMENTS} waypoints, got {len(self.waypoints)}")
         self.k = float(k)
         self.K = np.asarray(K, dtype=float)
         self.tol_sigma1 = tol_sigma1
         self.tol_position_m = tol_position_m
         self.settle_timeout_s = settle_timeout_s
-        self.limiter = RateLimiter()
         self.x_hole = None if x_hole is None else np.asarray(x_hole, dtype=float)
         self.k_finger = float(k_finger)
-        self.sigma3 = 0.0
-        self._finger_sign = 0.0
         lim = panda_limits()  # the robot's range (narrower than the URDF's)
-        self._q7_range = (float(lim.position_min_rad[6]) + last_joint_margin_rad,
-                          float(lim.position_max_rad[6]) - last_joint_margin_rad)
-        self.stopper = SoftStop(self.limiter)
-        self.segments: list[tuple[float, Quintic]] = []
-        self.t = 0.0
-        self.n = 0
-        self.stopping = False
-        self.converged = False
-        self.sigma1 = np.inf
-        self.position_error_m = np.inf
+        limiter = RateLimiter()
+        chain = SerialChain.from_pinocchio(model.model, model.flange_id)
+        self.P = np.zeros(1, P.APPROACH_PARAMS)
+        p = self.P[0]
+        for name in ("R_pl", "p_pl", "axis", "T_last_flange"):
+            p[name] = getattr(chain, name)
+        p["T_ff"] = np.asarray(T_flange_pegtip, dtype=float)
+        p["a_insert"] = self.a_insert
+        p["n_seg"] = len(self.waypoints)
+        for i, (pt, T) in enumerate(self.waypoints):
+            p["seg_goal"][i], p["seg_T"][i] = pt, T
+        p["t_end"] = sum(T for _, T in self.waypoints)
+        p["k"], p["K"] = self.k, self.K
+        p["tol_sigma1"], p["tol_position"] = tol_sigma1, tol_position_m
+        p["settle_timeout"] = settle_timeout_s
+        p["has_finger"] = self.x_hole is not None and self.k_finger > 0.0
+        p["x_hole"] = np.zeros(3) if self.x_hole is None else self.x_hole
+        p["k_finger"] = self.k_finger
+        p["q7_lo"] = float(lim.position_min_rad[6]) + last_joint_margin_rad
+        p["q7_hi"] = float(lim.position_max_rad[6]) - last_joint_margin_rad
+        p["align_damping"] = ALIGN_DAMPING
+        p["position_damping"], p["position_threshold"] = POSITION_DAMPING, POSITION_THRESHOLD
+        p["lim_J"], p["lim_A"], p["lim_V"], p["lim_dt"] = (limiter._J, limiter._A, limiter._V,
+                                                           limiter.dt_s)
+        self.S = np.zeros(1, P.APPROACH_STATE)
+        self.S[0]["sigma1"] = np.inf
+        self.S[0]["position_error"] = np.inf
         T_total = sum(T for _, T in self.waypoints) + settle_timeout_s + 1.0
-        n_max = int(T_total * 1000) + 10
-        self._log = {"t_s": np.zeros(n_max), "sigma1": np.zeros(n_max),
-                     "p_tip_m": np.zeros((n_max, 3)), "p_d_m": np.zeros((n_max, 3)),
-                     "q_rad": np.zeros((n_max, 7)), "dq_cmd_rad_s": np.zeros((n_max, 7)),
-                     "step_us": np.zeros(n_max)}
+        self._log = np.zeros((int(T_total * 1000) + 10, P.APPROACH_LOG_WIDTH))
 
     @property
     def P1(self) -> np.ndarray:
         return self.waypoints[-1][0]
 
-    def _desired(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        for t0, seg in self.segments:
-            if t < t0 + seg.duration_s:
-                p, v, _ = seg.evaluate(t - t0)
-                return p, v
-        return self.P1, np.zeros(3)
+    @property
+    def t(self) -> float:
+        return float(self.S[0]["t"])
 
-    def _start(self, state: RobotState, p_tip: np.ndarray) -> None:
-        self.limiter.reset(state.dq_d)
-        t0, p0 = 0.0, p_tip.copy()
-        for p, T in self.waypoints:
-            self.segments.append((t0, Quintic(p0, p, T)))
-            t0, p0 = t0 + T, p
-        self.t_end = t0
+    @property
+    def n(self) -> int:
+        return int(self.S[0]["n"])
+
+    @property
+    def sigma1(self) -> float:
+        """Eq. (6) at the last period."""
+        return float(self.S[0]["sigma1"])
+
+    @property
+    def sigma3(self) -> float:
+        """The finger angle (tertiary task) at the last period."""
+        return float(self.S[0]["sigma3"])
+
+    @property
+    def position_error_m(self) -> float:
+        return float(self.S[0]["position_error"])
+
+    @property
+    def converged(self) -> bool:
+        return bool(self.S[0]["converged"])
+
+    @property
+    def stopping(self) -> bool:
+        return bool(self.S[0]["stopping"])
 
     def __call__(self, state: RobotState, period_s: float) -> JointVelocities:
         tic = time.perf_counter()
-        self.t += period_s
-        tm = self.terms
-        tm.update(state.q)
-        p_tip = tm.T_base_frame[:3, 3]
-        a_p = tm.T_base_frame[:3, 2]
-        if not self.segments:
-            self._start(state, p_tip)
-        self.sigma1 = alignment_error(self.a_insert, a_p)
-        self.position_error_m = float(np.linalg.norm(self.P1 - p_tip))
-        p_d, dp_d = self._desired(self.t)
-        if self.stopping:
-            cmd = self.stopper()
-        else:
-            if self.t >= self.t_end:
-                # Half the tolerances: the ramp to a stop must not leave them above.
-                self.converged = (self.sigma1 < 0.5 * self.tol_sigma1
-                                  and self.position_error_m < 0.5 * self.tol_position_m)
-                if self.converged or self.t >= self.t_end + self.settle_timeout_s:
-                    self.stopping = True
-            J1 = alignment_jacobian(self.a_insert, a_p, tm.J[3:])
-            dq = task_priority_velocity(self.sigma1, J1, tm.J[:3], p_d, dp_d, p_tip, self.k, self.K)
-            if self.x_hole is not None and self.k_finger > 0.0:
-                dq = dq + self._finger_velocity(state.q[6], a_p, J1)
-            cmd = self.stopper() if self.stopping else JointVelocities(self.limiter(dq))
-        i = self.n
-        if i < len(self._log["t_s"]):
-            lg = self._log
-            lg["t_s"][i], lg["sigma1"][i] = self.t, self.sigma1
-            lg["p_tip_m"][i], lg["p_d_m"][i] = p_tip, p_d
-            lg["q_rad"][i], lg["dq_cmd_rad_s"][i] = state.q, cmd.dq
-            lg["step_us"][i] = (time.perf_counter() - tic) * 1e6
-        self.n += 1
+        lg = self._log
+        dq, done, i = P.approach_period(self.P, self.S, lg, state.q, state.dq_d, period_s)
+        cmd = JointVelocities(dq, done)
+        if i < len(lg):
+            lg[i, P.APPROACH_LOG_COLUMNS["step_us"][0]] = (time.perf_counter() - tic) * 1e6
         return cmd
 
-    def _finger_velocity(self, q7: float, a_p: np.ndarray, J1: np.ndarray) -> np.ndarray:
-        """Tertiary task: turn about a_p to the reachable finger direction (see class doc)."""
-        tm = self.terms
-        y_p = tm.T_base_frame[:3, 1]
-        axis_sign = 1.0 if a_p @ tm.J[3:, 6] >= 0.0 else -1.0
-        choice = choose_finger_direction(y_p, a_p, self.x_hole, q7, axis_sign, *self._q7_range,
-                                         prefer=self._finger_sign)
-        if choice is None:
-            self.sigma3 = 0.0
-            return np.zeros(7)
-        d, self._finger_sign = choice
-        self.sigma3 = finger_angle(y_p, a_p, d)
-        J3 = finger_angle_jacobian(a_p, tm.J[3:])
-        return tertiary_velocity(J1, tm.J[:3], self.sigma3, J3, self.k_finger)
-
     def result(self) -> ApproachResult:
-        n = min(self.n, len(self._log["t_s"]))
-        log = {k: v[:n].copy() for k, v in self._log.items()}
-        return ApproachResult(bool(self.converged), float(self.sigma1), float(self.position_error_m),
-                              float(self.t), log)
+        n = min(self.n, len(self._log))
+        log = {}
+        for name, (c, w) in P.APPROACH_LOG_COLUMNS.items():
+            v = self._log[:n, c:c + w]
+            log[name] = (v[:, 0] if w == 1 else v).copy()
+        return ApproachResult(self.converged, self.sigma1, self.position_error_m, self.t, log)
 
 
 def approach_waypoints(p_hole: np.ndarray, a_hole: np.ndarray, delta1_m: float,
