@@ -101,6 +101,9 @@ class ApproachController:
         self.S[0]["position_error"] = np.inf
         T_total = sum(T for _, T in self.waypoints) + settle_timeout_s + 1.0
         self._log = np.zeros((int(T_total * 1000) + 10, P.APPROACH_LOG_WIDTH))
+        # Load the compiled period now, not in the first 1 ms period (see `InsertionController`).
+        z = np.zeros(7)
+        P.approach_period(self.P, self.S.copy(), np.zeros((1, P.APPROACH_LOG_WIDTH)), z, z, 1e-3)
 
     @property
     def P1(self) -> np.ndarray:

@@ -164,6 +164,10 @@ class InsertionController:
         self.S[0]["R0"] = np.eye(3)
         n_max = int((max_duration_s + hold_s + 1.0) * 1000) + 10
         self._log = np.zeros((n_max, P.LOG_WIDTH))
+        # Load the compiled period now (tens of ms the first time in a process), not in the first
+        # 1 ms period: a real Panda aborts a motion whose callback misses its deadline.
+        z = np.zeros(7)
+        P.insertion_period(self.P, self.S.copy(), np.zeros((1, P.LOG_WIDTH)), z, z, z, z, 1e-3)
 
     # ------------------------------------------------------------------ state, read-only views
 
