@@ -149,3 +149,25 @@ def test_fused_act_safety_limit_kernel_equals_its_parts():
         np.testing.assert_array_equal(l1.ddq_last, l2.ddq_last)
         assert (code, value) == (code2, value2)
     assert {0, 1} <= codes
+
+
+@pytest.mark.parametrize("case", ["force", "timeout"])
+def test_reflex_and_timeout_stop_the_motion_with_a_message(model, case):
+    """A 60 N push on the tip trips the force reflex (limit 40 N); a 0.3 s limit on a 2 s motion
+    trips the timeout. Either way the command ramps to zero and the motion ends."""
+    q0 = np.array(CFG.robot.q_home_rad)
+    T_h = _hole_below_tip(model, q0)
+    wrench = (lambda t, q: np.r_[0.0, 0.0, 60.0 * min(1.0, t / 0.2), 0, 0, 0]) \
+        if case == "force" else None
+    robot = ModelRobot(model, q0, dynamic=True, wrench=wrench, T_flange_wrench=T_FP, substeps=5)
+    ctl = InsertionController(model, T_FP, T_h, delta2_m=0.01, duration_s=2.0,
+                              gains=InsertionGains.from_config(CFG.insert), hold_s=0.5,
+                              max_duration_s=0.3 if case == "timeout" else 120.0)
+    final = robot.control_joint_velocities(ctl)
+    expected = "force reflex: |f_hat|" if case == "force" else "timeout: the insertion took"
+    assert ctl.reflex.startswith(expected), ctl.reflex
+    assert ctl.stopping and ctl.t < 1.5
+    np.testing.assert_array_equal(final.dq_d, 0.0)
+    lg = ctl.log()
+    if case == "force":
+        assert np.linalg.norm(lg["h_hat"][-1, :3]) > 20.0  # it was the estimate that tripped it
