@@ -103,9 +103,37 @@ def thin_holes_with_ink(n, seed=5):
 
 def test_grazing_holes_with_merged_ink_centre_within_a_third_of_a_pixel():
     # The rim-crossing fit alone (before the grey-level model) gave mean 0.59 px, p90 2.0 px
-    # on these; with the grey-level rim model 0.31 / 0.9.
+    # on these; with the grey-level rim model 0.31 / 0.9; with its narrow passes 0.24 / 0.41.
     e = np.array([err(img, box, c) for img, box, c in thin_holes_with_ink(40)])
-    assert e.mean() < 0.4 and np.median(e) < 0.15 and np.percentile(e, 90) < 1.2
+    assert e.mean() < 0.3 and np.median(e) < 0.1 and np.percentile(e, 90) < 0.6
+
+
+def blurred_holes_with_ink(n, seed=3):
+    """Blurred holes with five ink dots (grey 42, 17 above the hole) merged with the rim."""
+    rng = np.random.default_rng(seed)
+    for k in range(n):
+        c = (31.0 + rng.uniform(-1, 1), 30.0 + rng.uniform(-1, 1))
+        ax, ang = (rng.uniform(7, 10), rng.uniform(5, 8)), rng.uniform(0, 180)
+        t = np.deg2rad(ang)
+        blobs = []
+        for _ in range(5):
+            phi = rng.uniform(0, 2 * np.pi)
+            u, v = (ax[0] + 1.0) * np.cos(phi), (ax[1] + 1.0) * np.sin(phi)
+            blobs.append((c[0] + np.cos(t) * u - np.sin(t) * v, c[1] + np.sin(t) * u + np.cos(t) * v,
+                          rng.uniform(1.5, 2.5), 42))
+        img, box = render(c, ax, ang, blobs, blur=rng.uniform(0.6, 1.2), noise=2.0, seed=k)
+        yield img, box, c
+
+
+def test_narrow_passes_reject_ink_merged_with_a_blurred_rim(monkeypatch):
+    import peghole_cli.vision.hole_centre as hc
+
+    e = np.array([err(img, box, c) for img, box, c in blurred_holes_with_ink(30)])
+    monkeypatch.setattr(hc, "GREY_PASSES", (hc.GREY_PASSES[0], 0))  # the wide passes only
+    e_wide = np.array([err(img, box, c) for img, box, c in blurred_holes_with_ink(30)])
+    # measured: wide only mean 0.16 / p90 0.30 px; with the narrow pass 0.07 / 0.13
+    assert e.mean() < 0.1 and np.percentile(e, 90) < 0.2
+    assert e.mean() < 0.6 * e_wide.mean()
 
 
 def test_grey_rim_model_jacobian_matches_finite_differences():

@@ -34,7 +34,13 @@ dots too, many touching the rim (at 50 % ink coverage, about half the rim).  So:
      ink pulls no more than it weighs while the hole cannot grow over paper.  It uses every
      edge pixel, not 120 threshold crossings, and needs no threshold level: on the test split
      it takes the mean centre error from 0.42 to about 0.3 px and halves the grazing tail.  It
-     is kept only when it converges and agrees with the box (step 5's test).
+     is kept only when it converges and agrees with the box (step 5's test).  The fit is
+     graduated: passes with a wide Tukey scale (15 % of the contrast) converge from the seed,
+     then a pass with a narrow one (5 %, about 10 grey levels, under the 17 between the speckle
+     ink and the hole) stops the ink merged with the rim from still half-pulling: on the
+     validation split (true boxes) the mean centre error 0.260 -> 0.235 px, p95 0.77 -> 0.65,
+     every tilt class alike (0-50 deg 0.223 -> 0.199, 50-62 0.307 -> 0.283, 62-90 0.534 ->
+     0.492).
 
   7. perspective (`perspective_centre`, only when the camera's intrinsics are given): the image
      of a circle's centre is not the centre of its image ellipse (the nearer half of the rim
@@ -72,10 +78,14 @@ BOX_SIZE_RATIO = (0.6, 1.5)
 RIM_BOX_GROW_PX = 1.0  # rim points further outside the box than this (or the fraction of its
 RIM_BOX_GROW_FRACTION = 0.1  # larger side) are speckle-shifted
 # Grey-level rim model (step 6): pixels within GREY_BAND_PX of the seed rim; the robust scale is
-# the larger of GREY_NOISE_K x the noise and GREY_CONTRAST_K x the hole/paper contrast.
+# the larger of GREY_NOISE_K x the noise and K x the hole/paper contrast, K = GREY_CONTRAST_K for
+# up to GREY_PASSES[0] passes from the seed, then GREY_FINE_K for up to GREY_PASSES[1] more.
 GREY_BAND_PX = 3.0
 GREY_NOISE_K = 4.0
 GREY_CONTRAST_K = 0.15
+GREY_FINE_K = 0.05
+GREY_PASSES = (2, 1)
+GREY_MOVED_PX = 0.02  # a pass that moves the centre less than this ends its stage
 GREY_ITERS = 20
 GREY_TOL_PX = 1e-3
 GREY_BLUR0_PX = 0.8
@@ -326,28 +336,37 @@ def _asymmetric_loss(r: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_grey_rim(roi_f: np.ndarray, ell, lo: float, hi: float, noise: float,
-                 blur: float = GREY_BLUR0_PX, passes: int = 2):
+                 blur: float = GREY_BLUR0_PX, passes: tuple[int, int] | None = None):
     """Refine a rim ellipse (cv2 RotatedRect, ROI px) on the grey levels around it.
 
     Robust (`_asymmetric_loss`) Levenberg-Marquardt on the pixels within GREY_BAND_PX of the
-    seed rim; a second pass re-selects the pixels around the refined rim (the band follows the
-    rim when the seed was off).  Returns (RotatedRect, centre sigma [px], n edge pixels kept,
-    (lo, hi, blur)) or None.
+    rim; each pass re-selects the pixels around the previous pass's rim (the band follows the
+    rim when the seed was off).  The passes are graduated: the first ones with a wide robust
+    scale (GREY_CONTRAST_K of the contrast: a basin wide enough to converge from the rays'
+    ellipse), then ones with a narrow one (GREY_FINE_K, about 10 grey levels on this paper,
+    less than the 17 between ink and hole) that rejects the ink merged with the rim which the
+    wide scale still half-weighs (graduated non-convexity).  ``passes`` = (wide, narrow), GREY_PASSES by default; a stage
+    ends early when a pass moves the centre less than GREY_MOVED_PX.  On the validation split
+    the narrow pass takes the mean centre error from 0.260 to 0.235 px (a second one: 0.234, for
+    more time).
+    Returns (RotatedRect, centre sigma [px], n edge pixels kept, (lo, hi, blur)) or None.
     """
     best = None
-    for _ in range(passes):
-        res = _fit_grey_once(roi_f, ell, lo, hi, noise, blur)
-        if res is None:
-            return best
-        moved = np.hypot(res[0][0][0] - ell[0][0], res[0][0][1] - ell[0][1])
-        best = res
-        ell, (lo, hi, blur) = res[0], res[3]
-        if moved < 0.02:
-            break
+    for k, n_passes in zip((GREY_CONTRAST_K, GREY_FINE_K), passes or GREY_PASSES):
+        for _ in range(n_passes):
+            res = _fit_grey_once(roi_f, ell, lo, hi, noise, blur, k)
+            if res is None:
+                return best
+            moved = np.hypot(res[0][0][0] - ell[0][0], res[0][0][1] - ell[0][1])
+            best = res
+            ell, (lo, hi, blur) = res[0], res[3]
+            if moved < GREY_MOVED_PX:
+                break
     return best
 
 
-def _fit_grey_once(roi_f: np.ndarray, ell, lo: float, hi: float, noise: float, blur: float):
+def _fit_grey_once(roi_f: np.ndarray, ell, lo: float, hi: float, noise: float, blur: float,
+                   contrast_k: float = GREY_CONTRAST_K):
     """One robust LM fit of `grey_rim_model` on the pixels within GREY_BAND_PX of ``ell``."""
     (cx, cy), (w, h), ang = ell
     if not (np.isfinite(cx) and np.isfinite(cy) and w > 0 and h > 0):
@@ -362,7 +381,7 @@ def _fit_grey_once(roi_f: np.ndarray, ell, lo: float, hi: float, noise: float, b
     xs, ys, gl = xs[sel], ys[sel], gl[sel]
     if len(gl) < 30:
         return None
-    c = max(GREY_NOISE_K * noise, GREY_CONTRAST_K * max(hi - lo, 1.0))
+    c = max(GREY_NOISE_K * noise, contrast_k * max(hi - lo, 1.0))
     ls_lo, ls_hi = np.log(GREY_BLUR_RANGE_PX[0]), np.log(GREY_BLUR_RANGE_PX[1])
 
     def evaluate(q):
