@@ -240,6 +240,19 @@ def test_up_resolves_the_ambiguity_and_without_it_the_ellipse_centre_stays():
     assert normal is None and np.allclose(c_perp, ell[0])
 
 
+def test_looking_down_along_up_at_a_tilted_hole_leaves_the_ambiguity():
+    # The camera looks along the table normal at a hole on the sheet's part bent by 30 deg: the
+    # mirrored plane is as near up as the hole's, so neither is taken (the ellipse centre stays).
+    c = np.array([0.05, -0.04, 0.3])
+    n, centre, ell = tilted_circle(30.0, 70.0, c_cam=c)
+    up = -c / np.linalg.norm(c)
+    normals, centres = circle_centre_candidates(ell, (F_PX, F_PX, 0.0, 0.0))
+    assert np.all(normals @ up > np.cos(np.deg2rad(35)))  # both within the bend of up
+    assert np.hypot(*(centres[0] - centres[1])) > 0.1  # and the choice would matter
+    got, normal = perspective_centre(ell, (F_PX, F_PX, 0.0, 0.0), up)
+    assert normal is None and np.allclose(got, ell[0])
+
+
 def test_frontal_circle_needs_no_choice():
     # a circle facing the camera squarely: both candidates coincide, no up needed
     c = np.array([0.05, 0.03, 0.25])

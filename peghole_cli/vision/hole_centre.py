@@ -47,10 +47,15 @@ dots too, many touching the rim (at 50 % ink coverage, about half the rim).  So:
      looks bigger).  From the fitted ellipse's conic and the intrinsics, the two planes that cut
      the cone of rim rays in a circle (`circle_centre_candidates`) give two candidate centres,
      the poles of their vanishing lines; the table normal in the camera frame (``up_cam``: the
-     hole axes are within 60 deg of it) picks the hole's.  Without intrinsics (a user's image)
-     or when up cannot tell, the ellipse centre stays.  On the validation split, given the
-     renders' intrinsics and camera poses, it takes the mean centre error from 0.278 to 0.260 px
-     (ellipse centre vs the label's ellipse centre: 0.257, i.e. the perspective part is gone).
+     hole axes are within 60 deg of it) rules one out when it is farther from up than that.
+     Without intrinsics (a user's image), without up, or when up rules out neither, the
+     ellipse centre stays.  Measured with the renders' intrinsics and camera poses (steps 1-6
+     as they are now), matched detections: validation split mean 0.257 -> 0.247 px, test split
+     0.287 -> 0.271 px (54-57 % of the holes resolved, among them every hole tilted more than 50 deg).
+
+Measured on the test split, both changes together (step 6's narrow pass and step 7): mean centre
+error 0.309 -> 0.271 px, median 0.199 -> 0.177, p95 0.87 -> 0.73; by tilt 0-50 / 50-62 / 62-75
+deg: 0.242 / 0.381 / 0.777 -> 0.205 / 0.339 / 0.743 px.
 
 Known limit: where ink as dark as the hole merges with a long stretch of a thin (grazing) rim the
 data do not say where the rim is; see the detector's MODEL_CARD.md for the measured centre error.
@@ -511,19 +516,25 @@ def circle_centre_candidates(ell, intrinsics: Intrinsics):
 def perspective_centre(ell, intrinsics: Intrinsics, up_cam: np.ndarray | None = None):
     """The image of the rim circle's centre: (centre_xy [px], normal (camera frame) or None).
 
-    Of the two `circle_centre_candidates`, the hole's is the one whose normal is nearer the
-    table normal ``up_cam`` (the base frame's +z in the camera frame, known on the robot from the
-    flange pose and the hand-eye mount): the sheet stands on the table and its holes' axes are
-    within MAX_AXIS_FROM_UP_DEG of it, while the other candidate is the hole's plane mirrored
-    about the line of sight (on the validation split the nearer-to-up candidate is the one
-    closer to the truth for 95 % of the holes and for all of those tilted by more than 50 deg;
-    the misses are near-frontal views, where both candidates are within hundredths of a pixel).
-    Where the two candidate centres are within PERSPECTIVE_TIE_PX the choice is moot and their
-    mean is returned.  Otherwise, without ``up_cam`` or when neither normal is within
-    MAX_AXIS_FROM_UP_DEG of it, the ambiguity stays and the ellipse centre is returned (with
-    normal None).  Consistency among the holes of one image does not settle it: the two
-    mirrored solutions of coplanar holes agree with one another about as well as the true ones
-    (measured on the validation split: median 17 vs 16 deg between holes of one image).
+    Of the two `circle_centre_candidates`, the hole's is decided by the table normal ``up_cam``
+    (the base frame's +z in the camera frame, known on the robot from the flange pose and the
+    hand-eye mount): the sheet stands on the table and its holes' axes are within
+    MAX_AXIS_FROM_UP_DEG of it (WorkpieceConfig's largest bend).  A candidate whose normal is
+    farther from up than that cannot be the hole's; when exactly one is within it, that one is
+    taken.  When both are, nothing says which (the other candidate is the hole's plane mirrored
+    about the line of sight: looking down along up at a hole on the sheet's tilted part, both are
+    as far from up as the bend), and the ellipse centre stays (normal None), as it does without
+    ``up_cam``.  Where the two candidate centres are within PERSPECTIVE_TIE_PX the choice is moot
+    and their mean is returned.
+
+    Measured on the validation split (true boxes): this rule resolves 54 % of the holes (every
+    hole tilted more than 50 deg among them), 8 % are ties; mean centre error 0.254 -> 0.243 px.  Taking the
+    candidate nearer up whenever it is within 60 deg would do better there (0.235 px: the
+    split's views are drawn around each hole's own normal) but picks the mirrored plane for the
+    tilted-part holes of a top-down scan view (tests/test_detector_shipped.py).  Consistency
+    among the holes of one image does not settle it either: the mirrored solutions of coplanar
+    holes agree with one another about as well as the true ones (median 17 vs 16 deg between
+    the holes of one image).
     """
     ell_c = np.array(ell[0], dtype=float)
     cand = circle_centre_candidates(ell, intrinsics)
@@ -535,10 +546,10 @@ def perspective_centre(ell, intrinsics: Intrinsics, up_cam: np.ndarray | None = 
     if up_cam is None:
         return ell_c, None
     up = np.asarray(up_cam, dtype=float) / np.linalg.norm(up_cam)
-    s = normals @ up
-    k = int(np.argmax(s))
-    if s[k] < np.cos(np.deg2rad(MAX_AXIS_FROM_UP_DEG)):
+    feasible = normals @ up >= np.cos(np.deg2rad(MAX_AXIS_FROM_UP_DEG))
+    if feasible.sum() != 1:
         return ell_c, None
+    k = int(np.argmax(feasible))
     return centres[k], normals[k]
 
 
