@@ -6,6 +6,12 @@ Reads ``scan/views.json`` when the scan stage wrote one (any list of views whose
 ``detections.json`` (per image: boxes xyxy, scores, centroids, centroid sigma), a mask PNG per
 detection (``masks/<image>_<k>.png``, the ROI the centroid came from, with its origin) and an
 overlay PNG per image (``overlays/<image>``).
+
+The centroids are the centres of the fitted rim ellipses: the stage does not give the detector
+the camera intrinsics (``HoleDetector.detect(intrinsics=...)``), on purpose.  The localize stage
+removes the perspective offset itself (``localize.hole_diameter_m``, `circle_centre_shift_px`)
+with the hole normal of the reconstructed surface, which has no two-fold ambiguity; corrected
+centroids here would be corrected twice.  (The calibration is also not an input of this stage.)
 """
 
 from __future__ import annotations
