@@ -10,7 +10,9 @@ holes partly out of view or occluded count neither way, as VOC's "difficult"):
     projected true hole centre (the target) and against the centre of the projected rim ellipse
     (perspective moves the two apart by up to a few tenths of a pixel at grazing views).  The
     detector is given each image's intrinsics and table normal (base +z in the camera frame), so
-    its centres are perspective-corrected (`hole_centre.perspective_centre`); ``--no-perspective``
+    its centres are perspective-corrected (`hole_centre.perspective_centre`), and the figure
+    against the rim ellipse grows by the correction (the fitted ellipse's own centre against it,
+    on the true boxes: ``rim_ellipse_centre_vs_ellipse_label_mean``); ``--no-perspective``
     measures the rim-ellipse centres instead;
   - latency per frame (onnxruntime, ``--threads`` intra-op threads): network + decode + NMS, and
     with the centres; median and 95th percentile, per image size.
