@@ -93,3 +93,44 @@ def test_calibration_target_renders_with_detectable_exact_corners(view):
     uv = (K @ (P[:3] / P[2]))[:2].T
     err = np.linalg.norm(found[:, None] - uv[None], axis=2).min(axis=1)
     assert err.max() < 0.3
+
+
+def test_rendered_hole_is_centred_on_the_geometric_hole(monkeypatch):
+    """Close-up (120 mm, face-on) of a hole painted on a blank sheet: the centroid of the dark
+    disc projects the true hole centre to 0.01 mm (the texture's half-texel convention; it was
+    0.03 mm off before)."""
+    import peghole_cli.scene.workpiece as wp
+    from backends.mujoco.backend import MujocoBackend
+    from peghole_cli.scene.speckle import WHITE_GL
+
+    monkeypatch.setattr(wp, "speckle_image", lambda w, h, *a, **k: np.full((h, w), WHITE_GL,
+                                                                            np.uint8))
+    cfg = Config()
+    b = MujocoBackend(cfg)
+    try:
+        model = PandaModel.from_config(cfg)
+        T_fc = nominal_T_flange_camera(cfg.camera)
+        intr = b.camera.device_calibration().left
+        for hole in b.ground_truth().holes[:2]:
+            T_h = hole.T_base_hole
+            T_bc = np.eye(4)
+            T_bc[:3, :3] = T_h[:3, :3] @ np.diag([1.0, -1.0, -1.0])
+            T_bc[:3, 3] = T_h[:3, 3] + 0.12 * T_h[:3, 2]
+            res = ik(model, T_bc, cfg.robot.q_home_rad, T_fc)
+            assert res.converged
+            b._set_joint_positions(res.q)
+            img = b.camera.capture().left.astype(float)
+            T_base_cam = model.fk(b.robot.read_once().q, T_fc)
+            p = np.linalg.inv(T_base_cam) @ T_h[:, 3]
+            uv = (intr.K @ (p[:3] / p[2]))[:2]
+            r_px = 0.5 * hole.diameter_m * intr.fx / p[2]
+            v, u = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+            near = np.hypot(u - uv[0], v - uv[1]) < 1.2 * r_px
+            lo = np.median(img[np.hypot(u - uv[0], v - uv[1]) < 0.5 * r_px])
+            hi = np.median(img[near & (np.hypot(u - uv[0], v - uv[1]) > 1.1 * r_px)])
+            w = np.clip((hi - img) / (hi - lo), 0.0, 1.0) * near  # coverage of the dark disc
+            c = np.array([(w * u).sum(), (w * v).sum()]) / w.sum()
+            err_mm = np.linalg.norm(c - uv) * p[2] / intr.fx * 1e3
+            assert err_mm < 0.01, err_mm
+    finally:
+        b.close()

@@ -72,6 +72,25 @@ def test_speckle_coverage_and_dark_holes(workpiece):
         assert tex[row - 20:row + 20, col - 20:col + 20].max() < 20
 
 
+def test_painted_holes_sit_on_the_geometric_holes_in_texture_coordinates(workpiece):
+    """The texture is sampled with u = 0 at the left edge of column 0 (OpenGL), so the centroid of
+    a painted hole, at pixel coordinate c, is at u = (c + 0.5) / cols: it must be s / S."""
+    tex = workpiece.texture.astype(float)
+    rows, cols = tex.shape
+    S, W = workpiece.profile.total_m, workpiece.config.width_m
+    r_px = workpiece.hole_radius_m / S * cols
+    for s, y in workpiece.hole_s_y_m:
+        cu, cv = s / S * cols, (y + W / 2) / W * rows
+        j0, i0 = int(cu - 1.3 * r_px), int(cv - 1.3 * r_px)
+        roi = tex[i0:i0 + int(2.6 * r_px), j0:j0 + int(2.6 * r_px)]
+        # Hole (8) vs paper (235) or speckle ink (25): below 16 is more than half hole.
+        dark = (roi < 16.0) & (np.hypot(*np.mgrid[0:roi.shape[0], 0:roi.shape[1]][::-1]
+                                        - np.array([cu - j0, cv - i0])[:, None, None]) < r_px + 2)
+        ii, jj = np.nonzero(dark)
+        u_px, v_px = jj.mean() + j0 + 0.5, ii.mean() + i0 + 0.5
+        assert abs(u_px - cu) < 0.15 and abs(v_px - cv) < 0.15, (u_px - cu, v_px - cv)
+
+
 def test_speckle_size_images_to_the_configured_pixels():
     cfg = Config()
     r_px = speckle_radius_m(cfg) * cfg.camera.fx_px / cfg.scan.stand_off_m

@@ -239,7 +239,13 @@ def speckle_texture(cfg: WorkpieceConfig, prof: SheetProfile, holes_sy: np.ndarr
     px_per_m = cols / prof.total_m
     rows = int(round(cfg.width_m * px_per_m))
     img = speckle_image(cols, rows, speckle_radius_m * px_per_m, cfg.speckle_coverage, rng)
-    centres = np.column_stack([holes_sy[:, 0], holes_sy[:, 1] + cfg.width_m / 2]) * px_per_m
+    # Texture coordinate u = s / S puts u = 0 on the left EDGE of column 0 (OpenGL sampling), so
+    # texel j spans u in [j, j + 1] / cols and its centre, where the drawing's pixel coordinate j
+    # lies, is at u = (j + 0.5) / cols: a point at u is at pixel coordinate u * cols - 0.5 (the
+    # same along v with the rows).  Without the half texel the painted holes sat 0.03 mm off the
+    # geometric ones, a bias the localisation then carried.
+    centres = np.column_stack([holes_sy[:, 0] / prof.total_m * cols,
+                               (holes_sy[:, 1] + cfg.width_m / 2) / cfg.width_m * rows]) - 0.5
     draw_discs(img, centres, np.full(len(centres), 0.5 * cfg.hole_diameter_m * px_per_m), HOLE_GL)
     return img
 
