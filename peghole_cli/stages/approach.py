@@ -42,7 +42,7 @@ import numpy as np
 
 from peghole_cli.errors import InputError
 
-VERSION = "1"
+VERSION = "2"
 
 
 # --------------------------------------------------------------------------- holes.json

@@ -26,7 +26,7 @@ import numpy as np
 
 from peghole_cli.errors import StageInputMissing
 
-VERSION = "1"
+VERSION = "2"
 
 
 def key_extra(config) -> str:

@@ -36,7 +36,7 @@ from peghole_cli.errors import InputError
 from peghole_cli.interfaces import ControlException
 from peghole_cli.stages.approach import load_target, plot_alignment, run_approach
 
-VERSION = "1"
+VERSION = "2"
 
 
 def speed_zones(cfg, peg_length_m: float) -> list[tuple[float, float, float]]:
