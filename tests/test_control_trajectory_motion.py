@@ -100,3 +100,18 @@ def test_move_cartesian_puts_the_frame_at_the_goal(model):
     far[:3, 3] = [2.0, 0.0, 0.5]
     with pytest.raises(MotionError):
         move_cartesian(robot, model, far, T_ff)
+
+
+def test_no_gc_pauses_turns_the_collector_off_for_the_motion_only():
+    import gc
+
+    from peghole_cli.control.realtime import no_gc_pauses
+
+    assert gc.isenabled()
+    with no_gc_pauses():
+        assert not gc.isenabled() and gc.get_freeze_count() > 0
+    assert gc.isenabled() and gc.get_freeze_count() == 0
+    with pytest.raises(RuntimeError):
+        with no_gc_pauses():
+            raise RuntimeError("a reflex")
+    assert gc.isenabled() and gc.get_freeze_count() == 0

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from peghole_cli.control.limits import JointLimits, RateLimiter, panda_limits
+from peghole_cli.control.realtime import no_gc_pauses
 from peghole_cli.control.trajectory import Quintic, quintic_min_duration
 from peghole_cli.interfaces import JointVelocities, Robot, RobotState
 
@@ -130,7 +131,8 @@ def move_joints(robot: Robot, q_goal: np.ndarray, duration_s: float | None = Non
     follower = JointTrajectoryFollower(q_goal, duration_s, speed_scale=speed_scale,
                                        gain_per_s=gain_per_s, tol_rad=tol_rad,
                                        settle_timeout_s=settle_timeout_s, limits=limits)
-    final = robot.control_joint_velocities(follower)
+    with no_gc_pauses():
+        final = robot.control_joint_velocities(follower)
     return MotionResult(final, follower.t, float(np.abs(q_goal - final.q).max()), follower.n)
 
 

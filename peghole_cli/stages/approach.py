@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from peghole_cli.control.realtime import no_gc_pauses
 from peghole_cli.errors import InputError
 
 VERSION = "2"
@@ -115,7 +116,8 @@ def run_approach(robot, model, T_flange_pegtip: np.ndarray, T_base_hole: np.ndar
                              tol_position_m=cfg.position_tolerance_m,
                              settle_timeout_s=cfg.settle_timeout_s,
                              x_hole=T_base_hole[:3, 0], k_finger=cfg.k_finger_alignment)
-    final = robot.control_joint_velocities(ctl)
+    with no_gc_pauses():
+        final = robot.control_joint_velocities(ctl)
     return ctl.result(), final
 
 

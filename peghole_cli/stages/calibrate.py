@@ -18,6 +18,7 @@ import numpy as np
 
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.motion import move_joints
+from peghole_cli.control.realtime import no_gc_pauses
 from peghole_cli.interfaces import JointVelocities, Robot
 from peghole_cli.scene.target import make_target, placed_T_base_target
 from peghole_cli.scene.tool import nominal_T_flange_camera
@@ -45,7 +46,8 @@ def hold(robot: Robot, duration_s: float) -> None:
             return JointVelocities.finished(zero)
         return JointVelocities(zero)
 
-    robot.control_joint_velocities(callback)
+    with no_gc_pauses():
+        robot.control_joint_velocities(callback)
 
 
 def board_outline(target) -> np.ndarray:

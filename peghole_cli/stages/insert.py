@@ -26,12 +26,12 @@ top surface, no reflex.
 
 from __future__ import annotations
 
-import gc
 import json
 from pathlib import Path
 
 import numpy as np
 
+from peghole_cli.control.realtime import no_gc_pauses
 from peghole_cli.errors import InputError
 from peghole_cli.interfaces import ControlException
 from peghole_cli.stages.approach import load_target, plot_alignment, run_approach
@@ -239,17 +239,13 @@ def run(ctx) -> dict:
     probe = TruthProbe(backend)
     ctl = make_controller(model, T_fp, T_h, cfg, peg_len, probe=probe if probe.active else None)
     backend_reflex = ""
-    gc_was_enabled = gc.isenabled()
-    gc.disable()  # no collector pauses inside the 1 kHz loop (it allocates no cycles)
     try:
-        final = robot.control_joint_velocities(ctl)
+        with no_gc_pauses():
+            final = robot.control_joint_velocities(ctl)
     except ControlException as exc:
         backend_reflex = f"{exc.reason}: {exc.message}"
         robot.automatic_error_recovery()
         final = robot.read_once()
-    finally:
-        if gc_was_enabled:
-            gc.enable()
     log = ctl.log()
     n = len(log["t_s"])
     reflex = ctl.reflex or backend_reflex
