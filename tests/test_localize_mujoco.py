@@ -115,9 +115,10 @@ def test_holes_within_the_task_tolerance(run):
     assert np.median(loc["hole_position_error_mm"]) < 0.1
     assert max(loc["hole_lateral_error_mm"]) < 0.2
     assert max(loc["hole_axis_error_deg"]) < 0.3
-    # (Which of the rim fit and the triangulated centroids is closer differs from seed to seed
-    # now that the detector's centres are good to ~0.3 px; over the 80 holes of the 20 README
-    # placements the rim fit wins: mean 0.059 mm, max 0.18 against 0.100 and 0.36.)
+    # (Which of the rim fit, the centroid rays and the triangulated centroids is closest differs
+    # from seed to seed; over the 160 holes of seeds 0-39 the rim fit's mean error is 0.045 mm,
+    # the rays' 0.050, the triangulation's 0.105, and the centre used, the mean of the first
+    # two, 0.034 mm.)
     assert min(loc["hole_n_views"]) >= 3
 
 
@@ -155,3 +156,22 @@ def test_rerun_is_bit_identical(run):
     for s in ("reconstruct", "localize"):
         RS.run_stage(s, d, config, TruthOnly(gt))
     assert {s: digest(s) for s in ("reconstruct", "localize")} == before
+
+
+def test_centre_is_the_mean_of_the_rim_fit_and_the_rays(run):
+    """Step 3c: with ``rim_weight`` 0.5 the centre is the midpoint of the two independent
+    estimates (on the fitted surface), so its error is at most the mean of theirs."""
+    d, config, _, m = run
+    assert config.localize.rim_weight == 0.5
+    holes = json.loads((d / "localize" / "holes.json").read_text())["holes"]
+    loc = m["localize"]
+    for h in holes:
+        assert h["p_base_m_rim"] is not None
+        mid = 0.5 * (np.array(h["p_base_m_rim"]) + np.array(h["p_base_m_rays"]))
+        e = np.array(h["p_base_m"]) - mid
+        a = np.array(h["a_base"])
+        assert np.linalg.norm(e - (e @ a) * a) < 1e-6  # across the axis: the midpoint
+        assert abs(e @ a) < 3e-5  # along it: onto the fitted surface (the rays' sit on each view's)
+    for e, e_rim, e_ray in zip(loc["hole_position_error_mm"], loc["hole_position_error_mm_rim_fit"],
+                               loc["hole_position_error_mm_centroid_rays"]):
+        assert e <= 0.5 * (e_rim + e_ray) + 0.005

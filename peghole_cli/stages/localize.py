@@ -19,6 +19,9 @@
    speckles alike in every view; the rim fit is not.  Kept as ``p_base_m`` unless it fails or
    moves more than `RIM_MAX_MOVE_M` (then the rays' centre, logged); the rays' centre is
    ``p_base_m_rays`` and the fit's statistics ``rim_fit``.
+3c. The rim fit's and the rays' centres are independent estimates (their errors are of the same
+   size and uncorrelated over 160 simulated holes), so ``p_base_m`` is their weighted mean
+   (``rim_weight``, 0.5), projected onto the fitted surface; ``p_base_m_rim`` is the rim fit's.
 4. Eq. (4): ``p_base = A_p* A_c^p p_cam0`` with the first view's flange pose and the calibrated
    hand-eye mount; eq. (5) for the axis.
 
@@ -27,7 +30,8 @@ Artefact ``holes.json``::
     {"target": i, "target_hole": i, "frame": "base",
      "T_base_camera0": 4x4, "holes": [{"index", "p_base_m", "a_base", "T_base_hole" (4x4,
      row-major, z = a_h), "uncertainty_mm", "axis_uncertainty_deg", "n_views", "tilt_deg",
-     "p_cam0_m", "a_cam0", "p_base_m_triangulated", "p_base_m_rays", "rim_fit": null or
+     "p_cam0_m", "a_cam0", "p_base_m_triangulated", "p_base_m_rays", "p_base_m_rim" (null
+     without a rim fit), "rim_fit": null or
      {"rms_px", "sigma_mm", "n_edges", "n_profiles", "n_images", "moved_mm"},
      "observations": [...]}, ...]}
 """
@@ -253,7 +257,10 @@ def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm, images=No
         if rim is not None:  # again on the surface fitted about the rim's centre
             surf0 = fit_surface(xyz0, rim.centre, sec, hint)
             rim = rim_fit(hole_groups, images, T_0k, rig, surf0, rim.centre, sec, log) or rim
-            centre = rim.centre
+            # step 3c: the two independent estimates fused (`LocalizeConfig.rim_weight`), kept
+            # on the fitted surface
+            w = sec.rim_weight
+            centre = surf0.project(w * rim.centre + (1.0 - w) * p_rays)
     a0 = surf0.normal_at(surf0.project(centre))
     if a0 @ hint < 0:
         a0 = -a0
@@ -415,6 +422,7 @@ def hole_records(holes: list[Hole], T_b0: np.ndarray) -> list[dict]:
             "p_cam0_m": h.p0, "a_cam0": h.a0,
             "p_base_m_triangulated": cal.transform(T_b0, h.p0_triangulated[None])[0],
             "p_base_m_rays": cal.transform(T_b0, h.p0_rays[None])[0],
+            "p_base_m_rim": None if h.rim is None else cal.transform(T_b0, h.rim.centre[None])[0],
             "rim_fit": None if h.rim is None else {
                 "rms_px": h.rim.rms_px, "sigma_mm": h.rim.sigma_m * 1e3,
                 "n_edges": h.rim.n_edges, "n_profiles": h.rim.n_profiles,
@@ -459,10 +467,10 @@ def ground_truth_metrics(gt, records: list[dict], T_base_flange0: np.ndarray) ->
     p_est = np.array([r["p_base_m"] for r in records]).reshape(-1, 3)
     match = match_true(p_est, p_true, MATCH_RADIUS_M)
     T_b0_true = T_base_flange0 @ gt.T_flange_camera
-    pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0, pos_ray = ([] for _ in range(8))
+    pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0, pos_ray, pos_rim = ([] for _ in range(9))
     for r, j in zip(records, match):
         if j is None:
-            for lst in (pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0, pos_ray):
+            for lst in (pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0, pos_ray, pos_rim):
                 lst.append(None)
             continue
         e3, el = _errors_mm(r["p_base_m"], p_true[j], a_true[j])
@@ -478,12 +486,15 @@ def ground_truth_metrics(gt, records: list[dict], T_base_flange0: np.ndarray) ->
         lat_c0.append(el)
         pos_ray.append(_errors_mm(r["p_base_m_rays"], p_true[j], a_true[j])[0]
                        if "p_base_m_rays" in r else None)
+        pos_rim.append(_errors_mm(r["p_base_m_rim"], p_true[j], a_true[j])[0]
+                       if r.get("p_base_m_rim") is not None else None)
     found = {j for j in match if j is not None}
     return {
         "hole_position_error_mm": pos, "hole_lateral_error_mm": lat, "hole_axis_error_deg": ax,
         "hole_position_error_mm_triangulation": pos_tri,
         "hole_lateral_error_mm_triangulation": lat_tri,
         "hole_position_error_mm_centroid_rays": pos_ray,
+        "hole_position_error_mm_rim_fit": pos_rim,
         "hole_position_error_mm_true_camera": pos_c0,
         "hole_lateral_error_mm_true_camera": lat_c0,
         "hole_true_index": match,
