@@ -110,3 +110,29 @@ def test_outputs_are_bit_identical_across_runs(located):
     a = hashlib.sha256((run.root / "localize" / "holes.json").read_bytes()).hexdigest()
     RS.run_stage("localize", run.root)
     assert hashlib.sha256((run.root / "localize" / "holes.json").read_bytes()).hexdigest() == a
+
+
+def test_a_hole_split_in_two_clusters_is_localized_again_as_one():
+    """Step 1b: estimates closer than a hole diameter are one hole, re-localized from the union
+    of their views; distinct holes are left alone."""
+    from types import SimpleNamespace as NS
+
+    from peghole_cli.stages.localize import merge_duplicates
+
+    def hole(p, views):
+        return NS(p0=np.array(p, float), groups=[NS(view=v) for v in views])
+
+    calls = []
+
+    def locate(groups):
+        calls.append(sorted(g.view for g in groups))
+        return hole([0.0, 0.0, 0.3], [g.view for g in groups])
+
+    holes = [hole([0.0003, 0.0, 0.3], [2]), hole([0.0, 0.0, 0.3], [0, 1, 3]),
+             hole([0.04, 0.0, 0.3], [0, 1, 2, 3])]
+    out, n = merge_duplicates(holes, 0.0124, locate, log=lambda *_: None)
+    assert n == 1 and calls == [[0, 1, 2, 3]]
+    assert len(out) == 2
+    assert sorted(len(h.groups) for h in out) == [4, 4]
+    out, n = merge_duplicates(out, 0.0124, locate, log=lambda *_: None)
+    assert n == 0 and len(out) == 2

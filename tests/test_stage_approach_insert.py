@@ -169,3 +169,20 @@ def test_insert_with_0p2mm_lateral_error_keeps_the_true_peg_force_under_20N(worl
         b.close()
     assert m["success"], m
     assert m["max_force_N"] <= 20.0, m
+
+
+def test_metrics_judge_against_the_true_hole_nearest_the_target_not_the_same_index():
+    """A spurious estimated hole shifts the estimated numbering: estimated hole 2 may be true
+    hole 1.  The ground-truth metrics take the true hole nearest the estimate."""
+    from types import SimpleNamespace as NS
+
+    from peghole_cli.stages.approach import matching_true_hole
+
+    def frame(x):
+        T = np.eye(4)
+        T[0, 3] = x
+        return T
+
+    gt = NS(holes=[NS(T_base_hole=frame(x)) for x in (0.40, 0.45, 0.50, 0.55)])
+    est = frame(0.4502)
+    assert matching_true_hole(gt, est)[0, 3] == 0.45

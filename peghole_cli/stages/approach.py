@@ -43,7 +43,7 @@ import numpy as np
 from peghole_cli.control.realtime import no_gc_pauses
 from peghole_cli.errors import InputError
 
-VERSION = "2"
+VERSION = "3"
 
 
 # --------------------------------------------------------------------------- holes.json
@@ -121,11 +121,20 @@ def run_approach(robot, model, T_flange_pegtip: np.ndarray, T_base_hole: np.ndar
     return ctl.result(), final
 
 
-def true_errors(gt, target: int, O_T_EE: np.ndarray, delta1_m: float) -> dict:
-    """Ground-truth metrics: true tip vs the true P1, true a_p vs the true -a_h."""
+def matching_true_hole(gt, T_base_hole_est: np.ndarray) -> np.ndarray:
+    """The true hole frame nearest the estimated one (metrics only).  Not ``gt.holes[target]``:
+    the estimated holes are numbered in their own sorted order, which a spurious or a missed hole
+    shifts against the true one."""
+    d = [np.linalg.norm(h.T_base_hole[:3, 3] - T_base_hole_est[:3, 3]) for h in gt.holes]
+    return gt.holes[int(np.argmin(d))].T_base_hole
+
+
+def true_errors(gt, T_base_hole_est: np.ndarray, O_T_EE: np.ndarray, delta1_m: float) -> dict:
+    """Ground-truth metrics: true tip vs the true P1, true a_p vs the true -a_h (of the true hole
+    nearest the estimated target)."""
     from peghole_cli.control.clik import alignment_error
 
-    T_h = gt.holes[target].T_base_hole
+    T_h = matching_true_hole(gt, T_base_hole_est)
     T_tip = O_T_EE @ gt.T_flange_pegtip
     P1 = T_h[:3, 3] + delta1_m * T_h[:3, 2]
     return {"alignment_error_sq_true": alignment_error(-T_h[:3, 2], T_tip[:3, 2]),
@@ -178,7 +187,7 @@ def run(ctx) -> dict:
     }
     gt = ctx.ground_truth()
     if gt is not None:
-        metrics.update(true_errors(gt, target, final.O_T_EE, cfg.delta1_m))
+        metrics.update(true_errors(gt, T_h, final.O_T_EE, cfg.delta1_m))
     if not res.converged:
         ctx.log(f"approach did not converge: sigma1 {res.alignment_error_sq:.2e}, "
                 f"|p - P1| {res.position_error_m * 1e3:.3f} mm")

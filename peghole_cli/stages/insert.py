@@ -34,9 +34,14 @@ import numpy as np
 from peghole_cli.control.realtime import no_gc_pauses
 from peghole_cli.errors import InputError
 from peghole_cli.interfaces import ControlException
-from peghole_cli.stages.approach import load_target, plot_alignment, run_approach
+from peghole_cli.stages.approach import (
+    load_target,
+    matching_true_hole,
+    plot_alignment,
+    run_approach,
+)
 
-VERSION = "2"
+VERSION = "3"
 
 
 def speed_zones(cfg, peg_length_m: float) -> list[tuple[float, float, float]]:
@@ -285,7 +290,7 @@ def run(ctx) -> dict:
         metrics["observer_rms_error_N_vs_eq11"] = _rms(h_hat[:, :3] - ref[:, :3])
         metrics["observer_rms_error_Nm_vs_eq11"] = _rms(h_hat[:, 3:] - ref[:, 3:])
     if gt is not None:
-        T_true = gt.holes[target].T_base_hole
+        T_true = matching_true_hole(gt, T_h)
         d = (final.O_T_EE @ gt.T_flange_pegtip)[:3, 3] - T_true[:3, 3]
         depth_m = float(-d @ T_true[:3, 2])
         lateral_m = float(np.linalg.norm(d + depth_m * T_true[:3, 2]))

@@ -50,7 +50,7 @@ from peghole_cli.stages.reconstruct import load_detections, load_rig, load_views
 from peghole_cli.vision import calibration as cal
 from peghole_cli.vision import localize as loc
 
-VERSION = "1"
+VERSION = "2"
 DEPTH_RANGE_M = (0.1, 2.0)
 SURFACE_WINDOW_PX = 60.0
 """Pixel radius around a centroid whose DIC points give the surface depth behind it."""
@@ -271,6 +271,39 @@ def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm, images=No
                 len({g.view for g in hole_groups}), p_rays, rim)
 
 
+def duplicate_distance_m(sec) -> float:
+    """Two estimated holes closer than this are one: distinct holes are at least a diameter apart
+    (centre to centre) or they would overlap."""
+    return max(sec.hole_diameter_m, sec.cluster_radius_m)
+
+
+def merge_duplicates(holes: list[Hole], distance_m: float, locate, log=print
+                     ) -> tuple[list[Hole], int]:
+    """Step 1b: one view's first estimate can fall outside the clustering radius of the others (a
+    stereo pair matched to the wrong partner, triangulated centimetres off) and start a cluster
+    of its own, which the surface and rim fits then pull onto the same hole.  Holes whose
+    refined centres are within ``distance_m`` are localized again from their joined views
+    (``locate(groups) -> Hole | None``), until none are.  Returns (holes, number of merges)."""
+    holes = list(holes)
+    n = 0
+    while True:
+        pairs = sorted((float(np.linalg.norm(a.p0 - b.p0)), i, j)
+                       for i, a in enumerate(holes) for j, b in enumerate(holes) if i < j)
+        close = [(d, i, j) for d, i, j in pairs if d < distance_m]
+        if not close:
+            return holes, n
+        _, i, j = close[0]
+        a, b = holes[i], holes[j]
+        log(f"holes at {np.round(a.p0 * 1e3, 1)} and {np.round(b.p0 * 1e3, 1)} mm (view 0), "
+            f"seen in views {sorted({g.view for g in a.groups})} and "
+            f"{sorted({g.view for g in b.groups})}, are one hole: localized again together")
+        joined = locate(a.groups + b.groups)
+        holes = [h for k, h in enumerate(holes) if k not in (i, j)]
+        if joined is not None:
+            holes.append(joined)
+        n += 1
+
+
 RIM_MAX_MOVE_M = 1.5e-3
 """A rim fit that moves the centre farther than this from the centroid rays' estimate (about
 3 px; the centroids are biased by at most ~1 px) has locked onto something else: not used."""
@@ -375,14 +408,16 @@ def run(ctx) -> dict:
             cache[view, side] = read_gray(path).astype(np.float64)
         return cache[view, side]
 
-    holes: list[Hole] = []
-    for lab in range(labels.max() + 1 if len(labels) else 0):
-        members = [g for g, lb in zip(groups, labels) if lb == lab]
+    def locate(members: list[Group]) -> Hole | None:
         try:
-            holes.append(localize_hole(members, clouds, T_0k, xyz0, rig, sec, merge_mm,
-                                       images, ctx.log))
+            return localize_hole(members, clouds, T_0k, xyz0, rig, sec, merge_mm, images, ctx.log)
         except ValueError as exc:
             ctx.log(f"a hole seen in views {sorted({g.view for g in members})} was dropped: {exc}")
+            return None
+
+    holes = [h for h in (locate([g for g, lb in zip(groups, labels) if lb == lab])
+                         for lab in range(labels.max() + 1 if len(labels) else 0)) if h is not None]
+    holes, n_merged = merge_duplicates(holes, duplicate_distance_m(sec), locate, ctx.log)
 
     T_b0 = loc.T_base_camera0(views[0].T_base_flange, X)
     records = hole_records(holes, T_b0)
@@ -395,6 +430,7 @@ def run(ctx) -> dict:
                "n_stereo_pairs": sum(g.triangulated for g in groups),
                "n_lone_centroids": sum(not g.triangulated for g in groups),
                "n_rim_fits": sum(h.rim is not None for h in holes),
+               "n_merged_duplicates": n_merged,
                "time_total_s": time.perf_counter() - t_start}
     try:
         gt = ctx.ground_truth()
