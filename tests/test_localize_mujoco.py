@@ -167,6 +167,8 @@ def test_centre_is_the_mean_of_the_rim_fit_and_the_rays(run):
     loc = m["localize"]
     for h in holes:
         assert h["p_base_m_rim"] is not None
+        gap = np.linalg.norm(np.array(h["p_base_m_rim"]) - np.array(h["p_base_m_rays"]))
+        assert gap < config.localize.rim_fusion_gate_m  # (seed 0: no off rays)
         mid = 0.5 * (np.array(h["p_base_m_rim"]) + np.array(h["p_base_m_rays"]))
         e = np.array(h["p_base_m"]) - mid
         a = np.array(h["a_base"])

@@ -136,3 +136,19 @@ def test_a_hole_split_in_two_clusters_is_localized_again_as_one():
     assert sorted(len(h.groups) for h in out) == [4, 4]
     out, n = merge_duplicates(out, 0.0124, locate, log=lambda *_: None)
     assert n == 0 and len(out) == 2
+
+
+def test_fused_centre_is_the_midpoint_unless_the_rays_are_off():
+    from types import SimpleNamespace as NS
+
+    from peghole_cli.stages.localize import fuse_centres
+
+    flat = NS(project=lambda p: np.array([p[0], p[1], 0.0]))  # the surface z = 0
+    rim, rays = np.array([0.0, 0.0, 0.0]), np.array([1e-4, 0.0, 2e-5])
+    c, gap = fuse_centres(rim, rays, flat, 0.5, 3e-4)
+    np.testing.assert_allclose(c, [5e-5, 0.0, 0.0], atol=1e-15)
+    assert gap == pytest.approx(np.hypot(1e-4, 2e-5))
+    far = np.array([1.2e-3, 0.0, 0.0])  # a speckle-biased centroid, ~1 px at 300 mm
+    c, gap = fuse_centres(rim, far, flat, 0.5, 3e-4)
+    np.testing.assert_array_equal(c, rim)
+    assert gap > 3e-4

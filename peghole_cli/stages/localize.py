@@ -22,6 +22,8 @@
 3c. The rim fit's and the rays' centres are independent estimates (their errors are of the same
    size and uncorrelated over 160 simulated holes), so ``p_base_m`` is their weighted mean
    (``rim_weight``, 0.5), projected onto the fitted surface; ``p_base_m_rim`` is the rim fit's.
+   Where the two disagree by more than ``rim_fusion_gate_m`` (0.3 mm; normally 0.05 mm) the rays
+   are off (speckle-biased centroids) and the rim fit is used alone.
 4. Eq. (4): ``p_base = A_p* A_c^p p_cam0`` with the first view's flange pose and the calibrated
    hand-eye mount; eq. (5) for the axis.
 
@@ -50,7 +52,7 @@ from peghole_cli.stages.reconstruct import load_detections, load_rig, load_views
 from peghole_cli.vision import calibration as cal
 from peghole_cli.vision import localize as loc
 
-VERSION = "2"
+VERSION = "3"
 DEPTH_RANGE_M = (0.1, 2.0)
 SURFACE_WINDOW_PX = 60.0
 """Pixel radius around a centroid whose DIC points give the surface depth behind it."""
@@ -258,9 +260,12 @@ def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm, images=No
             surf0 = fit_surface(xyz0, rim.centre, sec, hint)
             rim = rim_fit(hole_groups, images, T_0k, rig, surf0, rim.centre, sec, log) or rim
             # step 3c: the two independent estimates fused (`LocalizeConfig.rim_weight`), kept
-            # on the fitted surface
-            w = sec.rim_weight
-            centre = surf0.project(w * rim.centre + (1.0 - w) * p_rays)
+            # on the fitted surface, unless they disagree beyond `rim_fusion_gate_m`
+            centre, gap = fuse_centres(rim.centre, p_rays, surf0, sec.rim_weight,
+                                       sec.rim_fusion_gate_m)
+            if gap > sec.rim_fusion_gate_m:
+                log(f"the centroid rays of the hole at {np.round(rim.centre * 1e3, 1)} mm (view 0) "
+                    f"are {gap * 1e3:.2f} mm from its rim fit; using the rim fit alone")
     a0 = surf0.normal_at(surf0.project(centre))
     if a0 @ hint < 0:
         a0 = -a0
@@ -269,6 +274,16 @@ def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm, images=No
     unc, unc_deg = uncertainty(rays, sig, surf0, sec, hole_groups, merge_mm, rim)
     return Hole(hole_groups, centre, a0, p_tri, unc, unc_deg, surf0.rms_m, rays,
                 len({g.view for g in hole_groups}), p_rays, rim)
+
+
+def fuse_centres(p_rim: np.ndarray, p_rays: np.ndarray, surf, weight: float, gate_m: float
+                 ) -> tuple[np.ndarray, float]:
+    """Step 3c: ``surf.project(w p_rim + (1 - w) p_rays)``, or ``p_rim`` alone where the two are
+    more than ``gate_m`` apart.  Returns (centre, their distance)."""
+    gap = float(np.linalg.norm(p_rim - p_rays))
+    if gap > gate_m:
+        return np.asarray(p_rim, dtype=float).copy(), gap
+    return surf.project(weight * p_rim + (1.0 - weight) * p_rays), gap
 
 
 def duplicate_distance_m(sec) -> float:
