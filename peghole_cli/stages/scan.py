@@ -35,7 +35,7 @@ from peghole_cli.vision.viewpoints import (
     visibility,
 )
 
-VERSION = "1"
+VERSION = "2"
 
 
 class ScanPlanError(UserError):
