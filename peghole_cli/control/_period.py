@@ -70,16 +70,29 @@ STATE = np.dtype([
     ("T_phi", "f8", (3, 3)), ("dq", "f8", (7,)),
 ])
 
+def log_columns(fields: tuple[tuple[str, int], ...]) -> tuple[dict[str, tuple[int, int]], int]:
+    """A log's column layout: name -> (first column, width), and the row width."""
+    columns, c = {}, 0
+    for name, width in fields:
+        columns[name] = (c, width)
+        c += width
+    return columns, c
+
+
+def split_log(log: np.ndarray, n: int, columns: dict[str, tuple[int, int]]) -> dict:
+    """The first ``n`` rows of a log, one array (copy) per named column group."""
+    out = {}
+    for name, (c, w) in columns.items():
+        v = log[:n, c:c + w]
+        out[name] = (v[:, 0] if w == 1 else v).copy()
+    return out
+
+
 # Columns of the log (one row per period), name -> (first column, width).
 LOG_FIELDS = (("t_s", 1), ("x", 6), ("x_d", 6), ("x_r", 6), ("h_hat", 6), ("h_filtered", 6),
               ("h_dead_zone", 6), ("q_rad", 7), ("dq_cmd_rad_s", 7), ("tau_e_hat", 7),
               ("step_us", 1), ("step_cpu_us", 1))
-LOG_COLUMNS: dict[str, tuple[int, int]] = {}
-_c = 0
-for _name, _w in LOG_FIELDS:
-    LOG_COLUMNS[_name] = (_c, _w)
-    _c += _w
-LOG_WIDTH = _c
+LOG_COLUMNS, LOG_WIDTH = log_columns(LOG_FIELDS)
 LOG_STEP_US = LOG_COLUMNS["step_us"][0]
 # `insertion_period` writes the row with these column numbers:
 assert [LOG_COLUMNS[k][0] for k in ("x", "x_d", "x_r", "h_hat", "h_filtered", "h_dead_zone",
@@ -267,12 +280,7 @@ APPROACH_STATE = np.dtype([
 
 APPROACH_LOG_FIELDS = (("t_s", 1), ("sigma1", 1), ("p_tip_m", 3), ("p_d_m", 3), ("q_rad", 7),
                        ("dq_cmd_rad_s", 7), ("step_us", 1))
-APPROACH_LOG_COLUMNS: dict[str, tuple[int, int]] = {}
-_c = 0
-for _name, _w in APPROACH_LOG_FIELDS:
-    APPROACH_LOG_COLUMNS[_name] = (_c, _w)
-    _c += _w
-APPROACH_LOG_WIDTH = _c
+APPROACH_LOG_COLUMNS, APPROACH_LOG_WIDTH = log_columns(APPROACH_LOG_FIELDS)
 assert [APPROACH_LOG_COLUMNS[k][0] for k in ("sigma1", "p_tip_m", "p_d_m", "q_rad",
                                              "dq_cmd_rad_s", "step_us")] == [1, 2, 5, 8, 15, 22]
 

@@ -149,11 +149,7 @@ class ApproachController:
         return cmd
 
     def result(self) -> ApproachResult:
-        n = min(self.n, len(self._log))
-        log = {}
-        for name, (c, w) in P.APPROACH_LOG_COLUMNS.items():
-            v = self._log[:n, c:c + w]
-            log[name] = (v[:, 0] if w == 1 else v).copy()
+        log = P.split_log(self._log, min(self.n, len(self._log)), P.APPROACH_LOG_COLUMNS)
         return ApproachResult(self.converged, self.sigma1, self.position_error_m, self.t, log)
 
 

@@ -241,9 +241,4 @@ class InsertionController:
         return cmd
 
     def log(self) -> dict:
-        n = min(self.n, len(self._log))
-        out = {}
-        for name, (c, w) in P.LOG_COLUMNS.items():
-            v = self._log[:n, c:c + w]
-            out[name] = (v[:, 0] if w == 1 else v).copy()
-        return out
+        return P.split_log(self._log, min(self.n, len(self._log)), P.LOG_COLUMNS)
