@@ -100,6 +100,17 @@ def _cross(a0, a1, a2, b0, b1, b2):
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
+@nb.njit(**_JIT, inline="always")
+def _mul3(A, B, out, transpose_b=False):
+    """``out = A B`` (or ``A B^T``) for 3x3 blocks (views of larger arrays allowed)."""
+    for r in range(3):
+        for k in range(3):
+            acc = 0.0
+            for m in range(3):
+                acc += A[r, m] * (B[k, m] if transpose_b else B[m, k])
+            out[r, k] = acc
+
+
 @nb.njit(**_JIT)
 def chain_kinematics(q, R_pl, p_pl, axis, T_last_flange, T_ff, out_R, out_p, out_T_flange,
                      out_T_frame, out_J):
@@ -120,27 +131,13 @@ def chain_kinematics(q, R_pl, p_pl, axis, T_last_flange, T_ff, out_R, out_p, out
                 acc += Rp[r, k] * p_pl[i, k]
             out_p[i, r] = acc
         Rj = np.empty((3, 3))
-        for r in range(3):
-            for k in range(3):
-                acc = 0.0
-                for m in range(3):
-                    acc += Rp[r, m] * R_pl[i, m, k]
-                Rj[r, k] = acc
-        for r in range(3):
-            for k in range(3):
-                acc = 0.0
-                for m in range(3):
-                    acc += Rj[r, m] * Rq[m, k]
-                out_R[i, r, k] = acc
+        _mul3(Rp, R_pl[i], Rj)
+        _mul3(Rj, Rq, out_R[i])
         Rp = out_R[i]
         pp = out_p[i]
     # flange = last joint frame * T_last_flange; frame = flange * T_ff
+    _mul3(Rp, T_last_flange[:3, :3], out_T_flange[:3, :3])
     for r in range(3):
-        for k in range(3):
-            acc = 0.0
-            for m in range(3):
-                acc += Rp[r, m] * T_last_flange[m, k]
-            out_T_flange[r, k] = acc
         acc = pp[r]
         for m in range(3):
             acc += Rp[r, m] * T_last_flange[m, 3]
@@ -180,18 +177,8 @@ def chain_dynamics(q, dq, R, p, axis, mass, com, I_com, gravity, out_M, out_Ctdq
                 acc += R[i, r, k] * com[i, k]
             c[i, r] = acc
         tmp = np.empty((3, 3))
-        for r in range(3):
-            for k in range(3):
-                acc = 0.0
-                for m in range(3):
-                    acc += R[i, r, m] * I_com[i, m, k]
-                tmp[r, k] = acc
-        for r in range(3):
-            for k in range(3):
-                acc = 0.0
-                for m in range(3):
-                    acc += tmp[r, m] * R[i, k, m]
-                Ic[i, r, k] = acc
+        _mul3(R[i], I_com[i], tmp)
+        _mul3(tmp, R[i], Ic[i], True)  # R I R^T
     # motion subspaces S_i = [z_i; p_i x z_i]
     S = np.empty((n, 6))
     for i in range(n):
