@@ -7,23 +7,55 @@ default MuJoCo run.
 
 from __future__ import annotations
 
+import functools
 import json
+import os
+import re
+import reprlib
+import stat
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from peghole_cli.errors import ConfigError
 
+MAX_CONFIG_BYTES = 256 * 1024
+"""Largest config text read (a file, or a recording's stored config): real ones are < 10 kB."""
+MAX_YAML_DEPTH = 32
+"""Deepest YAML nesting accepted (the config's own is 4)."""
+MAX_OVERRIDE_BYTES = 16 * 1024
+"""Longest ``--set`` value."""
+
 
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=False, validate_assignment=True)
+    # Every float finite (a NaN or inf would pass every `ge`/`le` test or disable a limit), every
+    # string bounded.
+    model_config = ConfigDict(extra="forbid", frozen=False, validate_assignment=True,
+                              allow_inf_nan=False, str_max_length=4096)
+
+
+def _vec(n: int, lo: float, hi: float) -> Any:
+    """A tuple of ``n`` floats, each in [lo, hi]."""
+    return tuple[(Annotated[float, Field(ge=lo, le=hi)],) * n]
 
 
 Vec3 = tuple[float, float, float]
 Vec7 = tuple[float, float, float, float, float, float, float]
 Vec6 = tuple[float, float, float, float, float, float]
+Pos3 = _vec(3, -2.0, 2.0)  # a position in the robot's base frame or a flange offset [m]
+Deg3 = _vec(3, -360.0, 360.0)
+Deg = Annotated[float, Field(ge=-360.0, le=360.0)]
+
+
+@functools.cache
+def _panda_joint_range() -> tuple[tuple[float, ...], tuple[float, ...]]:
+    from importlib import resources
+
+    text = resources.files("peghole_cli.assets").joinpath("panda_gaz2019.yaml").read_text()
+    lim = yaml.safe_load(text)["limits"]
+    return tuple(lim["joint_position_min_rad"]), tuple(lim["joint_position_max_rad"])
 
 
 # ============================================================================ backends
@@ -43,20 +75,20 @@ class Perturbation(Section):
 class MujocoBackendConfig(Section):
     kind: Literal["mujoco"] = "mujoco"
     timestep_s: float = Field(0.001, gt=0.0, le=0.001, description="Physics time step [s]; the 1 ms control period is an integer number of steps.")
-    velocity_gain_Nm_s_per_rad: Vec7 = Field(
+    velocity_gain_Nm_s_per_rad: _vec(7, 0.0, 1e5) = Field(
         (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0),
         description="Gains of the emulated internal joint-velocity loop of the Panda [N m s/rad].",
     )
-    position_gain_Nm_per_rad: Vec7 = Field(
+    position_gain_Nm_per_rad: _vec(7, 0.0, 1e6) = Field(
         (3000.0, 3000.0, 3000.0, 3000.0, 1250.0, 750.0, 250.0),
         description="Gains on the integral of the joint-velocity error (the commanded velocity integrated from the motion start) of the emulated internal loop [N m/rad]; 0 gives a pure velocity loop.",
     )
-    armature_kgm2: Vec7 = Field(
+    armature_kgm2: _vec(7, 0.0, 10.0) = Field(
         (0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05),
         description="Reflected rotor inertia of each joint in the plant (motor side of the torque sensor) [kg m^2].",
     )
     tau_J_includes_friction: bool = Field(False, description="Report tau_J with the Gaz joint friction inside it (friction on the link side of the torque sensor); default: friction is on the motor side, so tau_J = M ddq + C dq + g - J^T h.")
-    reflex_contact_force_N: float = Field(150.0, ge=0.0, description="Cartesian reflex: abort a motion when the true contact force on the tool exceeds this (0 = off) [N].")
+    reflex_contact_force_N: float = Field(150.0, gt=0.0, le=1000.0, description="Cartesian reflex: abort a motion when the true contact force on the tool exceeds this [N] (a safety limit: it cannot be switched off).")
     perturbation: Perturbation = Field(default_factory=Perturbation, description="Plant/model mismatch.")
     render_gl: Literal["egl", "osmesa", "glfw"] = Field("egl", description="MuJoCo OpenGL backend for offscreen rendering (MUJOCO_GL).")
 
@@ -64,30 +96,57 @@ class MujocoBackendConfig(Section):
 class PybulletBackendConfig(Section):
     kind: Literal["pybullet"] = "pybullet"
     timestep_s: float = Field(0.001, gt=0.0, le=0.001, description="Physics time step [s]; the 1 ms control period is an integer number of steps.")
-    velocity_gain_Nm_s_per_rad: Vec7 = Field(
+    velocity_gain_Nm_s_per_rad: _vec(7, 0.0, 1e5) = Field(
         (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0),
         description="Gains of the emulated internal joint-velocity loop of the Panda [N m s/rad] (evaluated implicitly: pybullet has no rotor inertia).",
     )
-    position_gain_Nm_per_rad: Vec7 = Field(
+    position_gain_Nm_per_rad: _vec(7, 0.0, 1e6) = Field(
         (3000.0, 3000.0, 3000.0, 3000.0, 1250.0, 750.0, 250.0),
         description="Gains on the integral of the joint-velocity error of the emulated internal loop [N m/rad]; 0 gives a pure velocity loop.",
     )
-    reflex_contact_force_N: float = Field(150.0, ge=0.0, description="Cartesian reflex: abort a motion when the true contact force on the peg exceeds this (0 = off) [N].")
+    reflex_contact_force_N: float = Field(150.0, gt=0.0, le=1000.0, description="Cartesian reflex: abort a motion when the true contact force on the peg exceeds this [N] (a safety limit: it cannot be switched off).")
     perturbation: Perturbation = Field(default_factory=Perturbation, description="Plant/model mismatch.")
 
 
 class LibfrankaStubConfig(Section):
+    """A real Panda (libfranka 0.9.2 through panda-python) + D435, or the same cell emulated."""
+
     kind: Literal["libfranka_stub"] = "libfranka_stub"
-    driver: Literal["emulated", "pylibfranka"] = Field("emulated", description="'pylibfranka': a real Panda through libfranka's Python bindings (not verified on hardware yet); 'emulated': an in-process kinematic FCI stand-in for dry runs of the hardware code path.")
-    camera: Literal["emulated", "realsense"] = Field("emulated", description="'realsense': a D435 through pyrealsense2 (IR pair, Y8, emitter off; not verified on hardware yet); 'emulated': seeded speckle frames for dry runs.")
-    robot_ip: str = Field("172.16.0.2", description="Address of the Panda's control box (FCI).")
-    camera_serial: str | None = Field(None, description="Serial number of the D435 to open; the first one found if unset.")
+    driver: Literal["panda_py", "fci_emulator"] = Field("panda_py", description="'panda_py': a real Panda at robot_ip through panda-python's bundled libfranka 0.9.2 (pip install 'peghole[panda]'); 'fci_emulator': the same libfranka client against the FCI emulator on a loopback address, which peghole starts and stops itself (the MuJoCo cell behind it).")
+    camera: Literal["realsense", "realsense_file", "emulated"] = Field("realsense", description="'realsense': a D435 through pyrealsense2 (IR 1 = left, IR 2 = right, Y8, emitter off); 'realsense_file': a RealSense recording (.bag/.db3) played back through the same driver; 'emulated': the emulator's rendered frames fed through a librealsense software_device (driver fci_emulator only).")
+    robot_ip: str = Field("172.16.0.2", min_length=1, max_length=253, description="Address of the Panda's control box (FCI); with driver fci_emulator 'auto' picks a free loopback address.")
+    camera_serial: str | None = Field(None, max_length=64, description="Serial number of the D435 to open; the first one found if unset.")
+    camera_file: str | None = Field(None, max_length=4096, description="RealSense recording to play back (camera: realsense_file).")
+    camera_fps: Literal[6, 15, 30, 60, 90] = Field(30, description="IR stream rate of the D435 [Hz].")
+    realtime: Literal["enforce", "ignore"] = Field("enforce", description="libfranka's RealtimeConfig: 'enforce' refuses to control without a real-time kernel (use on the robot's PC); 'ignore' for the emulator.")
+    limit_rate: bool = Field(False, description="libfranka's rate limiter on the commands. Off by default: peghole's controllers already limit to the 0.9.2 limits, and every command is checked against the robot's dq_d/ddq_d before it is sent.")
+    cutoff_frequency_Hz: float = Field(1000.0, ge=10.0, le=1000.0, description="libfranka's low-pass cutoff on the commands; 1000 Hz (kMaxCutoffFrequency) switches it off. 0.9.2's default of 100 Hz lags the commanded velocity by ~1.6 ms.")
+    joint_impedance_Nm_per_rad: Vec7 = Field((3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0), description="Stiffness of the robot's internal joint impedance controller (setJointImpedance) [N m/rad].")
+    lower_torque_thresholds_Nm: Vec7 = Field((20.0,) * 7, description="setCollisionBehavior: contact torque thresholds per joint [N m].")
+    upper_torque_thresholds_Nm: Vec7 = Field((40.0,) * 7, description="setCollisionBehavior: collision (reflex) torque thresholds per joint [N m].")
+    lower_force_thresholds_N: Vec6 = Field((20.0,) * 6, description="setCollisionBehavior: contact force/moment thresholds (x y z [N], rx ry rz [N m]).")
+    upper_force_thresholds_N: Vec6 = Field((40.0,) * 6, description="setCollisionBehavior: collision (cartesian_reflex) force/moment thresholds.")
+    load_mass_kg: float = Field(0.9, ge=0.0, le=3.0, description="setLoad: what the hand carries beyond the hand itself (peg, camera and mount) [kg].")
+    load_com_m: Vec3 = Field((0.0, 0.0, 0.06), description="setLoad: its centre of mass in the flange frame [m].")
+    load_inertia_kgm2: tuple[float, float, float, float, float, float, float, float, float] = Field((0.002, 0.0, 0.0, 0.0, 0.002, 0.0, 0.0, 0.0, 0.001), description="setLoad: its inertia about the centre of mass, row-major 3x3 [kg m^2].")
+    auto_recover: bool = Field(False, description="After a reflex, run automatic_error_recovery without asking. Off: the operator confirms on the terminal (a run without a terminal stops).")
+    emulator_startup_s: float = Field(180.0, gt=1.0, le=900.0, description="driver fci_emulator: how long to wait for the emulator to build its world and listen [s].")
+    emulator_latency_ms: float = Field(0.0, ge=0.0, le=100.0, description="Emulator fault: each command becomes usable this long after it arrived [ms].")
+    emulator_loss: float = Field(0.0, ge=0.0, le=1.0, description="Emulator fault: probability of dropping each command.")
+    emulator_stall_ms: float = Field(0.0, ge=0.0, le=10000.0, description="Emulator fault: commands are lost for this long (25 ms -> communication_constraints_violation) ...")
+    emulator_stall_motion: int = Field(0, ge=0, le=100000, description="... in this motion (counted from 1; 0 = none) ...")
+    emulator_stall_at_s: float = Field(0.0, ge=0.0, le=3600.0, description="... from this time into it [s].")
+    emulator_reflex: str = Field("", max_length=80, description="Emulator fault: a libfranka error name (e.g. cartesian_reflex) raised ...")
+    emulator_reflex_motion: int = Field(0, ge=0, le=100000, description="... in this motion (0 = none) ...")
+    emulator_reflex_at_s: float = Field(0.0, ge=0.0, le=3600.0, description="... at this time into it [s].")
+    emulator_kill_motion: int = Field(0, ge=0, le=100000, description="Emulator fault: the emulator process dies (SIGKILL) in this motion (0 = never) ...")
+    emulator_kill_at_s: float = Field(0.0, ge=0.0, le=3600.0, description="... at this time into it [s].")
 
 
 class ReplayBackendConfig(Section):
     kind: Literal["replay"] = "replay"
     recording: str = Field("", description="Path of the MCAP recording to serve.")
-    atol: float = Field(0.0, ge=0.0, description="Absolute tolerance when comparing replayed commands with recorded ones (0 = bit-exact).")
+    atol: float = Field(0.0, ge=0.0, le=1e3, description="Absolute tolerance when comparing replayed commands with recorded ones (0 = bit-exact).")
 
 
 BackendConfig = Annotated[
@@ -123,8 +182,8 @@ class PegConfig(Section):
 
 
 class PlacementConfig(Section):
-    nominal_xyz_m: Vec3 = Field((0.55, 0.0, 0.0), description="Nominal workpiece position in the base frame (on the table) [m].")
-    nominal_yaw_deg: float = Field(0.0, description="Nominal workpiece yaw [deg].")
+    nominal_xyz_m: Pos3 = Field((0.55, 0.0, 0.0), description="Nominal workpiece position in the base frame (on the table) [m].")
+    nominal_yaw_deg: Deg = Field(0.0, description="Nominal workpiece yaw [deg].")
     uncertainty_xy_m: float = Field(0.04, ge=0.0, le=0.2, description="True position is nominal ± this in x and y [m].")
     uncertainty_yaw_deg: float = Field(15.0, ge=0.0, le=90.0, description="True yaw is nominal ± this [deg].")
 
@@ -134,13 +193,13 @@ class TargetConfig(Section):
     rows: int = Field(7, ge=3, le=30, description="Inner corners along the target's y axis.")
     cols: int = Field(10, ge=3, le=30, description="Inner corners along the target's x axis.")
     square_m: float = Field(0.012, gt=0.002, lt=0.1, description="Square size [m].")
-    xyz_m: Vec3 = Field((0.50, -0.30, 0.003), description="Centre of the target's printed face when placed, in the base frame [m] (default: on the table beside the workpiece, clear of its placement uncertainty).")
-    yaw_deg: float = Field(0.0, description="Yaw of the placed target about the base z axis [deg].")
+    xyz_m: Pos3 = Field((0.50, -0.30, 0.003), description="Centre of the target's printed face when placed, in the base frame [m] (default: on the table beside the workpiece, clear of its placement uncertainty).")
+    yaw_deg: Deg = Field(0.0, description="Yaw of the placed target about the base z axis [deg].")
 
 
 class SceneConfig(Section):
-    seed: int = Field(0, description="Seed of the simulated placement, speckle and noise; the same seed gives the same world.")
-    table_height_m: float = Field(0.0, description="Table top height in the base frame [m].")
+    seed: int = Field(0, ge=0, le=2**32 - 1, description="Seed of the simulated placement, speckle and noise; the same seed gives the same world.")
+    table_height_m: float = Field(0.0, ge=-1.0, le=1.0, description="Table top height in the base frame [m].")
     workpiece: WorkpieceConfig = Field(default_factory=WorkpieceConfig, description="The speckled sheet.")
     peg: PegConfig = Field(default_factory=PegConfig, description="The peg held in the gripper.")
     placement: PlacementConfig = Field(default_factory=PlacementConfig, description="Where the workpiece lies.")
@@ -150,13 +209,13 @@ class SceneConfig(Section):
 class CameraConfig(Section):
     width_px: int = Field(1280, ge=64, le=4096, description="Image width [px].")
     height_px: int = Field(720, ge=48, le=4096, description="Image height [px].")
-    fx_px: float = Field(640.0, gt=10.0, description="Focal length x [px].")
-    fy_px: float = Field(640.0, gt=10.0, description="Focal length y [px].")
+    fx_px: float = Field(640.0, gt=10.0, le=1e5, description="Focal length x [px].")
+    fy_px: float = Field(640.0, gt=10.0, le=1e5, description="Focal length y [px].")
     baseline_m: float = Field(0.050, gt=0.005, lt=0.5, description="Stereo baseline, left (master) to right [m].")
     noise_sigma_gl: float = Field(2.0, ge=0.0, le=20.0, description="Gaussian sensor noise [grey levels].")
     exposure: float = Field(1.0, gt=0.05, lt=5.0, description="Relative exposure (gain on the rendered radiance).")
-    mount_xyz_m: Vec3 = Field((0.035355, -0.035355, 0.07), description="Nominal position of the left imager in the flange frame [m] (beside the hand, 50 mm off the peg axis across the finger direction, lens 70 mm below the flange so fingers and peg stay out of view).")
-    mount_rpy_deg: Vec3 = Field((0.0, 0.0, 45.0), description="Nominal orientation (roll, pitch, yaw; URDF fixed-axis XYZ) of the left imager's optical frame in the flange frame [deg]; default: looking along the peg (flange z), baseline along the finger direction.")
+    mount_xyz_m: _vec(3, -0.5, 0.5) = Field((0.035355, -0.035355, 0.07), description="Nominal position of the left imager in the flange frame [m] (beside the hand, 50 mm off the peg axis across the finger direction, lens 70 mm below the flange so fingers and peg stay out of view).")
+    mount_rpy_deg: Deg3 = Field((0.0, 0.0, 45.0), description="Nominal orientation (roll, pitch, yaw; URDF fixed-axis XYZ) of the left imager's optical frame in the flange frame [deg]; default: looking along the peg (flange z), baseline along the finger direction.")
 
 
 class RobotConfig(Section):
@@ -165,8 +224,17 @@ class RobotConfig(Section):
         description="Start/home joint configuration [rad].",
     )
     load_mass_kg: float = Field(0.9, gt=0.0, lt=3.0, description="Gripper + camera support + peg mass on the flange [kg].")
-    load_com_m: Vec3 = Field((0.0, 0.0, 0.06), description="Centre of mass of the load in the flange frame [m].")
-    load_inertia_kgm2: Vec3 = Field((0.004, 0.004, 0.002), description="Principal barycentric inertia of the load along the flange axes (Ixx, Iyy, Izz) [kg m^2].")
+    load_com_m: _vec(3, -0.5, 0.5) = Field((0.0, 0.0, 0.06), description="Centre of mass of the load in the flange frame [m].")
+    load_inertia_kgm2: _vec(3, 0.0, 1.0) = Field((0.004, 0.004, 0.002), description="Principal barycentric inertia of the load along the flange axes (Ixx, Iyy, Izz) [kg m^2].")
+
+    @field_validator("q_home_rad")
+    @classmethod
+    def _inside_joint_range(cls, q: tuple[float, ...]) -> tuple[float, ...]:
+        lo, hi = _panda_joint_range()
+        for i, (v, a, b) in enumerate(zip(q, lo, hi), 1):
+            if not a <= v <= b:
+                raise ValueError(f"joint {i} at {v:.4g} rad is outside the Panda's range [{a}, {b}]")
+        return q
 
 
 # ============================================================================ stages
@@ -183,6 +251,12 @@ class CalibrateConfig(Section):
     distortion_model: Literal["none", "k1k2", "k1k2p1p2", "k1k2p1p2k3"] = Field("k1k2p1p2", description="Lens distortion coefficients estimated (OpenCV's Brown-Conrady order; the others are held at 0).")
     refine_hand_eye: bool = Field(True, description="Refine the best cv2.calibrateHandEye result by nonlinear least squares on the reprojection error of both imagers.")
 
+    @model_validator(mode="after")
+    def _views_ordered(self) -> CalibrateConfig:
+        if self.min_views > self.n_views:
+            raise ValueError(f"min_views ({self.min_views}) exceeds n_views ({self.n_views})")
+        return self
+
 
 class ScanConfig(Section):
     n_views: int = Field(4, ge=2, le=32, description="Viewpoints on the semi-sphere over the nominal workpiece.")
@@ -190,7 +264,7 @@ class ScanConfig(Section):
     min_overlap: float = Field(0.5, ge=0.0, le=1.0, description="Least overlap of contiguous views.")
     settle_s: float = Field(0.2, ge=0.0, le=5.0, description="Time to wait still before each capture [s].")
     tilt_deg: float = Field(15.0, ge=0.0, le=60.0, description="Polar angle of the viewpoints on the semi-sphere, from the vertical through the nominal workpiece centre [deg].")
-    start_azimuth_deg: float = Field(180.0, description="Azimuth of the first viewpoint about the vertical, from the base x axis [deg] (180: on the robot's side).")
+    start_azimuth_deg: Deg = Field(180.0, description="Azimuth of the first viewpoint about the vertical, from the base x axis [deg] (180: on the robot's side).")
     speed_scale: float = Field(0.5, gt=0.0, le=1.0, description="Fraction of the libfranka joint velocity/acceleration/jerk limits the moves between views may use.")
     image_margin_px: float = Field(30.0, ge=0.0, le=300.0, description="A point counts as seen only this far inside the image border [px].")
 
@@ -210,10 +284,17 @@ class ReconstructConfig(Section):
     texture_min_std_gl: float = Field(6.0, ge=0.0, le=100.0, description="Subsets must lie wholly on speckle: pixels whose 7 x 7 grey-level std is below this (plain table, a hole's dark disc) are masked out, and the grid covers only the textured region [grey levels]; 0 disables.")
     hole_mask_margin_px: float = Field(3.0, ge=0.0, le=50.0, description="Subsets touching the ellipse inscribed in a detected hole's box, grown by this much, are masked out [px].")
 
+    @field_validator("subset_px")
+    @classmethod
+    def _odd(cls, v: int) -> int:
+        if v % 2 == 0:
+            raise ValueError(f"must be odd (a subset is centred on its grid point), got {v}")
+        return v
+
 
 class LocalizeConfig(Section):
-    target_hole: int | Literal["best"] = Field("best", description="Hole to insert into: an index, or 'best' (best-conditioned).")
-    annulus_m: tuple[float, float] = Field((0.009, 0.018), description="Inner/outer radius of the surface annulus for the hole axis fit [m].")
+    target_hole: Annotated[int, Field(ge=0, le=7)] | Literal["best"] = Field("best", description="Hole to insert into: an index, or 'best' (best-conditioned).")
+    annulus_m: _vec(2, 0.0, 0.1) = Field((0.009, 0.018), description="Inner/outer radius of the surface annulus for the hole axis fit [m].")
     surface_model: Literal["quadric", "plane"] = Field("quadric", description="Local surface fitted in the annulus: a quadric height field (unbiased on a bend) or a plane.")
     centre_method: Literal["ray_surface", "triangulation"] = Field("ray_surface", description="Hole centre: the viewing rays of every view and imager cut with the fitted surface, or the stereo triangulation of the centroids.")
     hole_diameter_m: float = Field(0.0124, ge=0.0, lt=0.1, description="Nominal (drawing) hole diameter, used only to correct the perspective shift of the centroid of a hole's image [m]; 0 disables the correction.")
@@ -223,38 +304,45 @@ class LocalizeConfig(Section):
     max_depth_error_m: float = Field(0.01, gt=0.0, le=0.5, description="A left/right pair's triangulated depth must be within this of the reconstructed surface behind it [m].")
     cluster_radius_m: float = Field(0.005, gt=0.0, le=0.05, description="Estimates of one hole from different views agree within this distance [m].")
 
+    @field_validator("annulus_m")
+    @classmethod
+    def _annulus_ordered(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not 0.0 < v[0] < v[1]:
+            raise ValueError(f"needs 0 < inner < outer radius, got {list(v)}")
+        return v
+
 
 class ApproachConfig(Section):
     delta1_m: float = Field(0.03, gt=0.0, lt=0.3, description="Δ1: height of P1 above the hole along its axis [m].")
-    k_alignment: float = Field(1.0, gt=0.0, description="k of eq. (8).")
-    K_position: Vec3 = Field((150.0, 150.0, 150.0), description="K of eq. (8) (diagonal).")
+    k_alignment: float = Field(1.0, gt=0.0, le=1e3, description="k of eq. (8).")
+    K_position: _vec(3, 1e-6, 1e4) = Field((150.0, 150.0, 150.0), description="K of eq. (8) (diagonal).")
     duration_s: float = Field(4.0, gt=0.1, lt=60.0, description="Duration of the trajectory to P1 [s] (to the pre-approach point P0 when pre_approach_m > 0).")
     pre_approach_m: float = Field(0.05, ge=0.0, lt=0.5, description="P0, the first waypoint, is this much farther out than P1 along the hole axis; the tip then moves down the axis to P1 (0: straight to P1) [m].")
     final_duration_s: float = Field(2.0, gt=0.1, lt=60.0, description="Duration of the segment P0 → P1 along the hole axis [s].")
     alignment_tolerance: float = Field(1e-6, gt=0.0, lt=0.1, description="The approach is done when sigma1 of eq. (6) is below this (dimensionless, squared norm of the axis error).")
     position_tolerance_m: float = Field(2e-5, gt=0.0, lt=0.01, description="... and the peg tip is within this of P1 [m].")
     settle_timeout_s: float = Field(20.0, gt=0.0, lt=120.0, description="Longest wait for convergence after the trajectory has ended [s].")
-    k_finger_alignment: float = Field(1.0, ge=0.0, description="Gain [1/s] of a lowest-priority task (beyond the paper, in the null space of both tasks of eq. (8)) that turns the gripper about the peg axis until its fingers are perpendicular to the hole frame's x axis (the surface's curved direction), so that they land on a curved surface along its straight direction; 0 = off.")
+    k_finger_alignment: float = Field(1.0, ge=0.0, le=100.0, description="Gain [1/s] of a lowest-priority task (beyond the paper, in the null space of both tasks of eq. (8)) that turns the gripper about the peg axis until its fingers are perpendicular to the hole frame's x axis (the surface's curved direction), so that they land on a curved surface along its straight direction; 0 = off.")
 
 
 class InsertConfig(Section):
     delta2_m: float = Field(0.031, gt=0.0, lt=0.2, description="Δ2: depth of P2 below the hole along -a_h [m] (δ plus a further push; the fingers land on the surface at depth δ, so the push is taken up by the admittance).")
     duration_s: float = Field(8.0, gt=0.1, lt=120.0, description="Duration of the quintic trajectory P1 → P2 [s].")
-    K_o: Vec7 = Field((100, 100, 100, 100, 150, 150, 150), description="Observer gains K_o of eq. (10) (diagonal) [1/s]. Beyond Table I (10, 10, 10, 10, 15, 15, 15), which stays selectable: its 1/K_o = 0.1 s lag is slow next to a stiff steel rim (force builds at ~1-2 kN/s), so the admittance reacted after the peak and contacts limit-cycled at 55-75 N with a 0.1-1 mm lateral error; 10x the gains (same 1:1.5 ratio, K_o dt = 0.15 at 1 kHz) keep the peak true force under 20 N at 0.1-0.2 mm.")
-    K_p: Vec6 = Field((45, 45, 150, 0.15, 0.15, 0.15), description="Admittance stiffness K_p of eq. (13) (diagonal).")
-    D_p: Vec6 = Field((500, 500, 1000, 25, 25, 25), description="Admittance damping D_p of eq. (13) (diagonal).")
-    M_p: Vec6 = Field((10, 10, 10, 0.5, 0.5, 0.5), description="Admittance inertia M_p of eq. (13) (diagonal).")
-    Lambda: Vec6 = Field((150, 150, 150, 20, 20, 20), description="Λ of eq. (15) (diagonal).")
-    dead_zone_force_N: float = Field(3.0, ge=0.0, description="Force dead zone (threshold subtracted above it) [N].")
-    dead_zone_moment_Nm: float = Field(1.0, ge=0.0, description="Moment dead zone (threshold subtracted above it) [N m].")
+    K_o: _vec(7, 1e-3, 999.0) = Field((100, 100, 100, 100, 150, 150, 150), description="Observer gains K_o of eq. (10) (diagonal) [1/s]. Beyond Table I (10, 10, 10, 10, 15, 15, 15), which stays selectable: its 1/K_o = 0.1 s lag is slow next to a stiff steel rim (force builds at ~1-2 kN/s), so the admittance reacted after the peak and contacts limit-cycled at 55-75 N with a 0.1-1 mm lateral error; 10x the gains (same 1:1.5 ratio, K_o dt = 0.15 at 1 kHz) keep the peak true force under 20 N at 0.1-0.2 mm.")
+    K_p: _vec(6, 0.0, 1e5) = Field((45, 45, 150, 0.15, 0.15, 0.15), description="Admittance stiffness K_p of eq. (13) (diagonal).")
+    D_p: _vec(6, 1e-6, 1e6) = Field((500, 500, 1000, 25, 25, 25), description="Admittance damping D_p of eq. (13) (diagonal).")
+    M_p: _vec(6, 1e-6, 1e4) = Field((10, 10, 10, 0.5, 0.5, 0.5), description="Admittance inertia M_p of eq. (13) (diagonal).")
+    Lambda: _vec(6, 0.0, 1e4) = Field((150, 150, 150, 20, 20, 20), description="Λ of eq. (15) (diagonal).")
+    dead_zone_force_N: float = Field(3.0, ge=0.0, le=50.0, description="Force dead zone (threshold subtracted above it) [N].")
+    dead_zone_moment_Nm: float = Field(1.0, ge=0.0, le=10.0, description="Moment dead zone (threshold subtracted above it) [N m].")
     lowpass_cutoff_Hz: float = Field(20.0, gt=0.0, lt=500.0, description="Cut-off of the low-pass filter on the estimated wrench [Hz].")
-    max_force_N: float = Field(40.0, gt=0.0, description="Reflex: stop the insertion above this estimated force [N].")
-    max_moment_Nm: float = Field(4.0, gt=0.0, description="Reflex: stop the insertion above this estimated moment [N m].")
+    max_force_N: float = Field(40.0, gt=0.0, le=150.0, description="Reflex: stop the insertion above this estimated force [N] (a safety limit: finite, at most 150 N, and it cannot be switched off).")
+    max_moment_Nm: float = Field(4.0, gt=0.0, le=20.0, description="Reflex: stop the insertion above this estimated moment [N m] (a safety limit: finite, at most 20 N m).")
     hold_s: float = Field(0.5, ge=0.0, lt=10.0, description="Time spent at P2 after the trajectory before the motion ends [s].")
     contact_speed_m_s: float = Field(0.001, ge=0.0, lt=0.05, description="Cap on the reference speed while the tip crosses the rim zone, where the chamfer meets the hole edge (0: no cap) [m/s]. 1 mm/s (was 2): the force on a stiff rim grows with the approach speed faster than the observer can follow.")
     seat_speed_m_s: float = Field(0.00025, ge=0.0, lt=0.05, description="Cap on the reference speed in the seat zone, where the fingers land on the surface (0: no cap) [m/s].")
-    pause_force_N: tuple[float, float] = Field((3.0, 10.0), description="The reference slows down linearly from the first to the second filtered estimated force and waits above it, so that it never runs away from a blocked peg (equal values: off) [N]. Starts at the force dead zone (was 5-15 N) so the reference slows as soon as a rim contact is seen.")
-    rim_zone_m: tuple[float, float] = Field((0.002, 0.0015), description="Capped-speed zone around the rim: from this far above the hole's top surface to this far below it, along the axis [m].")
+    pause_force_N: _vec(2, 0.0, 150.0) = Field((3.0, 10.0), description="The reference slows down linearly from the first to the second filtered estimated force and waits above it, so that it never runs away from a blocked peg (equal values: off) [N]. Starts at the force dead zone (was 5-15 N) so the reference slows as soon as a rim contact is seen.")
+    rim_zone_m: _vec(2, 0.0, 0.05) = Field((0.002, 0.0015), description="Capped-speed zone around the rim: from this far above the hole's top surface to this far below it, along the axis [m].")
     seat_zone_m: float = Field(0.0015, ge=0.0, lt=0.05, description="Capped-speed zone before the seat: from depth δ − this down to P2 [m].")
     workspace_lateral_m: float = Field(0.01, gt=0.0, lt=0.1, description="Safety: stop when the tip is farther than this from the (estimated) hole axis [m].")
     workspace_margin_m: float = Field(0.01, gt=0.0, lt=0.1, description="Safety: stop when the tip is this far above the start or below P2 along the axis [m].")
@@ -264,10 +352,25 @@ class InsertConfig(Section):
     observer_subtract_friction: bool = Field(False, description="Subtract the model's Gaz friction in the observer (eq. 10's -F dq): only for torques measured on the MOTOR side. The Panda's tau_J is link-side: keep False.")
     at_P1_tolerance_m: float = Field(0.001, gt=0.0, lt=0.1, description="If the tip is farther than this from P1 when the insertion starts (e.g. resumed in a new process), move to P1 first [m].")
 
+    @field_validator("pause_force_N")
+    @classmethod
+    def _pause_ordered(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if v[0] > v[1]:
+            raise ValueError(f"the first force (slow-down start) must not exceed the second, got {list(v)}")
+        return v
+
+
+class LimitsConfig(Section):
+    """Limits on what peghole reads from outside (no stage reads this section: no stage key changes)."""
+
+    image_max_pixels: int = Field(50_000_000, ge=1024, le=1_000_000_000, description="Largest image (width x height) `peghole detect` decodes; read from the file's header before decoding (a D435 frame is 0.9 Mpx).")
+    image_max_side_px: int = Field(16384, ge=32, le=65535, description="Largest image width or height `peghole detect` decodes [px].")
+    image_max_file_bytes: int = Field(256 * 1024 * 1024, ge=1024, le=1 << 34, description="Largest image file read [bytes].")
+
 
 class RecordingConfig(Section):
     enabled: bool = Field(True, description="Write RUN_DIR/recording.mcap.")
-    chunk_size_bytes: int = Field(1024 * 1024, ge=1024, description="MCAP chunk size [bytes]; smaller chunks leave more of a cut recording readable.")
+    chunk_size_bytes: int = Field(1024 * 1024, ge=1024, le=1 << 30, description="MCAP chunk size [bytes]; smaller chunks leave more of a cut recording readable.")
 
 
 class Config(Section):
@@ -285,6 +388,15 @@ class Config(Section):
     approach: ApproachConfig = Field(default_factory=ApproachConfig, description="Stage approach.")
     insert: InsertConfig = Field(default_factory=InsertConfig, description="Stage insert.")
     recording: RecordingConfig = Field(default_factory=RecordingConfig, description="MCAP recording.")
+    limits: LimitsConfig = Field(default_factory=LimitsConfig, description="Limits on input images.")
+
+    @model_validator(mode="after")
+    def _target_hole_exists(self) -> Config:
+        th, n = self.localize.target_hole, self.scene.workpiece.n_holes
+        if th != "best" and th >= n:
+            raise ValueError(f"localize.target_hole {th} does not exist: the workpiece has "
+                             f"{n} holes (scene.workpiece.n_holes), indices 0-{n - 1}")
+        return self
 
     def section(self, name: str) -> Any:
         return getattr(self, name)
@@ -297,10 +409,111 @@ class Config(Section):
 # ============================================================================ loading
 
 
+class _StrictLoader(yaml.SafeLoader):
+    """PyYAML's SafeLoader for untrusted text: no aliases, bounded nesting, no duplicate keys.
+
+    Aliases are refused outright (a config never needs them, and a few nested ones expand to
+    gigabytes: "billion laughs"); nesting is capped before PyYAML's recursive composer hits
+    Python's recursion limit; a key given twice is an error, not "the last one wins".
+    """
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(
+                None, None, f"alias *{_short(event.anchor)} (aliases and anchors are not allowed here)",
+                event.start_mark)
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                raise yaml.composer.ComposerError(
+                    None, None, f"nested deeper than {MAX_YAML_DEPTH} levels", self.peek_event().start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_mapping(self, node, deep=False):
+        seen: dict = {}
+        for key_node, _ in node.value:
+            if not isinstance(key_node, yaml.ScalarNode):
+                continue
+            key = self.construct_object(key_node)
+            try:
+                first = seen.setdefault(key, key_node)
+            except TypeError:
+                continue
+            if first is not key_node:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {_short(key)} (first at line {first.start_mark.line + 1})",
+                    key_node.start_mark)
+        return super().construct_mapping(node, deep)
+
+
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxstring, _REPR.maxother, _REPR.maxlong = 2, 40, 40, 40
+_REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 8
+
+
+def _short(value: Any) -> str:
+    """A repr bounded in length whatever ``value`` is (error messages never echo big inputs)."""
+    try:
+        return _REPR.repr(value)
+    except Exception:  # noqa: BLE001 - a repr that fails is no reason to lose the error
+        return f"<{type(value).__name__}>"
+
+
+def _clip(text: str, limit: int = 200) -> str:
+    text = " ".join(str(text).split())  # one line
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _yaml_problem(exc: Exception) -> str:
+    """``at line L, column C: problem`` from any PyYAML error (not all of them carry a mark)."""
+    mark = getattr(exc, "problem_mark", None)
+    where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+    problem = getattr(exc, "problem", None) or getattr(exc, "reason", None) or str(exc)
+    return f"{where}: {_clip(problem, 160)}"
+
+
+def parse_yaml_text(text: str, source: str, *, max_bytes: int = MAX_CONFIG_BYTES) -> Any:
+    """Parse untrusted YAML with `_StrictLoader`; any problem is a one-line `ConfigError`."""
+    if len(text) > max_bytes or len(text.encode("utf-8", "surrogatepass")) > max_bytes:
+        raise ConfigError(f"{source}: larger than {max_bytes // 1024} KiB; not a peghole config")
+    try:
+        return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{source}: malformed YAML{_yaml_problem(exc)}") from None
+    except (ValueError, TypeError, OverflowError, RecursionError) as exc:
+        # e.g. an integer of more than 4300 digits, a timestamp with month 13
+        raise ConfigError(f"{source}: malformed YAML: {_clip(exc, 160)}") from None
+
+
+def load_config_text(text: str, source: str) -> dict:
+    """The YAML text of a config (a file's, or one stored in a recording) as a plain dict.
+
+    Bounded (`MAX_CONFIG_BYTES`, `MAX_YAML_DEPTH`), no aliases, no duplicate keys; every
+    problem is one `ConfigError` line naming ``source``.  Validate the result with
+    `validate_config`.
+    """
+    loaded = parse_yaml_text(text, source)
+    if loaded is None:
+        return {}
+    if not isinstance(loaded, dict):
+        raise ConfigError(f"{source}: the top level must be a mapping of sections, got {type(loaded).__name__}")
+    return loaded
+
+
+_KEY_PATH = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
+
+
 def _set_path(data: dict, dotted: str, value: Any, origin: str) -> None:
     parts = dotted.split(".")
     if not all(parts):
-        raise ConfigError(f"{origin}: bad key path {dotted!r}")
+        raise ConfigError(f"{origin}: bad key path {_short(dotted)}")
     node = data
     for i, part in enumerate(parts[:-1]):
         child = node.get(part)
@@ -316,32 +529,93 @@ def _set_path(data: dict, dotted: str, value: Any, origin: str) -> None:
 def parse_override(text: str) -> tuple[str, Any]:
     """``"a.b=3"`` → ``("a.b", 3)``; the value is parsed as a YAML scalar/flow value."""
     if "=" not in text:
-        raise ConfigError(f"--set {text!r}: expected KEY.PATH=VALUE")
+        raise ConfigError(f"--set {_short(text)}: expected KEY.PATH=VALUE")
     key, raw = text.split("=", 1)
     key = key.strip()
+    if len(key) > 200 or not _KEY_PATH.fullmatch(key):
+        raise ConfigError(f"--set {_short(key)}: bad key path (dotted names, e.g. scene.seed)")
+    if len(raw) > MAX_OVERRIDE_BYTES:
+        raise ConfigError(f"--set {key}: the value is longer than {MAX_OVERRIDE_BYTES // 1024} KiB")
+    if not raw.strip():
+        return key, ""
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"--set {key}: the value {raw!r} is not valid YAML ({exc.problem})") from None
+        value = parse_yaml_text(raw, f"--set {key}")
+    except ConfigError as exc:
+        raise ConfigError(f"{exc} (in the value {_short(raw)})") from None
     return key, value
 
 
-def _format_validation_error(exc: ValidationError, origin: str) -> str:
-    lines = []
-    for err in exc.errors():
-        loc = [str(p) for p in err["loc"]]
+def apply_overrides(data: dict, overrides: tuple[str, ...] | list[str] = ()) -> dict:
+    """Apply ``--set KEY.PATH=VALUE`` strings to a config dict in place; returns it."""
+    for ov in overrides:
+        key, value = parse_override(ov)
+        _set_path(data, key, value, "--set")
+    return data
+
+
+_BACKEND_TAGS = {"mujoco", "pybullet", "libfranka_stub", "replay"}
+
+
+def _format_validation_error(exc: ValidationError, origin: str, limit: int = 3) -> str:
+    """One line: the first few problems, each as ``key.path: problem (got <short repr>)``."""
+    items = []
+    errors = exc.errors()
+    for err in errors[:limit]:
+        loc = [_clip(p, 40) for p in err["loc"]]
         # Drop the discriminated-union tag pydantic inserts ("backend.mujoco.x" -> "backend.x").
-        if len(loc) >= 2 and loc[0] == "backend" and loc[1] in {"mujoco", "pybullet", "libfranka_stub", "replay"}:
+        if len(loc) >= 2 and loc[0] == "backend" and loc[1] in _BACKEND_TAGS:
             loc = [loc[0], *loc[2:]]
-        path = ".".join(loc) or "(top level)"
-        msg = err["msg"]
+        msg = _clip(err["msg"], 160)
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
         inp = err.get("input")
-        if err["type"] not in {"extra_forbidden", "missing"} and not isinstance(inp, dict):
-            msg += f" (got {inp!r})"
-        lines.append(f"{origin}: {path}: {msg}")
-    return "\n".join(lines)
+        if err["type"] == "value_error":  # our own validators' messages name the value
+            msg = msg.removeprefix("Value error, ")
+        elif err["type"] != "missing" and not isinstance(inp, dict) and msg != "unknown key":
+            msg += f" (got {_short(inp)})"
+        # A whole-config check names its keys itself.
+        items.append(f"{'.'.join(loc)}: {msg}" if loc else msg)
+    more = f"; and {len(errors) - limit} more" if len(errors) > limit else ""
+    return f"{origin}: " + "; ".join(items) + more
+
+
+def validate_config(data: dict, source: str) -> Config:
+    """`Config` from a dict, or a one-line `ConfigError` naming ``source`` and the key path."""
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_format_validation_error(exc, source)) from None
+    except RecursionError:
+        raise ConfigError(f"{source}: nested too deeply") from None
+
+
+def read_config_file(path: str | Path) -> str:
+    """The text of a config file: a regular file of at most `MAX_CONFIG_BYTES`, UTF-8."""
+    p = Path(path)
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: config file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise ConfigError(f"{p}: is a directory, not a config file")
+    if not stat.S_ISREG(st.st_mode):
+        # A FIFO would block forever, /dev/zero never ends.
+        raise ConfigError(f"{p}: not a regular file (a pipe or device); give a YAML file")
+    if st.st_size > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{p}: {st.st_size} bytes, larger than {MAX_CONFIG_BYTES // 1024} KiB; not a peghole config")
+    try:
+        with open(p, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{p}: larger than {MAX_CONFIG_BYTES // 1024} KiB; not a peghole config")
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start})") from None
 
 
 def load_config(path: str | Path | None, overrides: tuple[str, ...] | list[str] = ()) -> Config:
@@ -349,36 +623,14 @@ def load_config(path: str | Path | None, overrides: tuple[str, ...] | list[str] 
     data: dict = {}
     origin = "<defaults>"
     if path is not None:
-        p = Path(path)
-        origin = str(p)
-        if not p.exists():
-            raise ConfigError(f"{p}: config file not found")
-        if p.is_dir():
-            raise ConfigError(f"{p}: is a directory, not a config file")
-        try:
-            text = p.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{p}: cannot read ({exc})") from None
-        try:
-            loaded = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            mark = getattr(exc, "problem_mark", None)
-            where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-            problem = getattr(exc, "problem", None) or str(exc)
-            raise ConfigError(f"{p}: malformed YAML{where}: {problem}") from None
-        if loaded is None:
-            loaded = {}
-        if not isinstance(loaded, dict):
-            raise ConfigError(f"{p}: the top level must be a mapping of sections, got {type(loaded).__name__}")
-        data = loaded
-    for ov in overrides:
-        key, value = parse_override(ov)
-        _set_path(data, key, value, "--set")
-    try:
-        return Config.model_validate(data)
-    except ValidationError as exc:
-        src = origin if not overrides else f"{origin} (with --set {' '.join(overrides)})"
-        raise ConfigError(_format_validation_error(exc, src)) from None
+        origin = str(path)
+        data = load_config_text(read_config_file(path), origin)
+    apply_overrides(data, overrides)
+    src = origin
+    if overrides:
+        keys = ", ".join(ov.split("=", 1)[0].strip() for ov in overrides)
+        src = f"{origin} (with --set {_clip(keys, 120)})"
+    return validate_config(data, src)
 
 
 def dump_config(cfg: Config) -> str:
