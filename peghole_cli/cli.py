@@ -7,7 +7,9 @@ verb that needs them runs.
 from __future__ import annotations
 
 import importlib
+import signal
 import sys
+import threading
 
 import click
 
@@ -48,12 +50,36 @@ def cli() -> None:
 
     The same pipeline runs on MuJoCo, pybullet or a real Panda + D435. Stages write their
     artefacts to a run directory and are skipped when nothing they depend on changed.
-    Exit codes: 0 done, 1 the task failed, 2 bad usage or bad input.
+    Exit codes: 0 done, 1 the task failed, 2 bad usage or bad input, 130 Ctrl-C,
+    143 SIGTERM (both stop cleanly and print the command that resumes).
     """
 
 
+_TERMINATED = "terminated (SIGTERM): stopped cleanly; completed stages are kept"
+
+
+def _on_sigterm(signum, frame) -> None:  # noqa: ARG001 - signal handler signature
+    from peghole_cli.errors import Terminated
+
+    # Once: a second SIGTERM while the first one's cleanup runs (the recording being closed)
+    # is ignored; a scheduler that wants the process gone sends SIGKILL.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
-    from peghole_cli.errors import TaskFailed, UserError
+    prev = None
+    if threading.current_thread() is threading.main_thread():
+        prev = signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return _main(argv)
+    finally:
+        if prev is not None:
+            signal.signal(signal.SIGTERM, prev)
+
+
+def _main(argv: list[str] | None) -> int:
+    from peghole_cli.errors import TaskFailed, Terminated, UserError
 
     try:
         rv = cli.main(args=argv, prog_name="peghole", standalone_mode=False)
@@ -62,7 +88,10 @@ def main(argv: list[str] | None = None) -> int:
     except click.ClickException as exc:
         exc.show()
         return exc.exit_code
-    except click.exceptions.Abort:
+    except click.exceptions.Abort as exc:  # click turns KeyboardInterrupt into Abort
+        if isinstance(exc.__cause__, Terminated):
+            click.echo(_TERMINATED, err=True)
+            return Terminated.exit_code
         click.echo("aborted", err=True)
         return 130
     except UserError as exc:
@@ -71,6 +100,9 @@ def main(argv: list[str] | None = None) -> int:
     except TaskFailed as exc:
         click.echo(f"failed: {exc}", err=True)
         return exc.exit_code
+    except Terminated:
+        click.echo(_TERMINATED, err=True)
+        return Terminated.exit_code
     except KeyboardInterrupt:
         click.echo("interrupted", err=True)
         return 130

@@ -3,6 +3,8 @@
 - `UserError` (and subclasses): bad usage or bad input (config, images, recordings, commands).
   The CLI prints the message and exits 2, without a traceback.
 - `TaskFailed`: the task itself failed (insertion unsuccessful, replay diverged): exit 1.
+- `Terminated`: SIGTERM (what a cluster scheduler sends), raised like Ctrl-C's
+  KeyboardInterrupt so that the same cleanup runs: exit 143 (128 + 15), where Ctrl-C exits 130.
 """
 
 from __future__ import annotations
@@ -38,3 +40,9 @@ class InputError(UserError):
 
 class TaskFailed(Exception):
     exit_code = 1
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM arrived; a KeyboardInterrupt so that every ``finally`` and Ctrl-C path runs."""
+
+    exit_code = 143

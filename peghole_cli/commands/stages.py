@@ -7,7 +7,7 @@ import sys
 import click
 
 from peghole_cli.commands.common import load, stage_options
-from peghole_cli.pipeline.graph import STAGE_NAMES, VERBS
+from peghole_cli.pipeline.graph import STAGE_NAMES, VERBS, upstream
 
 
 def _verb(name: str, help_: str):
@@ -15,8 +15,13 @@ def _verb(name: str, help_: str):
     @stage_options
     @click.option("--live", is_flag=True,
                   help="Show the robot moving in meshcat while it runs (simulated backends).")
-    def command(config_path, overrides, run_dir, force, from_stage, only, live):
+    @click.option("--dry-run", is_flag=True,
+                  help="Check the config, backend, model files and run folder, print what would "
+                       "run, and write nothing.")
+    def command(config_path, overrides, run_dir, force, from_stage, only, live, dry_run):
         from peghole_cli.errors import UserError
+        from peghole_cli.pipeline.preflight import check_run, claim_run_dir
+        from peghole_cli.pipeline.runner import Runner
         from peghole_cli.pipeline.session import (
             Invocation,
             default_run_dir,
@@ -35,6 +40,19 @@ def _verb(name: str, help_: str):
         inv = Invocation(verb=name, targets=VERBS[name], config=cfg, config_path=path,
                          run_dir=run_dir or default_run_dir(path), overrides=tuple(overrides),
                          force=force, from_stage=from_stage, only=only, live=live)
+        # Everything is checked before the run folder is touched: the config (above), the
+        # run folder, the plan (--only needs current inputs), backend, drivers, model files.
+        needed = {t for t in inv.targets} | {u for t in inv.targets for u in upstream(t)}
+        check_run(cfg, inv.run_dir, tuple(s for s in STAGE_NAMES if s in needed),
+                  stage_names=STAGE_NAMES)
+        plan = Runner(cfg, inv.run_dir).plan(inv.targets, force=force, from_stage=from_stage,
+                                              only=only)
+        if dry_run:
+            for stage, forced in plan:
+                click.echo(f"{stage:<12} {'run' if forced else 'run unless up to date'}")
+            click.echo(f"checks passed; nothing written ({inv.run_dir})")
+            return 0
+        claim_run_dir(inv.run_dir)
         try:
             result = execute(inv)
         except BaseException as exc:
@@ -43,6 +61,7 @@ def _verb(name: str, help_: str):
             raise
         print_summary(result)
         if result.task_failed:
+            print(f"failed: {result.failure}", file=sys.stderr)
             print(f"resume with: {resume_command(inv)} --force", file=sys.stderr)
             return 1
         return 0

@@ -5,6 +5,12 @@ inputs' keys.  A stage is current when its manifest has that key, its outputs st
 the manifest says, and each input's outputs are those it was computed from.  Outputs are written
 to ``RUN_DIR/.tmp-<stage>/`` and renamed into place with the manifest, so an interrupted stage
 never looks complete.
+
+A manifest carries ``digest``, the sha256 of everything else in it (metrics included): a manifest
+edited by hand (a forged ``max_force_N``) no longer matches, so its stage is not current and
+reruns; its metrics never reach summary.json.  (A digest, not a signature: it catches edits and
+damage, not someone who recomputes it.)  A task's state is read from the manifests every time:
+a failed insertion that is up to date is skipped and still reported failed (exit 1).
 """
 
 from __future__ import annotations
@@ -53,9 +59,26 @@ def digest(obj: Any) -> str:
 
 def read_manifest(folder: Path) -> dict | None:
     try:
-        return json.loads((folder / MANIFEST).read_text())
-    except (OSError, ValueError):
+        m = json.loads((folder / MANIFEST).read_text())
+    except (OSError, ValueError, RecursionError):
         return None
+    return m if isinstance(m, dict) else None
+
+
+def manifest_digest(manifest: dict) -> str:
+    """sha256 of a manifest without its own ``digest`` field."""
+    return digest({k: v for k, v in manifest.items() if k != "digest"})
+
+
+def failure_reason(name: str, metrics: dict) -> str:
+    """Why a stage's task failed, from its metrics (the same words every time it is asked)."""
+    reflex = metrics.get("reflex")
+    if reflex:
+        return f"{name}: stopped by {reflex}"
+    depth = metrics.get("insertion_depth_mm")
+    if isinstance(depth, (int, float)) and not isinstance(depth, bool):
+        return f"{name}: not seated (insertion depth {depth:.2f} mm)"
+    return f"{name}: success is false"
 
 
 @dataclass
@@ -72,6 +95,7 @@ class RunResult:
     success: bool
     task_failed: bool = False
     run_dir: Path | None = None
+    failure: str = ""  # why the task failed (failure_reason), "" if it did not
 
 
 class Runner:
@@ -136,11 +160,14 @@ class Runner:
             key = self.key(name)
         except StageNotImplemented:
             return False
-        if m.get("key") != key:
+        if m.get("key") != key or m.get("digest") != manifest_digest(m):
             return False
         if hash_outputs(self.stage_dir(name)) != m.get("outputs"):
             return False
-        for inp, d in m.get("input_outputs", {}).items():
+        input_outputs = m.get("input_outputs", {})
+        if not isinstance(input_outputs, dict):
+            return False
+        for inp, d in input_outputs.items():
             im = read_manifest(self.stage_dir(inp))
             if im is None or digest(im.get("outputs")) != d:
                 return False
@@ -197,27 +224,33 @@ class Runner:
                 self._backend = None
 
     def _clean_stale(self) -> None:
-        for p in self.run_dir.glob(".tmp-*"):
-            shutil.rmtree(p, ignore_errors=True)
-        for p in self.run_dir.glob(".old-*"):
-            shutil.rmtree(p, ignore_errors=True)
+        """Remove what a killed run of ours left: only ``.tmp-<stage>``/``.old-<stage>`` of this
+        graph's stages (never other dot-entries a user keeps in the folder)."""
+        for s in self.stages:
+            for p in (self.run_dir / f".tmp-{s.name}", self.run_dir / f".old-{s.name}"):
+                if p.is_dir() and not p.is_symlink():
+                    shutil.rmtree(p, ignore_errors=True)
+        (self.run_dir / ".summary.json.tmp").unlink(missing_ok=True)
 
     def run(self, targets: tuple[str, ...], *, force: bool = False, from_stage: str | None = None,
             only: str | None = None) -> RunResult:
+        # Plan first: a plan that cannot run (--only without its inputs) writes nothing.
+        plan = self.plan(targets, force=force, from_stage=from_stage, only=only)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._clean_stale()
-        plan = self.plan(targets, force=force, from_stage=from_stage, only=only)
         outcomes: list[StageOutcome] = []
-        task_failed = False
+        failure = ""
         try:
-            task_failed = self._run_plan(plan, outcomes)
+            failure = self._run_plan(plan, outcomes)
         finally:
             self._write_summary()
-        return RunResult(outcomes, success=not task_failed, task_failed=task_failed,
-                         run_dir=self.run_dir)
+        return RunResult(outcomes, success=not failure, task_failed=bool(failure),
+                         run_dir=self.run_dir, failure=failure)
 
-    def _run_plan(self, plan: list[tuple[str, bool]], outcomes: list[StageOutcome]) -> bool:
-        task_failed = False
+    def _run_plan(self, plan: list[tuple[str, bool]], outcomes: list[StageOutcome]) -> str:
+        """Run the plan; returns why the task failed ("" if it did not), whether the failing
+        stage ran now or was up to date."""
+        failure = ""
         n = len(plan)
         for i, (name, forced) in enumerate(plan, 1):
             head = f"[{i}/{n}] {name:<12}"
@@ -227,14 +260,16 @@ class Runner:
                 self.events({"event": "skip", "stage": name, "key": self.key(name),
                              "outputs": m.get("outputs", {}), "metrics": {}, "error": ""})
                 self._say(f"{head} up to date (key {self.key(name)[:12]})")
+                if outcomes[-1].metrics.get("success") is False and not failure:
+                    failure = failure_reason(name, outcomes[-1].metrics)
                 continue
             self._say(f"{head} running")
             outcome = self._run_stage(name)
             outcomes.append(outcome)
             self._say(f"{head} done in {outcome.duration_s:.1f} s  {_short_metrics(outcome.metrics)}")
-            if outcome.metrics.get("success") is False:
-                task_failed = True
-        return task_failed
+            if outcome.metrics.get("success") is False and not failure:
+                failure = failure_reason(name, outcome.metrics)
+        return failure
 
     def _run_stage(self, name: str) -> StageOutcome:
         s = self._spec(name)
@@ -269,6 +304,7 @@ class Runner:
             "duration_s": round(duration, 3),
             "metrics": metrics,
         }
+        manifest["digest"] = manifest_digest(manifest)
         (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         final = self.stage_dir(name)
         old = self.run_dir / f".old-{name}"
@@ -284,7 +320,8 @@ class Runner:
         stages = {}
         for s in self.stages:
             if self.is_current(s.name):
-                stages[s.name] = (read_manifest(self.stage_dir(s.name)) or {}).get("metrics", {})
+                metrics = (read_manifest(self.stage_dir(s.name)) or {}).get("metrics", {})
+                stages[s.name] = metrics if isinstance(metrics, dict) else {}
         complete = len(stages) == len(self.stages)
         insert_ok = stages.get("insert", {}).get("success") is True
         summary = {"backend": self.config.backend.kind, "stages": stages,
