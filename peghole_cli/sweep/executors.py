@@ -1,0 +1,141 @@
+"""Where trials run: local worker processes (the default) or Ray tasks.
+
+Both take picklable tasks and a module-level function and yield ``(task, result)`` as each
+finishes, in completion order.  Neither schedules anything itself: the process pool hands tasks
+to idle workers, Ray places tasks on the cluster's free CPUs.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+
+from peghole_cli.errors import UserError
+
+Task = dict
+Failed = Callable[[Task, str], dict]
+
+# A worker that dies (segfault, out of memory) breaks the whole process pool: the tasks that
+# were in flight are run once more in a fresh pool; a task in flight at two breakages is the
+# one that kills its worker and is recorded as a crash.
+MAX_BREAKS = 2
+
+
+def _worker_init() -> None:
+    # Ctrl-C goes to the whole process group; the driver decides, the workers must not die
+    # half-way through writing a stage.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+
+class LocalExecutor:
+    name = "local"
+
+    def __init__(self, workers: int):
+        self.workers = workers
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return None
+
+    def run(self, fn: Callable[[Task], dict], tasks: list[Task], failed: Failed) -> Iterator[tuple[Task, dict]]:
+        todo = list(tasks)
+        breaks: dict[int, int] = {}
+        while todo:
+            pool = ProcessPoolExecutor(max_workers=min(self.workers, len(todo)),
+                                       mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_worker_init)
+            pending = {pool.submit(fn, t): t for t in todo}
+            todo = []
+            try:
+                while pending:
+                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        task = pending.pop(fut)
+                        try:
+                            yield task, fut.result()
+                        except BrokenProcessPool:
+                            n = breaks[id(task)] = breaks.get(id(task), 0) + 1
+                            if n >= MAX_BREAKS:
+                                yield task, failed(task, "the worker process died while running this trial")
+                            else:
+                                todo.append(task)
+                        except Exception as exc:  # the function itself never raises; pickling might
+                            yield task, failed(task, f"{type(exc).__name__}: {exc}")
+            finally:
+                _shutdown(pool)
+
+
+def _shutdown(pool: ProcessPoolExecutor) -> None:
+    procs = list(getattr(pool, "_processes", {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:  # an interrupted sweep leaves no worker writing into its run dirs
+        if p.is_alive():
+            p.terminate()
+    for p in procs:
+        p.join(timeout=10)
+
+
+class RayExecutor:
+    """One Ray task per trial; ``max_retries`` reruns a task whose worker or node was lost."""
+
+    name = "ray"
+
+    def __init__(self, workers: int, address: str | None, max_retries: int = 2):
+        try:
+            import ray
+        except ImportError:
+            raise UserError("--executor ray needs Ray: pip install 'peghole[ray]'") from None
+        self.ray = ray
+        self.workers = workers
+        self.address = address
+        self.max_retries = max_retries
+        self._started = False
+
+    def __enter__(self):
+        ray = self.ray
+        env = {k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM") if k in os.environ}
+        try:
+            if self.address:
+                ray.init(address=self.address, runtime_env={"env_vars": env} if env else None,
+                         log_to_driver=False)
+            elif not ray.is_initialized():
+                ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
+                         object_store_memory=100 * 1024 * 1024)
+                self._started = True
+        except ConnectionError as exc:
+            raise UserError(f"--address {self.address}: cannot join the Ray cluster ({exc})") from None
+        return self
+
+    def __exit__(self, *exc):
+        if self._started:
+            self.ray.shutdown()
+
+    def run(self, fn: Callable[[Task], dict], tasks: list[Task], failed: Failed) -> Iterator[tuple[Task, dict]]:
+        ray = self.ray
+        remote = ray.remote(num_cpus=1, max_retries=self.max_retries)(fn)
+        pending = {remote.remote(t): t for t in tasks}
+        try:
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    task = pending.pop(ref)
+                    try:
+                        yield task, ray.get(ref)
+                    except ray.exceptions.RayError as exc:
+                        msg = str(exc).strip().splitlines()
+                        yield task, failed(task, f"{type(exc).__name__}: {msg[0] if msg else ''}")
+        finally:
+            for ref in pending:  # interrupted: stop what is still queued or running
+                ray.cancel(ref, force=True)
+
+
+def make_executor(kind: str, workers: int, address: str | None):
+    return RayExecutor(workers, address) if kind == "ray" else LocalExecutor(workers)
