@@ -25,6 +25,17 @@ from .robot import MujocoRobot
 from .world import PEG, TARGET_AWAY_M, TARGET_BODY, build_model, quat
 
 
+def _warnings_to_stderr_only() -> None:
+    """MuJoCo appends every warning to MUJOCO_LOG.TXT in the current directory as well as
+    printing it, whatever --run-dir says; keep the printed copy (the run's log) only."""
+    log = mujoco.MjLogConfig.get()
+    log.logto_file = False
+    log.set()
+
+
+_warnings_to_stderr_only()  # before any model is loaded or stepped
+
+
 def peg_contact_wrench(m: mujoco.MjModel, d: mujoco.MjData, peg_geom: int,
                        p_tip_base: np.ndarray) -> np.ndarray:
     """Sum of the contact forces the environment exerts on the peg, as [f; mu] at the tip (base)."""

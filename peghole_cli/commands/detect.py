@@ -34,11 +34,19 @@ def detect_cmd(images, model, threshold, as_json, out_dir, config_path, override
     thr = dc.score_threshold if threshold is None else threshold
     if not 0.0 < thr < 1.0:
         raise InputError(f"--threshold must lie in (0, 1), got {thr}")
-    grays = [(p, read_image(p)) for p in images]  # every input checked before any work
+    if out_dir is not None:
+        _check_out_dir(out_dir)
+    lim = cfg.limits
+    # Every input checked before any work; sizes from the headers before any pixel is decoded.
+    grays = [(p, read_image(p, lim.image_max_pixels, lim.image_max_side_px,
+                            lim.image_max_file_bytes)) for p in images]
     det = HoleDetector(model or dc.model, score_threshold=thr, nms_iou=dc.nms_iou,
                        threads=dc.threads)
     if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
+        try:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"--out {out_dir}: cannot be created ({exc.strerror})") from None
     result = []
     for path, gray in grays:
         dets = det.detect(gray)
@@ -63,3 +71,22 @@ def detect_cmd(images, model, threshold, as_json, out_dir, config_path, override
             cs = f"{c[0]:9.3f} {c[1]:9.3f} {d['centroid_sigma_px']:6.3f}" if c else f"{'-':>9} {'-':>9} {'-':>6}"
             click.echo(f"  {k:>2} {d['score']:6.3f}  {b[0]:7.1f} {b[1]:7.1f} {b[2]:7.1f} {b[3]:7.1f}  {cs}")
     return 0
+
+
+def _check_out_dir(out_dir: Path) -> None:
+    """--out is a folder, or can be made one (checked before any image is read)."""
+    import os
+
+    from peghole_cli.errors import InputError
+
+    if out_dir.exists() or out_dir.is_symlink():
+        if not out_dir.is_dir():
+            raise InputError(f"--out {out_dir}: exists and is not a folder")
+        if not os.access(out_dir, os.W_OK | os.X_OK):
+            raise InputError(f"--out {out_dir}: not writable")
+        return
+    anc = out_dir.absolute().parent
+    while not anc.exists() and anc != anc.parent:
+        anc = anc.parent
+    if not anc.is_dir() or not os.access(anc, os.W_OK | os.X_OK):
+        raise InputError(f"--out {out_dir}: cannot be created under {anc}")

@@ -372,15 +372,71 @@ def check_gray(img: np.ndarray, name: str) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-def read_image(path: Path) -> np.ndarray:
-    """Read an image file as uint8 grey, or raise `InputError` naming the file."""
+def image_header_size(path: Path) -> tuple[int, int]:
+    """(width, height) from an image file's header, without decoding its pixels.
+
+    Pillow's ``Image.open`` is lazy: it parses the header (PNG IHDR, JPEG SOF, TIFF IFD, ...)
+    and stops.  OpenCV has no such call: ``cv2.imdecode`` allocates the whole image first.
+    """
+    import warnings
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                return int(im.width), int(im.height)
+    except Image.DecompressionBombError as exc:
+        raise InputError(f"{path}: {_clip(exc)} (its header declares far more pixels than "
+                         "limits.image_max_pixels)") from None
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError, EOFError) as exc:
+        # Pillow raises SyntaxError for some malformed headers.
+        raise InputError(f"{path}: not an image whose size can be read from its header "
+                         f"(PNG, JPEG, TIFF, BMP, PGM, WebP): {_clip(exc)}") from None
+
+
+def _clip(exc: BaseException, limit: int = 120) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def read_image(path: Path, max_pixels: int | None = None, max_side_px: int | None = None,
+               max_file_bytes: int | None = None) -> np.ndarray:
+    """Read an image file as uint8 grey, or raise `InputError` naming the file.
+
+    The limits (defaults: the config's ``limits`` section) are checked on the file size and on
+    the dimensions in the header before anything is decoded: a 400 KB PNG can declare 20000 x
+    20000 pixels.
+    """
+    from peghole_cli.config import LimitsConfig
+
+    d = LimitsConfig()
+    max_pixels = d.image_max_pixels if max_pixels is None else max_pixels
+    max_side_px = d.image_max_side_px if max_side_px is None else max_side_px
+    max_file_bytes = d.image_max_file_bytes if max_file_bytes is None else max_file_bytes
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: no such file")
+        raise InputError(f"{path}: no such file" if not path.exists() else
+                         f"{path}: not a regular file")
+    size = path.stat().st_size
+    if size > max_file_bytes:
+        raise InputError(f"{path}: {size} bytes, more than the limit of {max_file_bytes} "
+                         "(limits.image_max_file_bytes)")
+    w, h = image_header_size(path)
+    if max(w, h) > max_side_px:
+        raise InputError(f"{path}: {w} x {h} px, a side longer than {max_side_px} px "
+                         "(limits.image_max_side_px)")
+    if w * h > max_pixels:
+        raise InputError(f"{path}: {w} x {h} px = {w * h / 1e6:.1f} Mpx, more than "
+                         f"{max_pixels / 1e6:.1f} Mpx (limits.image_max_pixels)")
     data = np.fromfile(str(path), dtype=np.uint8)
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None:
         raise InputError(f"{path}: not an image (OpenCV cannot decode it)")
+    if img.shape[0] * (img.shape[1] if img.ndim > 1 else 1) > max_pixels:
+        # A header that lied (a multi-frame file, say): still bounded by what was decoded.
+        raise InputError(f"{path}: decodes to {img.shape}, more than the image limits")
     if img.dtype == np.uint16:
         raise InputError(f"{path}: 16-bit image; the detector takes 8-bit (Y8) IR images")
     return check_gray(img, str(path))

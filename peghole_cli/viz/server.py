@@ -27,6 +27,8 @@ import time
 from pathlib import Path
 
 HOST = "127.0.0.1"
+LOCAL_HOSTS = r"(127\.0\.0\.1|localhost|\[::1\])"
+"""Host header values served (tornado matches them without the port)."""
 RECORD = 57
 """Bytes of one live record: b"q" + 7 float64."""
 
@@ -81,6 +83,7 @@ def serve(args: argparse.Namespace) -> None:
         WebSocketHandler,
         ZMQWebSocketBridge,
     )
+    from tornado.routing import AnyMatches, HostMatches, Rule
 
     from peghole_cli.viz.commands import pack_set_transform
 
@@ -92,18 +95,31 @@ def serve(args: argparse.Namespace) -> None:
             self.set_header("Cache-Control", "no-store")
             self.write(page)
 
+    class ForeignHostHandler(tornado.web.RequestHandler):
+        def prepare(self):
+            self.set_status(403)
+            self.finish("peghole viz answers only Host: 127.0.0.1 or localhost\n")
+
     class LocalApplication(tornado.web.Application):
         def listen(self, port, address=None, **kwargs):  # noqa: ARG002 - never all interfaces
             return super().listen(port, address=HOST, **kwargs)
 
     class LocalBridge(ZMQWebSocketBridge):
         def make_app(self):  # meshcat's routes, our page first
-            return LocalApplication([
+            routes = [
                 (r"/static/", PageHandler),
                 (r"/static/index.html", PageHandler),
                 (r"/static/(.*)", StaticFileHandlerNoCache,
                  {"path": VIEWER_ROOT, "default_filename": VIEWER_HTML}),
                 (r"/", WebSocketHandler, {"bridge": self}),
+            ]
+            # Binding to 127.0.0.1 is not enough against DNS rebinding: a page from
+            # evil.example whose name is re-pointed at 127.0.0.1 reaches us with
+            # "Host: evil.example". Only our own names are served (tornado matches the Host
+            # header without its port); the websocket's default same-origin check then holds.
+            return LocalApplication([
+                Rule(HostMatches(LOCAL_HOSTS), routes),
+                Rule(AnyMatches(), [(r".*", ForeignHostHandler)]),
             ])
 
         def show_q(self, q):
