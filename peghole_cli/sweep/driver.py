@@ -7,6 +7,8 @@ import sys
 import time
 from collections import defaultdict
 
+from peghole_cli.errors import UserError
+from peghole_cli.pipeline.graph import STAGE_NAMES
 from peghole_cli.sweep import report
 from peghole_cli.sweep.executors import make_executor
 from peghole_cli.sweep.spec import SweepSpec, TrialPlan, plan_trials
@@ -73,11 +75,28 @@ def _say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def preflight(spec: SweepSpec, plans: list[TrialPlan]) -> None:
+    """What `peghole run` checks before it writes anything, for every trial, before any runs:
+    the scene, backend, model file and each trial's run folder; and the sweep folder itself."""
+    from peghole_cli.pipeline.preflight import check_run
+
+    out = spec.out
+    if out.exists():
+        if not out.is_dir():
+            raise UserError(f"--out {out}: exists and is not a folder")
+        if any(out.iterdir()) and not (out / "sweep.json").is_file():
+            raise UserError(f"--out {out}: not a sweep folder (it holds other files and no "
+                            f"sweep.json); give a new or empty folder")
+    for p in plans:
+        check_run(p.config, p.run_dir, spec.targets, stage_names=STAGE_NAMES)
+
+
 def run_sweep(spec: SweepSpec, stream=None) -> dict:
     """Run (or resume) a sweep; returns its summary.  Raises `UserError` before any trial
     starts when the sweep is malformed."""
     stream = stream or sys.stdout
     _, plans = plan_trials(spec)
+    preflight(spec, plans)
     spec.out.mkdir(parents=True, exist_ok=True)
     (spec.out / "sweep.json").write_text(json.dumps({
         "config": str(spec.config_path) if spec.config_path else None, "trials": spec.trials,

@@ -170,9 +170,14 @@ def run_trial(task: dict) -> dict:
     from peghole_cli.config import Config
     from peghole_cli.pipeline.runner import read_manifest
 
+    from peghole_cli.pipeline.preflight import claim_run_dir
+
     t0 = time.perf_counter()
     run_dir = Path(task["run_dir"])
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        claim_run_dir(run_dir)  # checked by the driver's preflight before any trial started
+    except Exception as exc:  # noqa: BLE001
+        return crash_row(task, f"run dir: {exc}")
     targets = tuple(task["targets"])
     shared = False
     if task.get("shared_dir"):
@@ -217,6 +222,10 @@ def run_trial(task: dict) -> dict:
         "wall_s": {s: round(float((read_manifest(run_dir / s) or {}).get("duration_s", 0.0)), 3)
                    for s in targets},
         "ran": {s: o["action"] for s, o in outcomes.items()},
+        # What each stage produced (sha256 of its manifest's output hashes): equal digests are
+        # bit-identical results, whichever executor or host ran the trial.
+        "output_digests": {s: digest(m.get("outputs"))[:16] for s in targets
+                           if (m := read_manifest(run_dir / s)) is not None},
         "wall_trial_s": round(time.perf_counter() - t0, 3),
         "host": os.uname().nodename, "pid": os.getpid(),
     }
@@ -230,10 +239,17 @@ def run_shared_calibration(task: dict) -> dict:
     """Calibrate once into ``task['run_dir']`` (DIR/_shared/calibrate-<key>) for its group."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    from peghole_cli.pipeline.preflight import check_run_dir, claim_run_dir
+
     run_dir = Path(task["run_dir"])
-    run_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     error = ""
+    try:
+        check_run_dir(run_dir, ("calibrate",))
+        claim_run_dir(run_dir)
+    except Exception as exc:  # noqa: BLE001 - then its trials calibrate themselves
+        return {"key": task["calibrate_key"], "ok": False, "error": str(exc), "wall_s": 0.0,
+                "run_dir": str(run_dir)}
     with _captured(run_dir / LOG):
         try:
             _execute(task, run_dir, ("calibrate",))
