@@ -24,6 +24,7 @@ _COMMANDS: dict[str, tuple[str, str, str]] = {
     "detect": ("peghole_cli.commands.detect", "detect_cmd", "Run the hole detector on your own images."),
     "backends": ("peghole_cli.commands.info", "backends_cmd", "List the backends and whether their dependencies are installed."),
     "config": ("peghole_cli.commands.info", "config_group", "Show the resolved config or its JSON schema."),
+    "sweep": ("peghole_cli.commands.sweep", "sweep_cmd", "Monte-Carlo trials over placements and varied config keys (local processes or Ray)."),
 }
 
 
