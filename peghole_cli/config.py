@@ -106,6 +106,7 @@ class PybulletBackendConfig(Section):
     )
     reflex_contact_force_N: float = Field(150.0, gt=0.0, le=1000.0, description="Cartesian reflex: abort a motion when the true contact force on the peg exceeds this [N] (a safety limit: it cannot be switched off).")
     perturbation: Perturbation = Field(default_factory=Perturbation, description="Plant/model mismatch.")
+    renderer: Literal["auto", "egl", "tiny"] = Field("auto", description="Camera renderer: 'egl' pybullet's EGL renderer plugin (OpenGL offscreen; an error if it does not load), 'tiny' TinyRenderer (CPU, ~10x slower), 'auto' EGL where it loads, else TinyRenderer with a note.")
 
 
 class LibfrankaStubConfig(Section):
@@ -119,7 +120,7 @@ class LibfrankaStubConfig(Section):
     camera_file: str | None = Field(None, max_length=4096, description="RealSense recording to play back (camera: realsense_file).")
     camera_fps: Literal[6, 15, 30, 60, 90] = Field(30, description="IR stream rate of the D435 [Hz].")
     realtime: Literal["enforce", "ignore"] = Field("enforce", description="libfranka's RealtimeConfig: 'enforce' refuses to control without a real-time kernel (use on the robot's PC); 'ignore' for the emulator.")
-    limit_rate: bool = Field(False, description="libfranka's rate limiter on the commands. Off by default: peghole's controllers already limit to the 0.9.2 limits, and every command is checked against the robot's dq_d/ddq_d before it is sent.")
+    limit_rate: bool = Field(True, description="libfranka's rate limiter on the commands (0.9.2's default). It keeps the command consistent with the robot's dq_d/ddq_d when the client missed a period and the robot extrapolated (a jerk-limited controller alone then trips joint_motion_generator_acceleration_discontinuity). Off: every command is checked against the robot's dq_d/ddq_d before it is sent.")
     cutoff_frequency_Hz: float = Field(1000.0, ge=10.0, le=1000.0, description="libfranka's low-pass cutoff on the commands; 1000 Hz (kMaxCutoffFrequency) switches it off. 0.9.2's default of 100 Hz lags the commanded velocity by ~1.6 ms.")
     joint_impedance_Nm_per_rad: Vec7 = Field((3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0), description="Stiffness of the robot's internal joint impedance controller (setJointImpedance) [N m/rad].")
     lower_torque_thresholds_Nm: Vec7 = Field((20.0,) * 7, description="setCollisionBehavior: contact torque thresholds per joint [N m].")
