@@ -20,6 +20,14 @@ def _verb(name: str, help_: str):
                        "run, and write nothing.")
     def command(config_path, overrides, run_dir, force, from_stage, only, live, dry_run):
         from peghole_cli.errors import UserError
+
+        for opt, value in (("--from", from_stage), ("--only", only)):
+            if value is not None and value not in STAGE_NAMES:
+                raise UserError(f"{opt} {value}: unknown stage; stages: {', '.join(STAGE_NAMES)}")
+        if only is not None and only not in VERBS[name]:
+            raise UserError(f"--only {only}: not a stage of `peghole {name}` "
+                            f"({', '.join(VERBS[name])})")
+        path, cfg = load(config_path, overrides)  # before the heavy imports: a bad config is quick
         from peghole_cli.pipeline.preflight import check_run, claim_run_dir
         from peghole_cli.pipeline.runner import Runner
         from peghole_cli.pipeline.session import (
@@ -30,13 +38,6 @@ def _verb(name: str, help_: str):
             resume_command,
         )
 
-        for opt, value in (("--from", from_stage), ("--only", only)):
-            if value is not None and value not in STAGE_NAMES:
-                raise UserError(f"{opt} {value}: unknown stage; stages: {', '.join(STAGE_NAMES)}")
-        if only is not None and only not in VERBS[name]:
-            raise UserError(f"--only {only}: not a stage of `peghole {name}` "
-                            f"({', '.join(VERBS[name])})")
-        path, cfg = load(config_path, overrides)
         inv = Invocation(verb=name, targets=VERBS[name], config=cfg, config_path=path,
                          run_dir=run_dir or default_run_dir(path), overrides=tuple(overrides),
                          force=force, from_stage=from_stage, only=only, live=live)

@@ -1,0 +1,236 @@
+"""A failed task stays failed, a forged manifest is not trusted, peghole deletes only what it
+made, SIGTERM stops cleanly, the viewer answers only local Host names, MuJoCo leaves no log in
+the working directory."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from peghole_cli.config import load_config
+from peghole_cli.errors import BackendUnavailable
+from peghole_cli.pipeline import preflight
+from peghole_cli.pipeline.context import Progress
+from peghole_cli.pipeline.graph import STAGES, StageSpec
+from peghole_cli.pipeline.runner import (
+    MANIFEST,
+    Runner,
+    digest,
+    hash_outputs,
+    manifest_digest,
+    read_manifest,
+)
+from tests.fake_stages import first, second
+
+REPO = Path(__file__).resolve().parents[1]
+FAKE = (
+    StageSpec("detect", (), ("detect",), False, module="tests.fake_stages.first"),
+    StageSpec("reconstruct", ("detect",), ("reconstruct",), False, module="tests.fake_stages.second"),
+)
+BOTH = ("detect", "reconstruct")
+
+
+def peghole(*args: str, cwd: Path = REPO, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "peghole_cli.cli", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def fake_runner(run_dir: Path, *overrides: str) -> Runner:
+    return Runner(load_config(None, list(overrides)), run_dir, stages=FAKE,
+                  progress=Progress(quiet=True))
+
+
+# ---------------------------------------------------------------------------- task state
+
+
+def test_a_failed_task_is_reported_failed_when_its_stages_are_skipped(tmp_path):
+    run = tmp_path / "run"
+    r1 = fake_runner(run, "detect.score_threshold=0.95").run(BOTH)
+    assert r1.task_failed and r1.failure == "reconstruct: success is false"
+    first.RUNS.clear(), second.RUNS.clear()
+    r2 = fake_runner(run, "detect.score_threshold=0.95").run(BOTH)
+    assert [o.action for o in r2.outcomes] == ["skipped", "skipped"]
+    assert r2.task_failed and r2.failure == r1.failure
+    assert json.loads((run / "summary.json").read_text())["stages"]["reconstruct"]["success"] is False
+
+
+def test_a_forged_manifest_reruns_its_stage(tmp_path):
+    run = tmp_path / "run"
+    fake_runner(run).run(BOTH)
+    m = read_manifest(run / "reconstruct")
+    m["metrics"]["double"] = 1234.0  # as someone editing manifest.json by hand
+    (run / "reconstruct" / MANIFEST).write_text(json.dumps(m))
+    second.RUNS.clear()
+    r = fake_runner(run).run(BOTH)
+    assert [o.action for o in r.outcomes] == ["skipped", "ran"]
+    assert second.RUNS == ["second"]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["stages"]["reconstruct"]["double"] == pytest.approx(1.0)
+
+
+def test_a_manifest_without_digest_is_not_current(tmp_path):
+    run = tmp_path / "run"
+    fake_runner(run).run(BOTH)
+    m = read_manifest(run / "detect")
+    del m["digest"]
+    (run / "detect" / MANIFEST).write_text(json.dumps(m))
+    assert not fake_runner(run).is_current("detect")
+
+
+def _forge_complete_run(run_dir: Path, config, insert_metrics: dict) -> None:
+    """A run folder whose every stage is current for ``config`` (real stage keys), with one
+    small output file each, as a finished run leaves it."""
+    runner = Runner(config, run_dir)
+    (run_dir / preflight.MARKER).parent.mkdir(parents=True, exist_ok=True)
+    (run_dir / preflight.MARKER).write_text("")
+    for s in STAGES:
+        d = run_dir / s.name
+        d.mkdir()
+        (d / "out.json").write_text(json.dumps({"stage": s.name}))
+        metrics = insert_metrics if s.name == "insert" else {"n": 1}
+        m = {"stage": s.name, "key": runner.key(s.name),
+             "inputs": {i: runner.key(i) for i in s.inputs},
+             "input_outputs": {i: digest(read_manifest(run_dir / i)["outputs"]) for i in s.inputs},
+             "outputs": hash_outputs(d), "duration_s": 0.1, "metrics": metrics}
+        m["digest"] = manifest_digest(m)
+        (d / MANIFEST).write_text(json.dumps(m))
+
+
+def test_cli_exit_code_is_the_tasks_state_every_time(tmp_path):
+    """`peghole run` over a finished, failed run: every stage is skipped and it still exits 1
+    with the same reason, twice; the summary says so too."""
+    run = tmp_path / "run"
+    cfg = load_config(REPO / "configs" / "default.yaml")
+    _forge_complete_run(run, cfg, {"success": False, "reflex": "workspace: tip 10.2 mm off the axis",
+                                   "insertion_depth_mm": 3.0})
+    outs = []
+    for _ in range(2):
+        r = peghole("run", "-c", "configs/default.yaml", "--run-dir", str(run))
+        assert r.returncode == 1, r.stderr[-2000:]
+        assert "result: the task FAILED" in r.stdout
+        assert r.stdout.count("skipped") == 7
+        outs.append([ln for ln in r.stderr.splitlines() if ln.startswith("failed:")])
+    assert outs[0] == outs[1] == ["failed: insert: stopped by workspace: tip 10.2 mm off the axis"]
+    assert json.loads((run / "summary.json").read_text())["success"] is False
+
+
+# ---------------------------------------------------------------------------- what peghole deletes
+
+
+def test_only_its_own_leftovers_are_cleaned(tmp_path):
+    run = tmp_path / "run"
+    (run / ".tmp-detect").mkdir(parents=True)  # a killed run of ours
+    (run / ".old-reconstruct").mkdir()
+    (run / ".tmp-mine").mkdir()  # not a stage's name: not ours
+    (run / ".old-notes.txt").write_text("keep")
+    fake_runner(run).run(BOTH)
+    assert not (run / ".tmp-detect").exists() and not (run / ".old-reconstruct").exists()
+    assert (run / ".tmp-mine").is_dir() and (run / ".old-notes.txt").read_text() == "keep"
+
+
+def test_run_folder_ownership(tmp_path):
+    names = tuple(s.name for s in STAGES)
+    preflight.check_run_dir(tmp_path / "new" / "deeper", names)  # can be made
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    preflight.check_run_dir(empty, names)
+    preflight.claim_run_dir(empty)
+    assert (empty / preflight.MARKER).is_file()
+    (empty / "anything").write_text("x")
+    preflight.check_run_dir(empty, names)  # marked: ours
+    legacy = tmp_path / "legacy"  # a run folder of a peghole from before the marker
+    (legacy / "calibrate").mkdir(parents=True)
+    (legacy / "calibrate" / MANIFEST).write_text(json.dumps({"stage": "calibrate"}))
+    (legacy / "config.yaml").write_text("{}")
+    preflight.check_run_dir(legacy, names)
+    foreign = tmp_path / "foreign"
+    (foreign / "calibrate").mkdir(parents=True)
+    (foreign / "calibrate" / MANIFEST).write_text(json.dumps({"stage": "something else"}))
+    with pytest.raises(Exception, match="not a peghole run folder"):
+        preflight.check_run_dir(foreign, names)
+
+
+def test_a_missing_driver_is_found_before_anything_runs(monkeypatch):
+    cfg = load_config(None, ["backend.kind=libfranka_stub"])
+    choice = cfg.backend.driver
+    monkeypatch.setitem(preflight._DRIVER_MODULES, choice, ("peghole_no_such_module_x", "panda"))
+    with pytest.raises(BackendUnavailable, match=r"peghole_no_such_module_x.*pip install 'peghole\[panda\]'"):
+        preflight.check_backend(cfg)
+
+
+# ---------------------------------------------------------------------------- SIGTERM
+
+
+def test_sigterm_stops_cleanly_like_ctrl_c(tmp_path):
+    run = tmp_path / "run"
+    env = dict(os.environ, MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl")
+    proc = subprocess.Popen([sys.executable, "-m", "peghole_cli.cli", "run", "--run-dir", str(run),
+                             "--set", "calibrate.n_views=8", "--set", "calibrate.min_views=6"],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    assert proc.stderr is not None
+    lines = []
+    deadline = time.monotonic() + 180
+    for line in proc.stderr:  # wait until the first stage is under way
+        lines.append(line)
+        if "calibrate" in line and "running" in line or time.monotonic() > deadline:
+            break
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    err = "".join(lines) + err
+    assert proc.returncode == 143, err[-3000:]
+    assert "Traceback" not in err
+    assert "terminated (SIGTERM)" in err and "resume with: peghole run" in err
+    assert not list(run.glob(".tmp-*")), "the interrupted stage's temporary folder is removed"
+    assert not (run / "calibrate" / MANIFEST).exists()
+    assert not (run / "recording.mcap.partial").exists()  # finalised as on Ctrl-C
+
+
+# ---------------------------------------------------------------------------- viewer, MuJoCo
+
+
+def test_viewer_answers_only_local_host_names():
+    pytest.importorskip("meshcat")
+    from peghole_cli.viz.server import MeshcatServer
+
+    with MeshcatServer() as server:
+        url = server.web_url.rstrip("/") + "/"
+        port = url.split(":")[2].split("/")[0]
+
+        def get(host: str) -> int:
+            req = urllib.request.Request(url, headers={"Host": host})
+            try:
+                with urllib.request.urlopen(req, timeout=10) as resp:
+                    return resp.status
+            except urllib.error.HTTPError as exc:
+                return exc.code
+
+        assert get(f"127.0.0.1:{port}") == 200
+        assert get(f"localhost:{port}") == 200
+        assert get(f"evil.example:{port}") == 403  # DNS rebinding
+        assert get("evil.example") == 403
+
+
+def test_mujoco_writes_no_log_into_the_working_directory(tmp_path):
+    pytest.importorskip("mujoco")
+    code = ("import backends.mujoco.backend, mujoco\n"
+            "m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><freejoint/>"
+            "<geom size=\"1\"/></body></worldbody></mujoco>')\n"
+            "d = mujoco.MjData(m); d.qpos[:] = float('nan'); mujoco.mj_step(m, d)\n"
+            "assert d.warning[mujoco.mjtWarning.mjWARN_BADQPOS].number == 1\n")
+    env = dict(os.environ, MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl", PYTHONPATH=str(REPO))
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "QPOS" in r.stdout + r.stderr  # the warning is still printed
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
