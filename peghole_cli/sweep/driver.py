@@ -12,7 +12,13 @@ from peghole_cli.pipeline.graph import STAGE_NAMES
 from peghole_cli.sweep import report
 from peghole_cli.sweep.executors import make_executor
 from peghole_cli.sweep.spec import SweepSpec, TrialPlan, plan_trials
-from peghole_cli.sweep.trial import RESULT, crash_row, run_shared_calibration, run_trial, stage_verified
+from peghole_cli.sweep.trial import (
+    RESULT,
+    crash_row,
+    run_shared_calibration,
+    run_trial,
+    stage_verified,
+)
 
 SHARED = "_shared"
 

@@ -168,9 +168,8 @@ def run_trial(task: dict) -> dict:
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     from peghole_cli.config import Config
-    from peghole_cli.pipeline.runner import read_manifest
-
     from peghole_cli.pipeline.preflight import claim_run_dir
+    from peghole_cli.pipeline.runner import digest, read_manifest
 
     t0 = time.perf_counter()
     run_dir = Path(task["run_dir"])
