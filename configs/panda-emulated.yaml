@@ -16,6 +16,11 @@ backend:
   lower_force_thresholds_N: [20, 20, 20, 25, 25, 25]
   upper_force_thresholds_N: [40, 40, 40, 50, 50, 50]
   auto_recover: false
+recording:
+  # The recorder encodes a block of 1000 periods inside the 1 kHz callback (measured 45 ms, plus
+  # 20-30 ms when an MCAP chunk is compressed): on a robot that is 45+ lost packets in a row and
+  # a communication_constraints_violation reflex once a second. Off until it writes off the loop.
+  enabled: false
 scene:
   seed: 7
 camera:

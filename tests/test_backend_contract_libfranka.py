@@ -51,14 +51,18 @@ class TestLibfrankaEmulated(BackendContract):
 
     def test_time_advances_exactly_1ms_per_period(self, backend):
         """libfranka: the first duration is 0, then each is a whole number of 1 ms periods (a
-        state the client missed makes one 2 ms), and the states' times advance by them."""
+        state the client missed makes one 2 ms), and the states' times advance by them.  The
+        first state is read just before the motion starts (the adapter computes the first
+        command then, see panda.py), so the second state is at least one period later."""
         seen, final = run_for(backend.robot, 25)
         times = np.array([s.time_ns for s, _ in seen])
         periods = np.array([p for _, p in seen])
         assert periods[0] == 0.0
         steps = np.round(periods[1:] / 1e-3)
         assert np.all(steps >= 1) and np.allclose(periods[1:], steps * 1e-3)
-        np.testing.assert_array_equal(np.diff(times), (steps * CONTROL_PERIOD_NS).astype(int))
+        assert times[1] - times[0] >= steps[0] * CONTROL_PERIOD_NS
+        np.testing.assert_array_equal(np.diff(times)[1:],
+                                      (steps[1:] * CONTROL_PERIOD_NS).astype(int))
         assert final.time_ns > times[-1]
         assert backend.robot.read_once().time_ns >= final.time_ns
 

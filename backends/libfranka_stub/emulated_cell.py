@@ -19,6 +19,7 @@ import sys
 import tempfile
 import threading
 import time
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -83,11 +84,13 @@ class EmulatorProcess:
         env.setdefault("MUJOCO_GL", "egl")
         env.setdefault("PYOPENGL_PLATFORM", "egl")
         cmd = [sys.executable, "-m", "backends.libfranka_stub.fci_emulator", "--config", path,
-               "--host", host, "--cell-port", str(CELL_PORT), *emulator_args(bc)]
+               "--host", host, "--cell-port", str(CELL_PORT), "--parent-pid", str(os.getpid()),
+               *emulator_args(bc)]
         proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, env=env,
                                 start_new_session=True)
         self = cls(proc, host, CELL_PORT, Path(path))
+        weakref.finalize(self, _stop, proc)  # a backend never closed still stops its emulator
         threading.Thread(target=self._drain_stderr, daemon=True).start()
         ready: dict = {}
 
@@ -130,6 +133,11 @@ class EmulatorProcess:
             except (OSError, ValueError):
                 pass
         self._config_path.unlink(missing_ok=True)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.kill()
 
 
 class CellClient:

@@ -109,6 +109,7 @@ class FciEmulator:
         self.lock = threading.RLock()
         self.host = host
         self.shutdown = False
+        self.parent_pid = 0
 
         # robot-side settings (the setters)
         self.F_T_NE = hand_F_T_NE()
@@ -176,6 +177,8 @@ class FciEmulator:
                 self._tick(now)
             self.tick_us.append((time.perf_counter() - now) * 1e6)
             next_t += DT
+            if self.parent_pid and self.stats["ticks"] % 200 == 0 and os.getppid() != self.parent_pid:
+                os._exit(0)  # whoever started the emulator is gone: never outlive it
 
     def _receive(self, now: float) -> None:
         while True:
@@ -580,6 +583,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", required=True, help="peghole config (scene, camera, robot)")
     ap.add_argument("--host", default="127.0.0.1", help="loopback address to listen on")
     ap.add_argument("--cell-port", type=int, default=1339)
+    ap.add_argument("--parent-pid", type=int, default=0, help="exit when this process is gone")
     for name, typ in (("latency-ms", float), ("loss", float), ("stall-ms", float),
                       ("stall-motion", int), ("stall-at-s", float), ("reflex", str),
                       ("reflex-motion", int), ("reflex-at-s", float), ("kill-motion", int),
@@ -601,6 +605,7 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         print(f"error: cannot listen on {args.host}: {exc}", file=sys.stderr)
         return 1
+    emu.parent_pid = args.parent_pid
     signal.signal(signal.SIGTERM, lambda *_: os._exit(0))
     print("ready " + json.dumps({"host": args.host, "command_port": P.COMMAND_PORT,
                                  "state_port": P.STATE_PORT, "cell_port": args.cell_port,

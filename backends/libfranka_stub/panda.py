@@ -225,7 +225,11 @@ class PandaRobot:
         own = {"dq": s0.dq_d.copy(), "ddq": np.zeros(7)}
         first = callback(s0, 0.0)
         dq0 = np.asarray(first.dq, dtype=float)
-        self._check(dq0, own["dq"], own["ddq"])
+        try:
+            self._check(dq0, own["dq"], own["ddq"])
+        except ControlException as exc:
+            self._reflex = exc  # as the robot would be: recovery before the next motion
+            raise
         own["ddq"], own["dq"] = (dq0 - own["dq"]) / 1e-3, dq0
         box["first"] = first
 
