@@ -15,10 +15,16 @@ A backend's test module subclasses `BackendContract` and supplies one fixture::
                 b.close()
 
 ``make_backend(seed)`` must return a backend built from `contract_config(seed)` (small images).
-Simulated backends also pass the `SimulatedBackendContract` checks (ground truth, seeds).
+Simulated backends also pass the `SimulatedBackendContract` checks (ground truth, seeds, and the
+geometry its contacts see); those query distances through the ``workpiece_distance`` fixture,
+``(backend, part) -> m`` with ``part`` "peg" or "fingers", which by default calls the backend's
+own ``distance_to_workpiece(part)``; a backend without one supplies the fixture.
 """
 
 from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -35,6 +41,9 @@ from peghole_cli.interfaces import (
     RobotMode,
     StereoCamera,
 )
+
+GEOMETRY_TOLERANCE_M = 0.025e-3
+"""Each engine's distances against the scene's own geometry: two engines then agree to 0.05 mm."""
 
 SMALL_CAMERA = {"width_px": 320, "height_px": 180, "fx_px": 160.0, "fy_px": 160.0}
 
@@ -65,6 +74,48 @@ def smooth_bump(amplitude_rad_s: np.ndarray, duration_s: float):
     def f(t):
         return amplitude_rad_s * np.sin(np.pi * min(t, duration_s) / duration_s) ** 2
     return f
+
+
+def _origin(el) -> np.ndarray:
+    from peghole_cli.scene.tool import pose, rpy_matrix
+
+    o = el.find("origin") if el is not None else None
+    if o is None:
+        return np.eye(4)
+    return pose(rpy_matrix([float(a) for a in o.get("rpy", "0 0 0").split()]),
+                np.array([float(a) for a in o.get("xyz", "0 0 0").split()]))
+
+
+def collision_vertices_flange(urdf: str, link: str) -> np.ndarray:
+    """(n, 3) vertices of a link's collision meshes in the flange frame, read from the robot
+    description itself (the engine-independent reference); the link hangs below the flange by
+    fixed joints."""
+    from peghole_cli.scene.robot_description import FLANGE_LINK
+
+    root = ET.fromstring(urdf)
+    parent = {j.find("child").get("link"): j for j in root.findall("joint")}
+    T, name = np.eye(4), link
+    while name != FLANGE_LINK:
+        joint = parent[name]
+        assert joint.get("type") == "fixed", f"{name} moves relative to the flange"
+        T = _origin(joint) @ T
+        name = joint.find("parent").get("link")
+    out = []
+    for col in root.find(f"link[@name='{link}']").findall("collision"):
+        mesh = col.find("geometry/mesh")
+        rows = [ln.split()[1:4] for ln in Path(mesh.get("filename")).read_text().splitlines()
+                if ln.startswith("v ")]
+        v = np.array(rows, dtype=float) * [float(a) for a in mesh.get("scale", "1 1 1").split()]
+        Tc = T @ _origin(col)
+        out.append(v @ Tc[:3, :3].T + Tc[:3, 3])
+    return np.concatenate(out)
+
+
+def planar_holes() -> list[int]:
+    """Holes whose neighbourhood is one plane (the flat and tilted regions; not the bend)."""
+    from peghole_cli.scene.workpiece import HOLE_SPOTS
+
+    return [i for i, spot in enumerate(HOLE_SPOTS[:4]) if spot[0] != "arc"]
 
 
 class BackendContract:
@@ -155,8 +206,109 @@ class BackendContract:
             assert entered is b
 
 
-class SimulatedBackendContract(BackendContract):
-    """Extra checks for simulators: ground truth and seeding."""
+class GeometryContract:
+    """The geometry the contacts see, checked against the scene's own numbers at joint angles
+    found on the controller's model: the peg tip above the sheet, the fingers above the sheet
+    with the peg in a hole, and the peg's clearance inside the hole (it is inside: > 0).
+    Every engine within `GEOMETRY_TOLERANCE_M` of the same reference agrees with the others to
+    twice that."""
+
+    @pytest.fixture(scope="class")
+    @classmethod
+    def workpiece_distance(cls):
+        def query(backend, part: str) -> float:
+            if not hasattr(backend, "distance_to_workpiece"):
+                pytest.fail(f"{type(backend).__name__} has no distance_to_workpiece(part): "
+                            "implement it or supply the workpiece_distance fixture")
+            return backend.distance_to_workpiece(part)
+        return query
+
+    @pytest.fixture(scope="class")
+    @classmethod
+    def geometry_backend(cls, make_backend):
+        return make_backend(0)  # its own: the teleports leave the arm on the sheet
+
+    @pytest.fixture(scope="class")
+    @classmethod
+    def geometry(cls, geometry_backend):
+        from peghole_cli.control.ik import ik
+        from peghole_cli.control.model import PandaModel
+        from peghole_cli.scene.robot_description import nominal_dynamics, panda_urdf
+        from peghole_cli.scene.tool import finger_half_opening_m
+
+        backend = geometry_backend
+        cfg = backend.config
+        model = PandaModel.from_config(cfg)
+        gt = backend.ground_truth()
+        urdf = panda_urdf(nominal_dynamics(cfg.robot), finger_half_opening_m(cfg.scene.peg))
+        fingers = np.concatenate([collision_vertices_flange(urdf, n)
+                                  for n in ("panda_leftfinger", "panda_rightfinger")])
+
+        def put_peg(hole: int, depth_m: float, offset_xy_m=(0.0, 0.0)) -> np.ndarray:
+            """Peg axis on the hole axis (moved by ``offset_xy_m`` in Σh), tip ``depth_m`` below
+            the hole's top plane; returns the joint angles, already set."""
+            T_h = gt.holes[hole].T_base_hole
+            T = T_h @ np.diag([1.0, -1.0, -1.0, 1.0])
+            T[:3, 3] = T_h[:3, :3] @ np.array([*offset_xy_m, -depth_m]) + T_h[:3, 3]
+            res = ik(model, T, np.array(cfg.robot.q_home_rad), gt.T_flange_pegtip)
+            assert res.converged
+            backend._set_joint_positions(res.q)
+            return res.q
+
+        def fingers_above_hole_plane(q: np.ndarray, hole: int) -> float:
+            T_h = gt.holes[hole].T_base_hole
+            p = fingers @ (model.fk_flange(q)[:3, :3].T) + model.fk_flange(q)[:3, 3]
+            return float(np.min((p - T_h[:3, 3]) @ T_h[:3, 2]))
+
+        def peg_clearance_in_ring(q: np.ndarray, hole: int) -> float:
+            """min over the ring's inner faces (N_RING planes at the hole radius) of the gap to
+            the peg's cylindrical part (its vertices projected on the hole plane: the axes are
+            parallel)."""
+            from peghole_cli.scene.peg import peg_vertices_pegtip
+            from peghole_cli.scene.workpiece import N_RING
+
+            T_h = gt.holes[hole].T_base_hole
+            T_p = model.fk(q, gt.T_flange_pegtip)
+            v = peg_vertices_pegtip(cfg.scene.peg)
+            v = v[v[:, 2] <= -cfg.scene.peg.chamfer_m + 1e-9] @ T_p[:3, :3].T + T_p[:3, 3]
+            ring = (v - T_h[:3, 3]) @ T_h[:3, :3]
+            phi = 2 * np.pi * np.arange(N_RING) / N_RING
+            n = np.column_stack([np.cos(phi), np.sin(phi)])
+            return float(np.min(0.5 * gt.holes[hole].diameter_m - (ring[:, :2] @ n.T).max(axis=0)))
+
+        return put_peg, fingers_above_hole_plane, peg_clearance_in_ring
+
+    @pytest.mark.parametrize("hole", planar_holes())
+    def test_peg_tip_above_the_sheet(self, geometry_backend, geometry, workpiece_distance, hole):
+        put_peg, _, _ = geometry
+        for height in (0.5e-3, 3e-3):
+            put_peg(hole, -height, (0.0, 0.030 if hole != 1 else -0.030))
+            assert workpiece_distance(geometry_backend, "peg") == pytest.approx(height, abs=GEOMETRY_TOLERANCE_M)
+
+    @pytest.mark.parametrize("hole", planar_holes())
+    def test_fingers_above_the_sheet_with_the_peg_in_the_hole(self, geometry_backend, geometry,
+                                                              workpiece_distance, hole):
+        put_peg, fingers_ref, _ = geometry
+        for depth in (0.026, 0.029, 0.0299):
+            q = put_peg(hole, depth)
+            ref = fingers_ref(q, hole)
+            assert 0.0 < ref < 5e-3
+            assert workpiece_distance(geometry_backend, "fingers") == pytest.approx(ref, abs=GEOMETRY_TOLERANCE_M)
+
+    @pytest.mark.parametrize("hole", planar_holes())
+    def test_peg_inside_the_hole_is_inside(self, geometry_backend, geometry, workpiece_distance, hole):
+        put_peg, _, clearance_ref = geometry
+        for offset in ((0.0, 0.0), (0.05e-3, 0.0), (0.0, -0.07e-3)):
+            q = put_peg(hole, 0.015, offset)
+            ref = clearance_ref(q, hole)
+            assert 0.0 < ref < 0.1e-3
+            d = workpiece_distance(geometry_backend, "peg")
+            assert d > 0.0, f"the peg in hole {hole} overlaps the workpiece by {-d * 1e3:.3f} mm"
+            assert d == pytest.approx(ref, abs=GEOMETRY_TOLERANCE_M)
+
+
+class SimulatedBackendContract(BackendContract, GeometryContract):
+    """Extra checks for simulators: ground truth, seeding, geometry."""
 
     def test_ground_truth(self, backend):
         gt = backend.ground_truth()
@@ -211,3 +363,4 @@ class SimulatedBackendContract(BackendContract):
     def test_different_seeds_give_different_placements(self, make_backend):
         T = [make_backend(s).ground_truth().T_base_workpiece for s in (11, 12)]
         assert np.abs(T[0] - T[1]).max() > 1e-4
+

@@ -4,7 +4,8 @@ Construct with the whole `peghole_cli.config.Config`.  DIRECT mode (no GUI); the
 shared robot description (`peghole_cli.scene.robot_description.panda_urdf`) and the world the
 backend-neutral `Scene`, as in the MuJoCo backend.  Time advances only inside
 ``robot.control_joint_velocities`` (exactly 1 ms per period).  Sim-only extras for metrics and
-tests: `ground_truth`, `contact_wrench`, `_set_joint_positions` (teleport, tests only).
+tests: `ground_truth`, `contact_wrench`, `distance_to_workpiece`, `_set_joint_positions`
+(teleport, tests only).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from peghole_cli.scene.robot_description import panda_urdf
 from peghole_cli.scene.tool import finger_half_opening_m
 from peghole_cli.scene.world import Scene, build_scene, stream
 
-from .camera import PybulletStereoCamera
+from .camera import PybulletStereoCamera, load_renderer, unload_renderer
 from .robot import PybulletRobot
 from .world import TARGET_AWAY_M, build_world, xyzw
 
@@ -52,7 +53,10 @@ class PybulletBackend(BackendBase):
         self.scene: Scene = build_scene(config)
         self._tmp = Path(tempfile.mkdtemp(prefix="peghole_pybullet_"))
         self.client = p.connect(p.DIRECT)
+        self._render_plugin = None
         try:
+            # Before any visual shape exists: the EGL plugin draws only shapes created after it.
+            renderer, self._render_plugin = load_renderer(self.client, config.backend.renderer)
             urdf = panda_urdf(self.scene.plant_dynamics, finger_half_opening_m(config.scene.peg))
             self.world = build_world(self.client, self.scene, urdf, self._tmp)
             self._target_present = False
@@ -61,7 +65,8 @@ class PybulletBackend(BackendBase):
             self._camera = PybulletStereoCamera(self.client, config.camera,
                                                 self.scene.T_flange_camera, self._robot._O_T_EE,
                                                 stream(config.scene.seed, "noise"),
-                                                clock=lambda: self._robot.time_ns)
+                                                clock=lambda: self._robot.time_ns,
+                                                renderer=renderer)
         except Exception:
             self.close()
             raise
@@ -98,6 +103,18 @@ class PybulletBackend(BackendBase):
         return peg_contact_wrench(self.client, self.world.robot, self.world.peg_link,
                                   self.T_base_pegtip()[:3, 3])
 
+    def distance_to_workpiece(self, part: str, max_m: float = 0.01) -> float:
+        """Signed distance [m] of the peg or the fingers (``part``: "peg" | "fingers") to the
+        workpiece's collision geometry, negative when they overlap; ``inf`` beyond ``max_m``.
+
+        Sim only (metrics/tests): the geometry the contacts see, queried at the current state.
+        """
+        links = {"peg": (self.world.peg_link,), "fingers": self.world.finger_links}[part]
+        return min((cp[8] for body in self.world.workpiece for link in links
+                    for cp in p.getClosestPoints(self.world.robot, body, max_m, linkIndexA=link,
+                                                 physicsClientId=self.client)),
+                   default=float("inf"))
+
     def _contact_force_norm(self) -> float:
         return float(np.linalg.norm(self.contact_wrench()[:3]))
 
@@ -108,6 +125,7 @@ class PybulletBackend(BackendBase):
     def close(self) -> None:
         if self.client is not None and self.client >= 0:
             if p.isConnected(self.client):
+                unload_renderer(self.client, self._render_plugin)
                 p.disconnect(self.client)
             self.client = None
         shutil.rmtree(self._tmp, ignore_errors=True)

@@ -1,4 +1,9 @@
-"""The simulated D435 IR pair rendered by pybullet's TinyRenderer (CPU, no OpenGL context).
+"""The simulated D435 IR pair rendered by pybullet: its EGL renderer plugin (OpenGL, offscreen)
+where it loads, else TinyRenderer (CPU, no OpenGL context).
+
+The EGL plugin must be loaded before the world's visual shapes are created (it only draws the
+shapes it was told about), so `load_renderer` runs right after ``connect``.  Both renderers get
+the same lights and a projection in their own pixel convention (`gl_projection`).
 
 Images are 8-bit grey (Y8), as in the MuJoCo backend: luminance of the RGB render times the
 exposure, plus seeded Gaussian noise.  The projection matrix is built from fx, fy and the
@@ -8,6 +13,11 @@ same pixel as ``K`` says.  The device reports the NOMINAL calibration; the true 
 """
 
 from __future__ import annotations
+
+import contextlib
+import os
+import pkgutil
+import sys
 
 import numpy as np
 import pybullet as p
@@ -26,21 +36,77 @@ LIGHT = {"lightDirection": (0.0, 0.0, 1.0), "lightColor": (1.0, 1.0, 1.0),
 """Room light from above, soft, no shadows (the IR emitter is off), as the MuJoCo scene's."""
 
 
-def gl_projection(intr: CameraIntrinsics, near: float = Z_NEAR_M, far: float = Z_FAR_M) -> list[float]:
+EGL_PIXEL_CENTRE = (0.0, 0.5)
+"""Where the EGL renderer samples a pixel (x, y), found against the MuJoCo render of the same
+views: rows at their centres as OpenGL does, columns at the left edge as TinyRenderer does (a
+residual -0.09 px along x in both imagers, which calibration takes into the principal point)."""
+_NOTE_PRINTED = [False]
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """The EGL plugin prints its GL strings on the C stdout; keep the CLI's output clean."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def load_renderer(client: int, choice: str) -> tuple[int, int | None]:
+    """The renderer to use (``ER_BULLET_HARDWARE_OPENGL`` with the EGL plugin, or
+    ``ER_TINY_RENDERER``) and the plugin id (None without it).
+
+    ``choice``: "auto" (EGL where the plugin loads, else TinyRenderer with a one-line note),
+    "egl" (the plugin or an error), "tiny".
+    """
+    if choice == "tiny":
+        return p.ER_TINY_RENDERER, None
+    loader = pkgutil.get_loader("eglRenderer")
+    plugin = -1
+    if loader is not None:
+        with _quiet_stdout():
+            plugin = p.loadPlugin(loader.get_filename(), "_eglRendererPlugin",
+                                  physicsClientId=client)
+    if plugin >= 0:
+        return p.ER_BULLET_HARDWARE_OPENGL, plugin
+    why = "pybullet has no eglRenderer module" if loader is None else "its EGL plugin did not load"
+    if choice == "egl":
+        raise RuntimeError(f"backend.renderer=egl: {why}")
+    if not _NOTE_PRINTED[0]:
+        print(f"note: {why}; pybullet renders with TinyRenderer (CPU, ~10x slower)",
+              file=sys.stderr)
+        _NOTE_PRINTED[0] = True
+    return p.ER_TINY_RENDERER, None
+
+
+def unload_renderer(client: int, plugin: int | None) -> None:
+    if plugin is not None and p.isConnected(client):
+        with _quiet_stdout():
+            p.unloadPlugin(plugin, physicsClientId=client)
+
+
+def gl_projection(intr: CameraIntrinsics, near: float = Z_NEAR_M, far: float = Z_FAR_M,
+                  pixel_centre=(0.0, 0.0)) -> list[float]:
     """OpenGL projection (column-major, as pybullet takes it) of a pinhole in OpenCV pixel
     coordinates (u = fx X/Z + ppx, v = fy Y/Z + ppy, pixel centres at integers).
 
-    TinyRenderer samples pixel (i, j) (j counted from the bottom, the image then flipped) at
-    screen point (i, j) of the viewport, not at (i + 0.5, j + 0.5), so u maps to
-    x_ndc = 2 u / W - 1 and v to y_ndc = 1 - 2 (v + 1) / H.  Checked against the MuJoCo render
-    of the same scene: the images agree to 0.02 px (phase correlation).
+    ``pixel_centre`` (x, y) is where the renderer samples pixel (i, j) inside it.  TinyRenderer
+    samples pixel (i, j) (j counted from the bottom, the image then flipped) at screen point
+    (i, j) of the viewport (``(0, 0)``), so u maps to x_ndc = 2 u / W - 1 and v to
+    y_ndc = 1 - 2 (v + 1) / H; for the EGL renderer see `EGL_PIXEL_CENTRE`.  Checked against
+    the MuJoCo render of the same scene: TinyRenderer within 0.01 px (phase correlation).
     """
     W, H = intr.width, intr.height
     P = np.zeros((4, 4))
     P[0, 0] = 2.0 * intr.fx / W
-    P[0, 2] = 1.0 - 2.0 * intr.ppx / W
+    P[0, 2] = 1.0 - 2.0 * (intr.ppx + pixel_centre[0]) / W
     P[1, 1] = 2.0 * intr.fy / H
-    P[1, 2] = 2.0 * (intr.ppy + 1.0) / H - 1.0
+    P[1, 2] = 2.0 * (intr.ppy + 1.0 - pixel_centre[1]) / H - 1.0
     P[2, 2] = -(far + near) / (far - near)
     P[2, 3] = -2.0 * far * near / (far - near)
     P[3, 2] = -1.0
@@ -58,14 +124,16 @@ class PybulletStereoCamera:
     """`peghole_cli.interfaces.StereoCamera` rendering the backend's pybullet client."""
 
     def __init__(self, client: int, cam: CameraConfig, T_flange_left: np.ndarray, flange_pose,
-                 rng: np.random.Generator, clock):
+                 rng: np.random.Generator, clock, renderer: int = p.ER_TINY_RENDERER):
         self.c, self.cfg = client, cam
+        self.renderer = renderer
         self.T_flange_left = T_flange_left
         self.T_flange_right = T_flange_left @ T_left_right(cam)
         self.flange_pose = flange_pose
         self.rng = rng
         self.clock = clock
-        self._proj = gl_projection(nominal_calibration(cam).left)
+        centre = EGL_PIXEL_CENTRE if renderer == p.ER_BULLET_HARDWARE_OPENGL else (0.0, 0.0)
+        self._proj = gl_projection(nominal_calibration(cam).left, pixel_centre=centre)
 
     def device_calibration(self) -> StereoCalibration:
         return nominal_calibration(self.cfg)
@@ -74,7 +142,7 @@ class PybulletStereoCamera:
         """Float32 grey image in [0, 255] before exposure and noise."""
         W, H = self.cfg.width_px, self.cfg.height_px
         _, _, rgba, _, _ = p.getCameraImage(W, H, gl_view(T_base_cam), self._proj,
-                                            renderer=p.ER_TINY_RENDERER,
+                                            renderer=self.renderer,
                                             flags=p.ER_NO_SEGMENTATION_MASK,
                                             physicsClientId=self.c, **LIGHT)
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(H, W, 4)[:, :, :3]
