@@ -15,7 +15,7 @@ from peghole_cli.interfaces import (
     StereoCalibration,
     StereoFrame,
 )
-from peghole_cli.recording import codec
+from peghole_cli.recording import codec, foxglove
 from peghole_cli.recording.inspect import describe
 from peghole_cli.recording.mcap_io import RecordingWriter, iter_messages, read_metadata
 from peghole_cli.recording.schemas import TOPICS
@@ -54,7 +54,7 @@ def write_all(path):
             w.write(topic, msg, frame.time_ns)
         w.write("/camera/device_calibration", codec.encode_stereo_calibration(cal), 0)
         w.write("/camera/left/calibration", codec.foxglove_calibration(cal.left, 0, "l"), 0)
-        w.write("/tf", codec.frame_transform(state.O_T_EE, 5, "base", "flange"), 5)
+        w.write_raw("/tf", foxglove.frame_transforms([("base", "flange", state.O_T_EE)], 5), 5)
         w.write("/ground_truth", codec.encode_ground_truth(gt), 0)
         w.write("/pipeline/stage", {"event": "start", "stage": "scan", "key": "k"}, 7)
     return state, block, frame, cal, gt
@@ -86,8 +86,9 @@ def test_round_trip_is_bit_exact(tmp_path):
     assert np.array_equal(cal2.right_from_left.R_to_from, cal.right_from_left.R_to_from)
     gt2 = codec.decode_ground_truth(msgs["/ground_truth"].json())
     assert gt2.holes[0].diameter_m == 0.0124 and gt2.extras == {"note": 1.5}
-    tf = msgs["/tf"].json()
-    assert tf["parent_frame_id"] == "base" and set(tf["rotation"]) == set("xyzw")
+    tf = foxglove.decode("/tf", msgs["/tf"].data)["transforms"][0]
+    assert tf["parentFrameId"] == "base" and tf["childFrameId"] == "flange"
+    assert tf["translation"]["x"] == pytest.approx(state.O_T_EE[0, 3], abs=1e-6)
     assert msgs["/pipeline/stage"].log_time_ns == 7
 
 
@@ -97,7 +98,7 @@ def test_schemas_are_registered_per_topic(tmp_path):
     schemas = {m.topic: m.schema for m in iter_messages(path)}
     assert schemas["/camera/left/image"] == "foxglove.CompressedImage"
     assert schemas["/camera/left/calibration"] == "foxglove.CameraCalibration"
-    assert schemas["/tf"] == "foxglove.FrameTransform"
+    assert schemas["/tf"] == "foxglove.FrameTransforms"
     assert schemas["/robot/state"] == "peghole.RobotState"
     assert schemas["/robot/control"] == "peghole.ControlBlock"
     assert set(schemas) <= set(TOPICS)

@@ -23,13 +23,28 @@ import click
               show_default=True, help="Colour the point clouds by view or by ZNCC.")
 @click.option("--serve-seconds", type=float, default=None,
               help="Stop serving after this many seconds (default: until Ctrl-C).")
-def viz_cmd(run_dir, static_html, screenshot_png, port, fps, color_by, serve_seconds):
+@click.option("--foxglove", is_flag=True,
+              help="Instead of meshcat: play RUN_DIR/recording.mcap through Foxglove's WebSocket "
+                   "server (ws://127.0.0.1:PORT, default port 8765).")
+@click.option("--rate", type=float, default=1.0, show_default=True,
+              help="With --foxglove: playback speed, x robot time (0: as fast as possible).")
+@click.option("--loop", is_flag=True, help="With --foxglove: play the recording again and again.")
+def viz_cmd(run_dir, static_html, screenshot_png, port, fps, color_by, serve_seconds, foxglove,
+            rate, loop):
     """Show a run directory in meshcat: robot and its recorded motion, point clouds, mesh,
     detected holes, peg-tip paths and, in simulation, the true workpiece and holes.
 
     The viewer listens on 127.0.0.1 only; the server ends with this command.
     """
     from peghole_cli.errors import UserError
+
+    if foxglove:
+        from peghole_cli.viz.foxglove_server import serve
+
+        if static_html is not None:
+            raise UserError("--foxglove serves the recording; --static is for meshcat")
+        return serve(run_dir, port=8765 if port is None else port, rate=rate, loop=loop,
+                     serve_seconds=serve_seconds)
     from peghole_cli.viz.artefacts import load_run
     from peghole_cli.viz.scene import default_view, orbit_target_js
     from peghole_cli.viz.server import MeshcatServer

@@ -117,6 +117,11 @@ def execute(inv: Invocation, backend_factory=None, on_event=None) -> RunResult:
             **{f"version.{k}": v for k, v in library_versions().items()},
         })
     clock: dict = {}
+    scene = None
+    if writer is not None:
+        from peghole_cli.viz.foxglove_scene import FoxgloveScene
+
+        scene = FoxgloveScene(writer, inv.config, inv.run_dir)  # Foxglove's channels (issue 23)
     viewer = None
     if inv.live:
         from peghole_cli.viz.live import LiveViewer
@@ -130,6 +135,8 @@ def execute(inv: Invocation, backend_factory=None, on_event=None) -> RunResult:
         if writer is None:
             return backend
         wrapped = RecordingBackend(backend, writer)
+        if scene is not None:
+            scene.attach(wrapped)
         if viewer is not None:
             if wrapped.ground_truth() is None:
                 raise UserError("--live is for simulated backends")
@@ -147,6 +154,8 @@ def execute(inv: Invocation, backend_factory=None, on_event=None) -> RunResult:
             # must be byte-identical for the same seed. They are in the manifests.
             recorded = {k: v for k, v in event.items() if k != "metrics"}
             writer.write("/pipeline/stage", codec.to_jsonable(recorded), now())
+            if scene is not None and event["event"] in ("end", "skip"):
+                scene.stage_end(event["stage"], now())
         if on_event is not None:
             on_event(event)
         if viewer is not None and event["event"] == "end":

@@ -47,8 +47,7 @@ class RecordingWriter:
             sid = self._schemas.get(t.schema_name)
             if sid is None:
                 sid = self._writer.register_schema(
-                    name=t.schema_name, encoding="jsonschema",
-                    data=json.dumps(t.schema).encode())
+                    name=t.schema_name, encoding=t.schema_encoding, data=t.schema_data)
                 self._schemas[t.schema_name] = sid
             cid = self._writer.register_channel(topic=name, message_encoding=t.encoding,
                                                 schema_id=sid)

@@ -21,6 +21,7 @@ from peghole_cli.interfaces import (
     StereoFrame,
 )
 from peghole_cli.recording import codec
+from peghole_cli.recording.foxglove import DECIMATION as SAMPLE_EVERY
 from peghole_cli.recording.mcap_io import RecordingWriter
 
 
@@ -38,6 +39,10 @@ class RecordingRobot:
         self._clock = clock
         self.state_hooks: list = []
         """Callables ``hook(state)`` run on every state (e.g. the live viewer); must be cheap."""
+        self.motion_hooks: list = []
+        """Callables ``hook(samples, callback)`` run when a motion ends (also by an exception),
+        with ``(k, state, command)`` of every `SAMPLE_EVERY`-th period k and of the last one
+        (the Foxglove channels, `recording.foxglove`)."""
 
     def _state(self, s: RobotState, source: str) -> None:
         self._clock.time_ns = int(s.time_ns)
@@ -61,8 +66,16 @@ class RecordingRobot:
             self._w.write_raw("/robot/control", codec.encode_control_block(block), t0)
             block.clear()
 
+    def _motion_end(self, samples: list, last: list, callback) -> None:
+        if last and (not samples or samples[-1][0] != last[0][0]):
+            samples.append(last[0])
+        for hook in self.motion_hooks:
+            hook(samples, callback)
+
     def control_joint_velocities(self, callback: ControlCallback) -> RobotState:
         block: list = []
+        samples: list = []
+        last: list = []
 
         def recorded(state: RobotState, period_s: float) -> JointVelocities:
             self._clock.time_ns = int(state.time_ns)
@@ -71,6 +84,10 @@ class RecordingRobot:
             block.append((state, None))
             cmd = callback(state, period_s)
             block[-1] = (state, cmd)
+            k = last[0][0] + 1 if last else 0
+            last[:] = [(k, state, cmd)]
+            if k % SAMPLE_EVERY == 0:
+                samples.append(last[0])
             if len(block) >= codec.BLOCK_PERIODS:
                 self._flush(block)
             return cmd
@@ -80,12 +97,14 @@ class RecordingRobot:
             final = self._inner.control_joint_velocities(recorded)
         except ControlException as exc:
             self._flush(block)
+            self._motion_end(samples, last, callback)
             self._event("control_exception", exc.reason, exc.message)
             raise
         except BaseException:
             self._flush(block)
             raise
         self._flush(block)
+        self._motion_end(samples, last, callback)
         self._state(final, "final")
         self._event("motion_end")
         return final

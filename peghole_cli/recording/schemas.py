@@ -3,14 +3,16 @@
 Messages are JSON (MCAP message encoding ``json``, schema encoding ``jsonschema``), except the
 1 kHz control traffic: ``/robot/control`` carries blocks of periods in a compact binary layout
 (`codec.encode_control_block`), which halves a recording.  Images,
-camera calibration and transforms use Foxglove's well-known schemas so that Foxglove opens a
-recording as it is; peghole's own types are ``peghole.*``.  Binary fields are base64 strings, as
+camera calibration use Foxglove's well-known schemas so that Foxglove opens a recording as it
+is; transforms, point clouds and scenes are protobuf in the schemas Foxglove's SDK publishes
+(see `recording.foxglove`); peghole's own types are ``peghole.*``.  Binary fields are base64 strings, as
 Foxglove's JSON encoding expects.  Floats are written with Python's shortest round-trip repr, so
 a float64 read back is bit-identical.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 
 _TIME = {
@@ -64,19 +66,6 @@ FOXGLOVE_CAMERA_CALIBRATION = {
         "K": {**_NUMS, "minItems": 9, "maxItems": 9},
         "R": {**_NUMS, "minItems": 9, "maxItems": 9},
         "P": {**_NUMS, "minItems": 12, "maxItems": 12},
-    },
-}
-
-FOXGLOVE_FRAME_TRANSFORM = {
-    "title": "foxglove.FrameTransform",
-    "description": "A transform between two reference frames in 3D space",
-    "type": "object",
-    "properties": {
-        "timestamp": _TIME,
-        "parent_frame_id": {"type": "string"},
-        "child_frame_id": {"type": "string"},
-        "translation": _VEC3,
-        "rotation": _QUAT,
     },
 }
 
@@ -146,11 +135,32 @@ class Topic:
     name: str
     schema: dict
     encoding: str = "json"
-    """MCAP message encoding; ``json`` for all but the binary control blocks."""
+    """MCAP message encoding: ``json``, ``protobuf`` (Foxglove's schemas) or the control blocks'."""
+    protobuf_type: str | None = None
+    """For ``protobuf``: the Foxglove message type; its schema comes from Foxglove's SDK."""
 
     @property
     def schema_name(self) -> str:
+        if self.protobuf_type is not None:
+            return f"foxglove.{self.protobuf_type}"
         return self.schema["title"]
+
+    @property
+    def schema_encoding(self) -> str:
+        return "protobuf" if self.protobuf_type is not None else "jsonschema"
+
+    @property
+    def schema_data(self) -> bytes:
+        """The schema record's bytes: a FileDescriptorSet (protobuf) or the JSON schema."""
+        if self.protobuf_type is not None:
+            from peghole_cli.recording.foxglove import foxglove_schema
+
+            return foxglove_schema(self.protobuf_type)[1]
+        return json.dumps(self.schema).encode()
+
+
+def _protobuf(name: str, message_type: str) -> Topic:
+    return Topic(name, {"title": f"foxglove.{message_type}"}, "protobuf", message_type)
 
 
 TOPICS: dict[str, Topic] = {
@@ -164,7 +174,7 @@ TOPICS: dict[str, Topic] = {
         Topic("/camera/left/calibration", FOXGLOVE_CAMERA_CALIBRATION),
         Topic("/camera/right/calibration", FOXGLOVE_CAMERA_CALIBRATION),
         Topic("/camera/device_calibration", STEREO_CALIBRATION),
-        Topic("/tf", FOXGLOVE_FRAME_TRANSFORM),
+        _protobuf("/tf", "FrameTransforms"),
         Topic("/pipeline/stage", STAGE_EVENT),
         Topic("/ground_truth", GROUND_TRUTH),
         Topic("/sim/contact_wrench", GENERIC),
@@ -173,5 +183,15 @@ TOPICS: dict[str, Topic] = {
 
 
 def topic(name: str) -> Topic:
-    """The registered topic, or a generic JSON topic for extensions (e.g. ``/log/...``)."""
-    return TOPICS.get(name) or Topic(name, GENERIC)
+    """The registered topic, a Foxglove channel of `recording.foxglove` (robot signals,
+    controller logs, stage scenes), or a generic JSON topic for extensions (e.g. ``/log/...``)."""
+    t = TOPICS.get(name)
+    if t is not None:
+        return t
+    from peghole_cli.recording import foxglove
+
+    kind = foxglove.protobuf_type_for(name)
+    if kind is not None:
+        return _protobuf(name, kind)
+    schema = foxglove.json_schema_for(name)
+    return Topic(name, schema if schema is not None else GENERIC)

@@ -1,0 +1,379 @@
+"""The 3D scene of a run as Foxglove messages (protobuf, built with Foxglove's SDK).
+
+Written into the recording by the session when a stage ends, from that stage's artefacts (the
+run directory is the single source, as for the meshcat view), stamped with the robot time:
+
+- detect: ``/camera/{left,right}/detections`` (``foxglove.ImageAnnotations``: box, centroid and
+  score of each hole, stamped with the capture time of its image);
+- reconstruct: ``/reconstruct/view_NN/cloud`` and ``/reconstruct/merged/cloud``
+  (``foxglove.PointCloud``, float32 x y z + zncc, base frame) and ``/reconstruct/mesh``
+  (``foxglove.SceneUpdate``, the Delaunay mesh);
+- localize: ``/localize/holes`` (``foxglove.SceneUpdate``: each hole's axes as arrows, its rim
+  as a ring, its index as text; the target in another colour) and the frames base -> hole_N
+  on ``/tf``;
+- in simulation, once: ``/truth/scene`` (the true workpiece and hole frames) and base ->
+  true/workpiece, true/hole_N on ``/tf``;
+- once, at the first motion: ``/robot/model`` (the Panda's visual meshes, coarsened by vertex
+  clustering, each entity locked to its link frame that ``/tf`` moves).
+
+Sizes are kept small for the committed recordings: clouds are thinned to `CLOUD_VOXEL_M`
+voxels, float32 on a 61 um grid, meshes are coarsened to `ROBOT_CELL_M` / `MESH_CELL_M` cells and their
+vertices rounded to a 2^-14 m grid (`MESH_GRID`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from peghole_cli.recording import foxglove as fx
+
+CLOUD_VOXEL_M = 0.002
+"""One point per voxel of this size in the view clouds and the merged cloud (the DIC grid
+pitch is about 2 mm at the scan distance, so the merged cloud loses the view overlap only)."""
+MESH_CELL_M = 0.003
+ROBOT_CELL_M = 0.010
+ROBOT_GRID = 2.0 ** 12
+"""The robot's display mesh: 10 mm clusters, vertices on a 0.24 mm grid."""
+MESH_GRID = 2.0 ** 14
+"""Mesh vertices are rounded to a 2^-14 m grid (61 um): few mantissa bits, which zstd packs."""
+
+WHITE = (0.9, 0.9, 0.9, 1.0)
+HOLE_COLOR = (0.1, 0.6, 1.0, 1.0)
+TARGET_COLOR = (1.0, 0.55, 0.0, 1.0)
+TRUTH_COLOR = (0.2, 0.85, 0.3, 0.35)
+MESH_COLOR = (0.75, 0.75, 0.8, 0.8)
+
+
+def _color(rgba):
+    import foxglove.messages as fm
+
+    r, g, b, a = rgba
+    return fm.Color(r=r, g=g, b=b, a=a)
+
+
+def _point(p, grid: float = fx.GRID):
+    import foxglove.messages as fm
+
+    return fm.Point3(x=fx._grid(p[0], grid), y=fx._grid(p[1], grid), z=fx._grid(p[2], grid))
+
+
+def voxel_thin(points: np.ndarray, voxel_m: float) -> np.ndarray:
+    """Indices of the first point in each occupied voxel, in input order (deterministic)."""
+    if not len(points):
+        return np.zeros(0, dtype=np.int64)
+    keys = np.floor(points / voxel_m).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return np.sort(first)
+
+
+def cluster_mesh(V: np.ndarray, F: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex-clustering simplification: vertices in one cell merge to their mean, triangles that
+    collapse are dropped (Rossignac-Borrel); enough for a display mesh."""
+    keys = np.floor(np.asarray(V, dtype=float) / cell_m).astype(np.int64)
+    uniq, inv = np.unique(keys, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    Vc = np.zeros((len(uniq), 3))
+    np.add.at(Vc, inv, V)
+    Vc /= np.bincount(inv, minlength=len(uniq))[:, None]
+    Fc = inv[np.asarray(F, dtype=np.int64)]
+    keep = (Fc[:, 0] != Fc[:, 1]) & (Fc[:, 1] != Fc[:, 2]) & (Fc[:, 0] != Fc[:, 2])
+    Fc = Fc[keep]
+    _, first = np.unique(np.sort(Fc, axis=1), axis=0, return_index=True)
+    return Vc, Fc[np.sort(first)]
+
+
+def triangles(V: np.ndarray, F: np.ndarray, rgba, T: np.ndarray | None = None,
+              grid: float = MESH_GRID):
+    import foxglove.messages as fm
+
+    return fm.TriangleListPrimitive(pose=fx.pose(np.eye(4) if T is None else T),
+                                    points=[_point(p, grid) for p in V],
+                                    color=_color(rgba),
+                                    indices=[int(i) for i in np.asarray(F).ravel()])
+
+
+def point_cloud(points_base: np.ndarray, zncc: np.ndarray | None, time_ns: int) -> bytes:
+    """foxglove.PointCloud of float32 x, y, z (and zncc) in the base frame; coordinates on the
+    `MESH_GRID` (61 um, far below the DIC's 2 mm spacing), zncc on a 2^-10 grid."""
+    import foxglove.messages as fm
+
+    F32 = fm.PackedElementFieldNumericType.Float32
+    cols = [np.round(np.asarray(points_base, dtype=float) * MESH_GRID) / MESH_GRID]
+    fields = [fm.PackedElementField(name=n, offset=4 * i, type=F32) for i, n in enumerate("xyz")]
+    if zncc is not None:
+        cols.append(np.round(np.asarray(zncc, dtype=float).reshape(-1, 1) * 1024.0) / 1024.0)
+        fields.append(fm.PackedElementField(name="zncc", offset=12, type=F32))
+    data = np.ascontiguousarray(np.hstack(cols), dtype="<f4")
+    return fm.PointCloud(timestamp=fx.timestamp(time_ns), frame_id="base", pose=fx.pose(np.eye(4)),
+                         point_stride=4 * data.shape[1], fields=fields,
+                         data=data.tobytes()).encode()
+
+
+def axes_arrows(T: np.ndarray, length_m: float = 0.02):
+    """Arrows along x (red), y (green), z (blue) of frame T (foxglove arrows point along +x)."""
+    import foxglove.messages as fm
+
+    out = []
+    for i, rgba in enumerate(((1, 0, 0, 1), (0, 0.8, 0, 1), (0, 0.3, 1, 1))):
+        R = np.asarray(T, dtype=float)[:3, :3]
+        x = R[:, i]
+        # an orthonormal frame whose x is axis i of T
+        other = R[:, (i + 1) % 3]
+        z = np.cross(x, other)
+        Ta = np.eye(4)
+        Ta[:3, :3] = np.column_stack([x, other, z])
+        Ta[:3, 3] = np.asarray(T)[:3, 3]
+        out.append(fm.ArrowPrimitive(pose=fx.pose(Ta), shaft_length=0.8 * length_m,
+                                     shaft_diameter=0.06 * length_m, head_length=0.2 * length_m,
+                                     head_diameter=0.15 * length_m, color=_color(rgba)))
+    return out
+
+
+def ring(T: np.ndarray, radius_m: float, rgba, n: int = 32):
+    import foxglove.messages as fm
+
+    a = np.linspace(0.0, 2 * np.pi, n + 1)
+    pts = np.column_stack([radius_m * np.cos(a), radius_m * np.sin(a), np.zeros_like(a)])
+    return fm.LinePrimitive(type=fm.LinePrimitiveLineType.LineStrip, pose=fx.pose(T),
+                            thickness=0.0008, points=[_point(p) for p in pts],
+                            color=_color(rgba))
+
+
+def label(T: np.ndarray, text: str, rgba):
+    import foxglove.messages as fm
+
+    Tl = np.eye(4)
+    Tl[:3, 3] = np.asarray(T)[:3, 3] + np.asarray(T)[:3, 2] * 0.025
+    return fm.TextPrimitive(pose=fx.pose(Tl), billboard=True, font_size=14.0,
+                            scale_invariant=True, color=_color(rgba), text=text)
+
+
+def entity(id_: str, time_ns: int, frame_id: str = "base", frame_locked: bool = False, **prims):
+    import foxglove.messages as fm
+
+    return fm.SceneEntity(timestamp=fx.timestamp(time_ns), frame_id=frame_id, id=id_,
+                          frame_locked=frame_locked, **prims)
+
+
+def scene_update(entities) -> bytes:
+    import foxglove.messages as fm
+
+    return fm.SceneUpdate(entities=list(entities)).encode()
+
+
+# ----------------------------------------------------------------------------- frames
+
+
+def rig_frames(config, run_dir: Path | None, truth=None, robot_links: bool = True) -> fx.RigFrames:
+    """The rig's frames from the run directory: the calibrated hand-eye and stereo extrinsics of
+    ``calibrate/calibration.json`` where it exists, else the config's nominal mount."""
+    import json
+
+    from peghole_cli.scene.tool import (
+        T_left_right,
+        nominal_T_flange_camera,
+        nominal_T_flange_pegtip,
+    )
+
+    T_fc = nominal_T_flange_camera(config.camera)
+    T_lr = T_left_right(config.camera)
+    cal = None if run_dir is None else Path(run_dir) / "calibrate" / "calibration.json"
+    if cal is not None and cal.exists():
+        try:
+            d = json.loads(cal.read_text())
+            T_fc = np.asarray(d["T_flange_camera"], dtype=float).reshape(4, 4)
+            T_rl = np.eye(4)
+            T_rl[:3, :3] = np.asarray(d["R_right_left"], dtype=float).reshape(3, 3)
+            T_rl[:3, 3] = np.asarray(d["T_right_left_m"], dtype=float).ravel()
+            T_lr = np.linalg.inv(T_rl)
+        except (OSError, ValueError, KeyError, TypeError):
+            pass
+    links = None
+    if robot_links:
+        from peghole_cli.viz.robot import robot_visual
+
+        rv = robot_visual(config)
+
+        def links(q, rv=rv):
+            return list(zip(rv.names, rv.placements(q)))
+
+    return fx.RigFrames(T_fc, T_lr, nominal_T_flange_pegtip(config.scene.peg),
+                        None if truth is None else truth.T_flange_camera,
+                        None if truth is None else truth.T_flange_pegtip, links)
+
+
+# ----------------------------------------------------------------------------- stage scenes
+
+
+def reconstruct_messages(run_dir: Path, config, time_ns: int) -> list[tuple[str, bytes]]:
+    from peghole_cli.viz.artefacts import load_run
+
+    art = load_run(run_dir, states=False, recording=False)
+    out = []
+    clouds = list(art.clouds) + ([art.merged] if art.merged is not None else [])
+    for c in clouds:
+        keep = voxel_thin(c.points_base, CLOUD_VOXEL_M)
+        zn = None if c.zncc is None else c.zncc[keep]
+        out.append((f"/reconstruct/{c.name}/cloud", point_cloud(c.points_base[keep], zn, time_ns)))
+    if art.mesh is not None:
+        V, F = cluster_mesh(art.mesh[0], art.mesh[1], MESH_CELL_M)
+        out.append(("/reconstruct/mesh", scene_update([
+            entity("reconstruct/mesh", time_ns, triangles=[triangles(V, F, MESH_COLOR)])])))
+    return out
+
+
+def detect_messages(run_dir: Path, time_ns: int) -> list[tuple[str, bytes, int]]:
+    """The detections of every scan image as foxglove.ImageAnnotations on
+    ``/camera/{side}/detections``, stamped with their image's capture time (so that Foxglove's
+    image panel draws them on their image): box, centroid, score."""
+    import json
+
+    import foxglove.messages as fm
+
+    try:
+        det = json.loads((run_dir / "detect" / "detections.json").read_text())
+        views = json.loads((run_dir / "scan" / "views.json").read_text())["views"]
+        t_of = {int(v["index"]): int(v["capture_time_ns"]) for v in views}
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+    out = []
+    for img in det.get("images", []):
+        try:
+            t = t_of[int(img["view"])]
+        except (KeyError, ValueError, TypeError):
+            continue
+        ts = fx.timestamp(t)
+        boxes, circles, texts = [], [], []
+        for d in img.get("detections", []):
+            x0, y0, x1, y1 = (float(v) for v in d["box_xyxy"])
+            cx, cy = (float(v) for v in d["centroid_xy"])
+            boxes.append(fm.PointsAnnotation(
+                timestamp=ts, type=fm.PointsAnnotationType.LineLoop, thickness=2.0,
+                points=[fm.Point2(x=x0, y=y0), fm.Point2(x=x1, y=y0), fm.Point2(x=x1, y=y1),
+                        fm.Point2(x=x0, y=y1)], outline_color=_color(TARGET_COLOR)))
+            circles.append(fm.CircleAnnotation(timestamp=ts, position=fm.Point2(x=cx, y=cy),
+                                               diameter=4.0, thickness=1.5,
+                                               outline_color=_color(HOLE_COLOR)))
+            texts.append(fm.TextAnnotation(timestamp=ts, position=fm.Point2(x=x0, y=y0 - 4.0),
+                                           text=f"hole {float(d.get('score', 0.0)):.3f}",
+                                           font_size=14.0, text_color=_color(TARGET_COLOR)))
+        msg = fm.ImageAnnotations(circles=circles, points=boxes, texts=texts).encode()
+        out.append((f"/camera/{img.get('side', 'left')}/detections", msg, t))
+    return out
+
+
+def localize_messages(run_dir: Path, config, time_ns: int) -> list[tuple[str, bytes]]:
+    from peghole_cli.viz.artefacts import load_run
+
+    art = load_run(run_dir, states=False, recording=False)
+    if not art.holes:
+        return []
+    r = 0.5 * config.scene.workpiece.hole_diameter_m
+    ents, frames = [], []
+    for h in art.holes:
+        rgba = TARGET_COLOR if h.index == art.target_hole else HOLE_COLOR
+        name = f"hole_{h.index}"
+        ents.append(entity(f"localize/{name}", time_ns, arrows=axes_arrows(h.T_base_hole),
+                           lines=[ring(h.T_base_hole, r, rgba)],
+                           texts=[label(h.T_base_hole, name + (" (target)" if h.index ==
+                                                              art.target_hole else ""), rgba)]))
+        frames.append(("base", name, h.T_base_hole))
+    return [("/localize/holes", scene_update(ents)),
+            (fx.TF_TOPIC, fx.frame_transforms(frames, time_ns))]
+
+
+def truth_messages(config, truth, time_ns: int) -> list[tuple[str, bytes]]:
+    """The true workpiece (top surface and end flanges) and hole frames (simulation only)."""
+    import foxglove.messages as fm
+
+    from peghole_cli.scene.workpiece import hole_positions, leg_boxes, make_profile, top_mesh
+
+    if truth is None or truth.T_base_workpiece is None:
+        return []
+    wc = config.scene.workpiece
+    prof = make_profile(wc)
+    V, F, _ = top_mesh(prof, hole_positions(wc, prof), wc.width_m)
+    cubes = [fm.CubePrimitive(pose=fx.pose(b.T_workpiece_box),
+                              size=fm.Vector3(x=2 * float(b.half_size_m[0]),
+                                              y=2 * float(b.half_size_m[1]),
+                                              z=2 * float(b.half_size_m[2])),
+                              color=_color(TRUTH_COLOR))
+             for b in leg_boxes(prof, wc.width_m, wc.thickness_m)]
+    ents = [entity("truth/workpiece", time_ns, "true/workpiece",
+                   triangles=[triangles(V, F, TRUTH_COLOR)], cubes=cubes)]
+    frames = [("base", "true/workpiece", truth.T_base_workpiece)]
+    for i, h in enumerate(truth.holes):
+        name = f"true/hole_{i}"
+        ents.append(entity(f"truth/hole_{i}", time_ns, arrows=axes_arrows(h.T_base_hole),
+                           lines=[ring(h.T_base_hole, 0.5 * h.diameter_m, TRUTH_COLOR)]))
+        frames.append(("base", name, h.T_base_hole))
+    return [("/truth/scene", scene_update(ents)), (fx.TF_TOPIC, fx.frame_transforms(frames, time_ns))]
+
+
+def robot_model_messages(config, time_ns: int) -> list[tuple[str, bytes]]:
+    """The Panda's visual meshes, one entity per visual locked to its frame on /tf."""
+    from peghole_cli.viz.robot import robot_visual
+
+    rv = robot_visual(config)
+    ents = []
+    for name, m in zip(rv.names, rv.meshes()):
+        V, F = cluster_mesh(m.vertices.astype(float), m.faces, ROBOT_CELL_M)
+        rgb = m.colors.mean(axis=0) if len(m.colors) else np.array(WHITE[:3])
+        ents.append(entity(f"robot/{name}", time_ns, name, frame_locked=True,
+                           triangles=[triangles(V, F, (*map(float, rgb), 1.0),
+                                                grid=ROBOT_GRID)]))
+    return [("/robot/model", scene_update(ents))]
+
+
+class FoxgloveScene:
+    """Session side of the Foxglove channels: the rig frames, the motion hook and the stage-end
+    scenes; ``write(topic, bytes, time_ns)`` is the recording writer's ``write_raw``."""
+
+    def __init__(self, writer, config, run_dir: Path):
+        self.writer = writer
+        self.config = config
+        self.run_dir = Path(run_dir)
+        self.telemetry: fx.FoxgloveTelemetry | None = None
+        self._truth_written = False
+        self._robot_written = False
+        self._truth = None
+
+    def attach(self, backend) -> None:
+        """Hook into a `RecordingBackend` (its robot's motion hooks, its ground truth)."""
+        self._truth = backend.ground_truth()
+        frames = rig_frames(self.config, self.run_dir, self._truth)
+        self.telemetry = fx.FoxgloveTelemetry(self.writer, frames)
+        backend.robot.motion_hooks.insert(0, self._on_motion)
+        t = backend.clock.time_ns
+        self._emit(truth_messages(self.config, self._truth, t))
+
+    def _emit(self, msgs: list[tuple[str, bytes]], time_ns: int | None = None) -> None:
+        for topic, data in msgs:
+            self.writer.write_raw(topic, data, self._time if time_ns is None else time_ns)
+
+    _time = 0
+
+    def _on_motion(self, samples, controller) -> None:
+        if not self._robot_written and samples:
+            self._robot_written = True
+            self._emit(robot_model_messages(self.config, int(samples[0][1].time_ns)),
+                       int(samples[0][1].time_ns))
+        if self.telemetry is not None:
+            self.telemetry.on_motion(samples, controller)
+
+    def stage_end(self, stage: str, time_ns: int) -> None:
+        """Write the scene of a stage that just ended (its folder is in place)."""
+        self._time = int(time_ns)
+        if stage == "calibrate" and self.telemetry is not None:
+            frames = rig_frames(self.config, self.run_dir, self._truth, robot_links=False)
+            self.telemetry.frames.T_flange_camera = frames.T_flange_camera
+            self.telemetry.frames.T_left_right = frames.T_left_right
+        elif stage == "detect":
+            for topic, data, t in detect_messages(self.run_dir, time_ns):
+                self.writer.write_raw(topic, data, t)
+        elif stage == "reconstruct":
+            self._emit(reconstruct_messages(self.run_dir, self.config, time_ns))
+        elif stage == "localize":
+            self._emit(localize_messages(self.run_dir, self.config, time_ns))

@@ -1,0 +1,106 @@
+"""``peghole viz --foxglove``: the SDK's WebSocket server, spoken to over the wire by a client of
+the Foxglove WebSocket protocol (the `websockets` package), on 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("foxglove")
+ws_client = pytest.importorskip("websockets.sync.client")
+
+from peghole_cli.interfaces import JointVelocities, RobotMode, RobotState  # noqa: E402
+from peghole_cli.recording import codec  # noqa: E402
+from peghole_cli.recording import foxglove as fx  # noqa: E402
+from peghole_cli.recording.mcap_io import RecordingWriter  # noqa: E402
+
+
+def small_recording(path):
+    """A recording with the bit-exact block, /robot/signals and /tf of 30 periods."""
+    frames = fx.RigFrames(np.eye(4), np.eye(4), np.eye(4))
+    states = []
+    for k in range(30):
+        q = np.full(7, 0.01 * k)
+        T = np.eye(4)
+        T[:3, 3] = (0.3 + 0.001 * k, 0.0, 0.5)
+        states.append(RobotState(time_ns=(k + 1) * 1_000_000, q=q, dq=np.zeros(7),
+                                 tau_J=np.ones(7), dq_d=np.zeros(7), O_T_EE=T,
+                                 robot_mode=RobotMode.MOVE))
+    with RecordingWriter(path) as w:
+        w.write_raw("/robot/control", codec.encode_control_block(
+            [(s, JointVelocities(np.zeros(7), False)) for s in states]), states[0].time_ns)
+        fx.FoxgloveTelemetry(w, frames).on_motion(
+            [(k, s, None) for k, s in enumerate(states) if k % 10 == 0], None)
+    return path
+
+
+def test_tracks_skip_the_peghole_only_block_channel(tmp_path):
+    from peghole_cli.viz.foxglove_server import read_tracks
+
+    tracks, msgs = read_tracks(small_recording(tmp_path / "r.mcap"))
+    assert {t.topic for t in tracks.values()} == {"/tf", "/robot/signals"}
+    assert len(msgs) == 6 and [m[0] for m in msgs] == sorted(m[0] for m in msgs)
+
+
+def test_bad_input_is_one_clear_error(tmp_path):
+    from peghole_cli.errors import UserError
+    from peghole_cli.viz.foxglove_server import serve
+
+    with pytest.raises(UserError, match="no recording.mcap") as e:
+        serve(tmp_path, port=0)
+    assert e.value.exit_code == 2
+    (tmp_path / "recording.mcap").write_bytes(b"not mcap")
+    with pytest.raises(UserError, match="not an MCAP file"):
+        serve(tmp_path, port=0)
+    with pytest.raises(UserError, match="--rate"):
+        serve(tmp_path, port=0, rate=-1.0)
+
+
+def test_a_foxglove_client_receives_the_recorded_messages(tmp_path):
+    from peghole_cli.viz.foxglove_server import FoxgloveReplay
+
+    path = small_recording(tmp_path / "recording.mcap")
+    replay = FoxgloveReplay(tmp_path, port=0)
+    try:
+        assert replay.url.startswith("ws://127.0.0.1:")
+        with ws_client.connect(replay.url, subprotocols=["foxglove.sdk.v1",
+                                                           "foxglove.websocket.v1"],
+                               open_timeout=10) as ws:
+            channels = {}
+            deadline = 50
+            while len(channels) < 2 and deadline:
+                deadline -= 1
+                msg = json.loads(ws.recv(timeout=10))
+                if msg.get("op") == "advertise":
+                    for ch in msg["channels"]:
+                        channels[ch["topic"]] = ch
+            assert channels["/tf"]["schemaName"] == "foxglove.FrameTransforms"
+            assert channels["/tf"]["encoding"] == "protobuf"
+            assert channels["/robot/signals"]["encoding"] == "json"
+            assert "/robot/control" not in channels
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": 7, "channelId": channels["/tf"]["id"]}]}))
+            time.sleep(1.0)  # the server registers the subscription asynchronously
+            sender = threading.Thread(target=replay.play, kwargs={"rate": 0.0}, daemon=True)
+            sender.start()
+            got = []
+            while len(got) < 3:
+                frame = ws.recv(timeout=10)
+                if isinstance(frame, bytes) and frame[0] == 0x01:  # MessageData
+                    sub, t = struct.unpack_from("<IQ", frame, 1)
+                    assert sub == 7
+                    got.append((t, frame[13:]))
+            sender.join(timeout=10)
+    finally:
+        replay.close()
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as fh:
+        recorded = [(m.log_time, m.data) for _, ch, m in make_reader(fh).iter_messages()
+                    if ch.topic == "/tf"]
+    assert got == recorded
