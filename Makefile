@@ -17,7 +17,7 @@ $(PY):
 	$(PY) -m pip install -q --upgrade pip
 
 $(STAMP): pyproject.toml constraints.txt | $(PY)
-	$(PY) -m pip install -q -c constraints.txt -e '.[dev,panda]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev,panda,ray]'
 	touch $(STAMP)
 
 # Mesa EGL for MuJoCo's offscreen renderer; Chromium renders the viz page in its test.
