@@ -184,10 +184,13 @@ def _png(path: Path, w: int, h: int, bit_depth: int = 8) -> Path:
 
 
 def _header_only_png(path: Path, w: int, h: int) -> Path:
-    """A PNG whose header declares w x h and whose data is cut off (a 'bomb' of 60 bytes)."""
+    """A PNG whose header declares w x h and whose pixel data is cut off (under 100 bytes)."""
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
     ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
-    crc = struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + ihdr + crc)
+    idat = zlib.compress(b"\x00" * 4096)[:20]
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat))
     return path
 
 
