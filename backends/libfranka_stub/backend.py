@@ -49,7 +49,8 @@ class LibfrankaStubBackend(BackendBase):
                 from backends.libfranka_stub.emulated_cell import CellClient, EmulatorProcess
 
                 self._emulator = EmulatorProcess.start(config)
-                self._cell = CellClient(self._emulator.host, self._emulator.cell_port)
+                self._cell = CellClient(self._emulator.host, self._emulator.cell_port,
+                                        process=self._emulator)
                 address = self._emulator.host
             else:
                 address = bc.robot_ip

@@ -141,10 +141,12 @@ def _stop(proc: subprocess.Popen) -> None:
 
 
 class CellClient:
-    def __init__(self, host: str, port: int = CELL_PORT, timeout_s: float = 60.0):
+    def __init__(self, host: str, port: int = CELL_PORT, timeout_s: float = 60.0,
+                 process: EmulatorProcess | None = None):
         self.addr = (host, port)
         self.timeout_s = timeout_s
         self.sock: socket.socket | None = None
+        self.process = process
 
     def _connect(self) -> socket.socket:
         if self.sock is None:
@@ -170,6 +172,10 @@ class CellClient:
             blob = self._read(nb) if nb else b""
         except (OSError, ConnectionError, ValueError) as exc:
             self.close()
+            p = self.process
+            if p is not None and p.proc.poll() is not None:  # the robot itself is gone
+                raise NetworkException(f"lost the connection to the robot: the FCI emulator "
+                                       f"exited (status {p.proc.returncode})") from None
             raise NetworkException(f"lost the connection to the emulated cell "
                                    f"{self.addr[0]}:{self.addr[1]}: {exc}") from None
         if "error" in head:

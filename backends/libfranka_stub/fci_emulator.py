@@ -244,6 +244,8 @@ class FciEmulator:
         m.ticks += 1
         t_s = m.ticks * DT
         if f.kill_motion and self._in_fault_window(f.kill_motion, f.kill_at_s, t_s):
+            print(f"[fci-emulator] killed (fault) {t_s:.3f} s into motion {m.index}",
+                  file=sys.stderr, flush=True)
             os.kill(os.getpid(), signal.SIGKILL)
         if f.reflex and self._in_fault_window(f.reflex_motion, f.reflex_at_s, t_s):
             self._reflex([f.reflex])
@@ -324,6 +326,9 @@ class FciEmulator:
 
     def _end_motion(self, status: int, keep_mode: bool = False) -> None:
         m = self.motion
+        if m is not None and os.environ.get("PEGHOLE_FCI_VERBOSE"):
+            print(f"[fci-emulator] motion {m.index} ended after {m.ticks} periods: "
+                  f"{P.MoveStatus(status).name}", file=sys.stderr, flush=True)
         self.motion = None
         if not keep_mode:
             self.robot_mode = P.RobotMode.IDLE

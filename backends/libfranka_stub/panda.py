@@ -129,10 +129,13 @@ class PandaRobot:
         self.library = libfranka_version()
         self.limits = limits or panda_limits()
         self._log: deque[RobotState] = deque(maxlen=LOG_LENGTH)
+        self._F_T_EE_key: tuple | None = None
+        self._EE_T_F_cached = np.eye(4)
         self._reflex: ControlException | None = None
         self._prompt = prompt
         self.stats = {"motions": 0, "periods": 0, "late_periods": 0}
         self.callback_s: deque[float] = deque(maxlen=200_000)  # wall time of each period here
+        self.user_s: deque[float] = deque(maxlen=200_000)  # ... of which the controller's call
         self._configure()
 
     def connection_info(self) -> dict:
@@ -155,10 +158,21 @@ class PandaRobot:
 
     # ------------------------------------------------------------------ state
 
+    def _EE_T_F(self, F_T_EE_values) -> np.ndarray:
+        """inv(F_T_EE), cached: the end effector changes only when Desk or setEE changes it."""
+        key = tuple(F_T_EE_values)
+        if key != self._F_T_EE_key:
+            F_T_EE = column_major(key)
+            R, p = F_T_EE[:3, :3], F_T_EE[:3, 3]
+            inv = np.eye(4)
+            inv[:3, :3] = R.T
+            inv[:3, 3] = -R.T @ p
+            self._F_T_EE_key, self._EE_T_F_cached = key, inv
+        return self._EE_T_F_cached
+
     def _convert(self, raw) -> RobotState:
         O_T_EE = column_major(raw.O_T_EE)
-        F_T_EE = column_major(raw.F_T_EE)
-        flange = O_T_EE @ np.linalg.inv(F_T_EE)
+        flange = O_T_EE @ self._EE_T_F(raw.F_T_EE)
         flange[3] = (0.0, 0.0, 0.0, 1.0)
         s = RobotState(time_ns=int(raw.time.to_msec()) * 1_000_000,
                        q=np.array(raw.q, dtype=float), dq=np.array(raw.dq, dtype=float),
@@ -258,7 +272,9 @@ class PandaRobot:
                     if check:
                         self._check(dq, s.dq_d, ddq_d)
                 else:
+                    t1 = time.perf_counter()
                     cmd = callback(s, period)
+                    self.user_s.append(time.perf_counter() - t1)
                     dq = np.asarray(cmd.dq, dtype=float)
                     if check:
                         self._check(dq, s.dq_d, ddq_d)
