@@ -25,6 +25,7 @@ owns the 1 kHz loop; this adapter translates:
 
 from __future__ import annotations
 
+import math
 import re
 import sys
 import time
@@ -128,6 +129,8 @@ class PandaRobot:
         self.server_version = int(self.robot.server_version())
         self.library = libfranka_version()
         self.limits = limits or panda_limits()
+        self._lim_lists = (self.limits.velocity_rad_s.tolist(),
+                           self.limits.acceleration_rad_s2.tolist(), self.limits.jerk_rad_s3.tolist())
         self._log: deque[RobotState] = deque(maxlen=LOG_LENGTH)
         self._F_T_EE_key: tuple | None = None
         self._EE_T_F_cached = np.eye(4)
@@ -192,24 +195,33 @@ class PandaRobot:
 
     # ------------------------------------------------------------------ control
 
-    def _check(self, dq: np.ndarray, dq_d: np.ndarray, ddq_d: np.ndarray) -> None:
-        """What the robot checks on the next command, against its own dq_d / ddq_d."""
-        lim, dt, tol = self.limits, 1e-3, 1.0 + 1e-6
-        if dq.shape != (7,) or not np.all(np.isfinite(dq)):
+    def _check(self, dq, dq_d, ddq_d) -> None:
+        """What the robot checks on the next command, against ``dq_d`` / ``ddq_d``.
+
+        Plain Python over the 7 joints: for 7 numbers it is several times faster than numpy's
+        per-call overhead, and it runs inside the 1 ms period.
+        """
+        lim, tol = self._lim_lists, 1.0 + 1e-6
+        dq = [float(v) for v in dq]
+        if len(dq) != 7 or not all(math.isfinite(v) for v in dq):
             raise ControlException("invalid_command",
                                    f"joint velocity command must be 7 finite values, got {dq!r}")
-        ddq = (dq - dq_d) / dt
-        dddq = (ddq - ddq_d) / dt
-        for name, value, bound in (
-                ("joint_motion_generator_velocity_limits_violation", dq, lim.velocity_rad_s),
-                ("joint_motion_generator_velocity_discontinuity", ddq, lim.acceleration_rad_s2),
-                ("joint_motion_generator_acceleration_discontinuity", dddq, lim.jerk_rad_s3)):
-            over = np.abs(value) > bound * tol
-            if over.any():
-                j = int(np.argmax(np.abs(value) / bound))
-                raise ControlException(name, f"joint {j + 1}: |{value[j]:.4g}| exceeds the "
-                                       f"limit {bound[j]:.4g} (not sent to the robot)",
-                                       tuple(self._log))
+        worst = None
+        for j in range(7):
+            acc = (dq[j] - dq_d[j]) * 1e3
+            jerk = (acc - ddq_d[j]) * 1e3
+            for k, (value, bound) in enumerate(((dq[j], lim[0][j]), (acc, lim[1][j]),
+                                                (jerk, lim[2][j]))):
+                if abs(value) > bound * tol and (worst is None or k < worst[0] or (
+                        k == worst[0] and abs(value) / bound > abs(worst[2]) / worst[3])):
+                    worst = (k, j, value, bound)
+        if worst is not None:
+            k, j, value, bound = worst
+            name = ("joint_motion_generator_velocity_limits_violation",
+                    "joint_motion_generator_velocity_discontinuity",
+                    "joint_motion_generator_acceleration_discontinuity")[k]
+            raise ControlException(name, f"joint {j + 1}: |{value:.4g}| exceeds the limit "
+                                   f"{bound:.4g} (not sent to the robot)", tuple(self._log))
 
     def _stop_step(self, dq_d: np.ndarray, ddq_d: np.ndarray) -> np.ndarray:
         """One period of a jerk-limited stop from the robot's dq_d / ddq_d (half the limits)."""
@@ -255,16 +267,16 @@ class PandaRobot:
                 self.stats["periods"] += 1
                 if period > 0.0015:
                     self.stats["late_periods"] += 1
-                ddq_d = np.array(raw.ddq_d, dtype=float)
+                ddq_d = raw.ddq_d
                 if box["finishing"]:
                     box["stop_t"] += period
-                    if np.abs(s.dq_d).max() < REST_DQ_RAD_S and np.abs(ddq_d).max() < 1e-2:
+                    if np.abs(s.dq_d).max() < REST_DQ_RAD_S and max(map(abs, ddq_d)) < 1e-2:
                         return lf.motion_finished(lf.JointVelocities([0.0] * 7))
                     if box["stop_t"] > STOP_TIMEOUT_S:
                         raise ControlException("motion_finish_timeout",
                                                "the robot's dq_d did not come to rest", tuple(self._log))
                     # libfranka's limiter ramps a zero command down within the limits itself
-                    dq = self._stop_step(s.dq_d, ddq_d) if check else np.zeros(7)
+                    dq = self._stop_step(s.dq_d, np.array(ddq_d)) if check else np.zeros(7)
                     return lf.JointVelocities(dq.tolist())
                 if box["first"] is not None:
                     cmd, box["first"] = box["first"], None
@@ -280,7 +292,7 @@ class PandaRobot:
                         self._check(dq, s.dq_d, ddq_d)
                     else:
                         self._check(dq, own["dq"], own["ddq"])
-                        own["ddq"], own["dq"] = (dq - own["dq"]) / 1e-3, dq
+                        own["ddq"], own["dq"] = (dq - own["dq"]) * 1e3, dq
                 if cmd.motion_finished:
                     box["finishing"] = True
                 self.callback_s.append(time.perf_counter() - t0)
