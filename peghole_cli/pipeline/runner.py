@@ -57,9 +57,16 @@ def digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()
 
 
+MAX_MANIFEST_BYTES = 16 << 20  # ours are a few kB; a bigger one is not ours
+
+
 def read_manifest(folder: Path) -> dict | None:
+    """The manifest of a stage folder, or None if it is absent, unreadable or implausible."""
+    p = folder / MANIFEST
     try:
-        m = json.loads((folder / MANIFEST).read_text())
+        if p.stat().st_size > MAX_MANIFEST_BYTES:
+            return None
+        m = json.loads(p.read_text())
     except (OSError, ValueError, RecursionError):
         return None
     return m if isinstance(m, dict) else None
