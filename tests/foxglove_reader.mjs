@@ -32,14 +32,21 @@ for (const ch of reader.channelsById.values()) {
 const topicOf = new Map([...reader.channelsById.values()].map((c) => [c.id, c]));
 
 const counts = {};
-const out = { schemas, counts, tf_pairs: 0, cloud_points: 0, hole_entities: 0, signals_q_len: 0 };
+const out = {
+  schemas, counts, tf_pairs: 0, tf_flange: 0, cloud_points: 0, hole_entities: 0, signals_q_len: 0,
+};
 for await (const msg of reader.readMessages()) {
   const ch = topicOf.get(msg.channelId);
   counts[ch.topic] = (counts[ch.topic] ?? 0) + 1;
   const schema = reader.schemasById.get(ch.schemaId);
   if (ch.messageEncoding === "protobuf") {
     const m = types.get(schema.id).decode(msg.data);
-    if (ch.topic === "/tf" && counts[ch.topic] === 1) out.tf_pairs = m.transforms.length;
+    if (ch.topic === "/tf") {
+      out.tf_pairs = Math.max(out.tf_pairs, m.transforms.length);
+      for (const t of m.transforms) {
+        if (t.parentFrameId === "base" && t.childFrameId === "flange") out.tf_flange += 1;
+      }
+    }
     if (ch.topic === "/reconstruct/merged/cloud") out.cloud_points = m.data.length / m.pointStride;
     if (ch.topic === "/localize/holes") out.hole_entities = m.entities.length;
   } else if (ch.topic === "/robot/signals" && counts[ch.topic] === 1) {

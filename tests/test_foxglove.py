@@ -203,8 +203,12 @@ def test_controller_channels_give_the_papers_figures(recording):
             assert len(m[key]) == 6, key
         np.testing.assert_allclose(m["e_d_r"], np.subtract(m["x_d"], m["x_r"]), atol=2e-6)
         assert 0.0 <= m["sigma1"] < 1e-3
-    # the approach drives sigma1 (eq. 6) down: Fig. 9
-    assert app[-1]["sigma1"] < 1e-5 < app[0]["sigma1"]
+    # the approach moves the tip by centimetres and ends aligned (Fig. 9) on its path
+    assert app[-1]["sigma1"] < 1e-5
+    assert np.linalg.norm(np.subtract(app[-1]["p_tip_m"], app[0]["p_tip_m"])) > 0.01
+    assert np.linalg.norm(app[-1]["position_error_m"]) < 1e-4
+    np.testing.assert_allclose(app[-1]["position_error_m"],
+                               np.subtract(app[-1]["p_d_m"], app[-1]["p_tip_m"]), atol=2e-6)
     # the insertion's contact shows in the filtered wrench: Fig. 7
     fz = np.array([m["h_filtered"][2] for m in ins])
     assert np.abs(fz).max() > 0.5
@@ -301,4 +305,5 @@ def test_typescript_reference_reader(recording, tmp_path_factory):
     assert out["schemas"]["/localize/holes"] == "foxglove.SceneUpdate"
     assert out["counts"]["/robot/signals"] > 500
     assert out["tf_pairs"] >= 6 and out["cloud_points"] > 500 and out["hole_entities"] == 4
+    assert out["tf_flange"] == out["counts"]["/robot/signals"]  # one per sampled period
     assert out["signals_q_len"] == 7

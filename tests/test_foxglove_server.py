@@ -104,3 +104,22 @@ def test_a_foxglove_client_receives_the_recorded_messages(tmp_path):
         recorded = [(m.log_time, m.data) for _, ch, m in make_reader(fh).iter_messages()
                     if ch.topic == "/tf"]
     assert got == recorded
+
+
+def test_a_broken_artefact_skips_its_channel_and_never_fails_the_run(tmp_path, capsys):
+    from peghole_cli.config import Config
+    from peghole_cli.recording.mcap_io import iter_messages
+    from peghole_cli.viz.foxglove_scene import FoxgloveScene
+
+    (tmp_path / "scan").mkdir()
+    (tmp_path / "scan" / "views.json").write_text(json.dumps(
+        {"views": [{"index": 0, "capture_time_ns": 5}]}))
+    (tmp_path / "detect").mkdir()
+    (tmp_path / "detect" / "detections.json").write_text(json.dumps(
+        {"images": [{"view": "0", "side": "left", "detections": [{"score": 0.9}]}]}))
+    with RecordingWriter(tmp_path / "r.mcap") as w:
+        FoxgloveScene(w, Config(), tmp_path).stage_end("detect", 9)
+    assert "foxglove channels: stage detect skipped (KeyError" in capsys.readouterr().err
+    logged = [m.json()["message"] for m in iter_messages(tmp_path / "r.mcap")
+              if m.topic == "/log/foxglove"]
+    assert len(logged) == 1 and "box_xyxy" in logged[0]

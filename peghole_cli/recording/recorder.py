@@ -1,8 +1,9 @@
 """A Backend wrapper that writes everything crossing the backend boundary to a recording.
 
 Per control period: the `RobotState` handed to the controller and the command it returned, in
-binary blocks of up to 1000 periods on ``/robot/control``.  Per
-capture: both images (PNG in foxglove.CompressedImage) and the flange pose as a /tf message.
+binary blocks of up to 1000 periods on ``/robot/control``; at a motion's end, the motion hooks
+get every 10th period (the Foxglove channels of `recording.foxglove`).  Per capture: both images
+(PNG in foxglove.CompressedImage).
 Once: the device calibration and, in simulation, the ground truth (again whenever the
 calibration target moves).  Time stamps are robot/sim time, never the wall clock.
 """

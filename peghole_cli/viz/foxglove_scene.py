@@ -23,6 +23,7 @@ vertices rounded to a 2^-14 m grid (`MESH_GRID`).
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -336,26 +337,40 @@ class FoxgloveScene:
         self.config = config
         self.run_dir = Path(run_dir)
         self.telemetry: fx.FoxgloveTelemetry | None = None
-        self._truth_written = False
         self._robot_written = False
         self._truth = None
+        self._time = 0
 
     def attach(self, backend) -> None:
         """Hook into a `RecordingBackend` (its robot's motion hooks, its ground truth)."""
         self._truth = backend.ground_truth()
+        self._time = backend.clock.time_ns
+        backend.robot.motion_hooks.insert(0, self._on_motion)
+        self._guarded("attach", self._attach)
+
+    def _attach(self) -> None:
         frames = rig_frames(self.config, self.run_dir, self._truth)
         self.telemetry = fx.FoxgloveTelemetry(self.writer, frames)
-        backend.robot.motion_hooks.insert(0, self._on_motion)
-        t = backend.clock.time_ns
-        self._emit(truth_messages(self.config, self._truth, t))
+        self._emit(truth_messages(self.config, self._truth, self._time))
 
     def _emit(self, msgs: list[tuple[str, bytes]], time_ns: int | None = None) -> None:
         for topic, data in msgs:
             self.writer.write_raw(topic, data, self._time if time_ns is None else time_ns)
 
-    _time = 0
+    def _guarded(self, what: str, fn, *args) -> None:
+        """A view must never fail the run it shows: an error skips that part of the channels,
+        says so on stderr and in the recording (``/log/foxglove``)."""
+        try:
+            fn(*args)
+        except Exception as exc:  # noqa: BLE001
+            msg = f"foxglove channels: {what} skipped ({type(exc).__name__}: {exc})"
+            print(f"warning: {msg}", file=sys.stderr)
+            self.writer.write("/log/foxglove", {"message": msg}, self._time)
 
     def _on_motion(self, samples, controller) -> None:
+        self._guarded("motion", self._motion, samples, controller)
+
+    def _motion(self, samples, controller) -> None:
         if not self._robot_written and samples:
             self._robot_written = True
             self._emit(robot_model_messages(self.config, int(samples[0][1].time_ns)),
@@ -366,6 +381,9 @@ class FoxgloveScene:
     def stage_end(self, stage: str, time_ns: int) -> None:
         """Write the scene of a stage that just ended (its folder is in place)."""
         self._time = int(time_ns)
+        self._guarded(f"stage {stage}", self._stage_end, stage, int(time_ns))
+
+    def _stage_end(self, stage: str, time_ns: int) -> None:
         if stage == "calibrate" and self.telemetry is not None:
             frames = rig_frames(self.config, self.run_dir, self._truth, robot_links=False)
             self.telemetry.frames.T_flange_camera = frames.T_flange_camera
