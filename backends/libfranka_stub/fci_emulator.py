@@ -206,8 +206,11 @@ class FciEmulator:
             item = self.pending.popleft()
             if item[1] == self.message_id:
                 best = item
+            else:
+                self.stats["stale"] = self.stats.get("stale", 0) + 1
         while self.pending and self.pending[0][1] < self.message_id:
             self.pending.popleft()
+            self.stats["stale"] = self.stats.get("stale", 0) + 1
         return best
 
     def _in_fault_window(self, motion: int, at_s: float, t_s: float,
@@ -268,6 +271,10 @@ class FciEmulator:
             ddq = self.ddq_c.copy()
             if m.lost_in_row >= MAX_LOST_IN_ROW:
                 flags.append("communication_constraints_violation")
+                print(f"[fci-emulator] {m.lost_in_row} periods in a row without a fresh command "
+                      f"({m.ticks} into motion {m.index}; commands too late so far: "
+                      f"{self.stats.get('stale', 0)}, emulator ticks re-based: "
+                      f"{self.stats['rebased']})", file=sys.stderr, flush=True)
         else:
             m.lost_in_row = 0
             m.last_command_id = cmd[1]

@@ -26,6 +26,7 @@ owns the 1 kHz loop; this adapter translates:
 from __future__ import annotations
 
 import math
+import os
 import re
 import sys
 import time
@@ -279,6 +280,8 @@ class PandaRobot:
                     dq = self._stop_step(s.dq_d, np.array(ddq_d)) if check else np.zeros(7)
                     return lf.JointVelocities(dq.tolist())
                 if box["first"] is not None:
+                    # libfranka raised this thread to SCHED_FIFO where it could: record it
+                    self.stats["sched_fifo"] = os.sched_getscheduler(0) == os.SCHED_FIFO
                     cmd, box["first"] = box["first"], None
                     dq = np.asarray(cmd.dq, dtype=float)
                     if check:
@@ -331,8 +334,8 @@ class PandaRobot:
             if not confirmed:
                 detail = f": {self._reflex.message}" if self._reflex is not None else ""
                 raise CommandException(
-                    f"the robot stopped with {what}{detail}; automatic error recovery needs the "
-                    "operator's confirmation (run on a terminal, or set backend.auto_recover: true)")
+                    f"{what}{detail}; automatic error recovery needs the operator's confirmation "
+                    "(run on a terminal, or set backend.auto_recover: true)")
         try:
             self.robot.automatic_error_recovery()
         except RuntimeError as exc:
