@@ -36,17 +36,27 @@ class Section(BaseModel):
                               allow_inf_nan=False, str_max_length=4096)
 
 
-def _vec(n: int, lo: float, hi: float) -> Any:
-    """A tuple of ``n`` floats, each in [lo, hi]."""
-    return tuple[(Annotated[float, Field(ge=lo, le=hi)],) * n]
-
+# Bounded floats, for the elements of vectors.
+_Coord = Annotated[float, Field(ge=-2.0, le=2.0)]  # a position in the robot's base frame [m]
+Deg = Annotated[float, Field(ge=-360.0, le=360.0)]
+_KObserver = Annotated[float, Field(ge=0.001, le=999.0)]
+_Offset = Annotated[float, Field(ge=-0.5, le=0.5)]
+_Pos1e4 = Annotated[float, Field(ge=1e-06, le=10000.0)]
+_Pos1e6 = Annotated[float, Field(ge=1e-06, le=1000000.0)]
+_Upto0_05 = Annotated[float, Field(ge=0.0, le=0.05)]
+_Upto0_1 = Annotated[float, Field(ge=0.0, le=0.1)]
+_Upto1 = Annotated[float, Field(ge=0.0, le=1.0)]
+_Upto10 = Annotated[float, Field(ge=0.0, le=10.0)]
+_Upto150 = Annotated[float, Field(ge=0.0, le=150.0)]
+_Upto1e4 = Annotated[float, Field(ge=0.0, le=10000.0)]
+_Upto1e5 = Annotated[float, Field(ge=0.0, le=100000.0)]
+_Upto1e6 = Annotated[float, Field(ge=0.0, le=1000000.0)]
 
 Vec3 = tuple[float, float, float]
 Vec7 = tuple[float, float, float, float, float, float, float]
 Vec6 = tuple[float, float, float, float, float, float]
-Pos3 = _vec(3, -2.0, 2.0)  # a position in the robot's base frame or a flange offset [m]
-Deg3 = _vec(3, -360.0, 360.0)
-Deg = Annotated[float, Field(ge=-360.0, le=360.0)]
+Pos3 = tuple[_Coord, _Coord, _Coord]
+Deg3 = tuple[Deg, Deg, Deg]
 
 
 @functools.cache
@@ -75,15 +85,15 @@ class Perturbation(Section):
 class MujocoBackendConfig(Section):
     kind: Literal["mujoco"] = "mujoco"
     timestep_s: float = Field(0.001, gt=0.0, le=0.001, description="Physics time step [s]; the 1 ms control period is an integer number of steps.")
-    velocity_gain_Nm_s_per_rad: _vec(7, 0.0, 1e5) = Field(
+    velocity_gain_Nm_s_per_rad: tuple[_Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5] = Field(
         (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0),
         description="Gains of the emulated internal joint-velocity loop of the Panda [N m s/rad].",
     )
-    position_gain_Nm_per_rad: _vec(7, 0.0, 1e6) = Field(
+    position_gain_Nm_per_rad: tuple[_Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6] = Field(
         (3000.0, 3000.0, 3000.0, 3000.0, 1250.0, 750.0, 250.0),
         description="Gains on the integral of the joint-velocity error (the commanded velocity integrated from the motion start) of the emulated internal loop [N m/rad]; 0 gives a pure velocity loop.",
     )
-    armature_kgm2: _vec(7, 0.0, 10.0) = Field(
+    armature_kgm2: tuple[_Upto10, _Upto10, _Upto10, _Upto10, _Upto10, _Upto10, _Upto10] = Field(
         (0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05),
         description="Reflected rotor inertia of each joint in the plant (motor side of the torque sensor) [kg m^2].",
     )
@@ -96,11 +106,11 @@ class MujocoBackendConfig(Section):
 class PybulletBackendConfig(Section):
     kind: Literal["pybullet"] = "pybullet"
     timestep_s: float = Field(0.001, gt=0.0, le=0.001, description="Physics time step [s]; the 1 ms control period is an integer number of steps.")
-    velocity_gain_Nm_s_per_rad: _vec(7, 0.0, 1e5) = Field(
+    velocity_gain_Nm_s_per_rad: tuple[_Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5] = Field(
         (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0),
         description="Gains of the emulated internal joint-velocity loop of the Panda [N m s/rad] (evaluated implicitly: pybullet has no rotor inertia).",
     )
-    position_gain_Nm_per_rad: _vec(7, 0.0, 1e6) = Field(
+    position_gain_Nm_per_rad: tuple[_Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6] = Field(
         (3000.0, 3000.0, 3000.0, 3000.0, 1250.0, 750.0, 250.0),
         description="Gains on the integral of the joint-velocity error of the emulated internal loop [N m/rad]; 0 gives a pure velocity loop.",
     )
@@ -215,7 +225,7 @@ class CameraConfig(Section):
     baseline_m: float = Field(0.050, gt=0.005, lt=0.5, description="Stereo baseline, left (master) to right [m].")
     noise_sigma_gl: float = Field(2.0, ge=0.0, le=20.0, description="Gaussian sensor noise [grey levels].")
     exposure: float = Field(1.0, gt=0.05, lt=5.0, description="Relative exposure (gain on the rendered radiance).")
-    mount_xyz_m: _vec(3, -0.5, 0.5) = Field((0.035355, -0.035355, 0.07), description="Nominal position of the left imager in the flange frame [m] (beside the hand, 50 mm off the peg axis across the finger direction, lens 70 mm below the flange so fingers and peg stay out of view).")
+    mount_xyz_m: tuple[_Offset, _Offset, _Offset] = Field((0.035355, -0.035355, 0.07), description="Nominal position of the left imager in the flange frame [m] (beside the hand, 50 mm off the peg axis across the finger direction, lens 70 mm below the flange so fingers and peg stay out of view).")
     mount_rpy_deg: Deg3 = Field((0.0, 0.0, 45.0), description="Nominal orientation (roll, pitch, yaw; URDF fixed-axis XYZ) of the left imager's optical frame in the flange frame [deg]; default: looking along the peg (flange z), baseline along the finger direction.")
 
 
@@ -225,8 +235,8 @@ class RobotConfig(Section):
         description="Start/home joint configuration [rad].",
     )
     load_mass_kg: float = Field(0.9, gt=0.0, lt=3.0, description="Gripper + camera support + peg mass on the flange [kg].")
-    load_com_m: _vec(3, -0.5, 0.5) = Field((0.0, 0.0, 0.06), description="Centre of mass of the load in the flange frame [m].")
-    load_inertia_kgm2: _vec(3, 0.0, 1.0) = Field((0.004, 0.004, 0.002), description="Principal barycentric inertia of the load along the flange axes (Ixx, Iyy, Izz) [kg m^2].")
+    load_com_m: tuple[_Offset, _Offset, _Offset] = Field((0.0, 0.0, 0.06), description="Centre of mass of the load in the flange frame [m].")
+    load_inertia_kgm2: tuple[_Upto1, _Upto1, _Upto1] = Field((0.004, 0.004, 0.002), description="Principal barycentric inertia of the load along the flange axes (Ixx, Iyy, Izz) [kg m^2].")
 
     @field_validator("q_home_rad")
     @classmethod
@@ -295,7 +305,7 @@ class ReconstructConfig(Section):
 
 class LocalizeConfig(Section):
     target_hole: Annotated[int, Field(ge=0, le=7)] | Literal["best"] = Field("best", description="Hole to insert into: an index, or 'best' (best-conditioned).")
-    annulus_m: _vec(2, 0.0, 0.1) = Field((0.009, 0.018), description="Inner/outer radius of the surface annulus for the hole axis fit [m].")
+    annulus_m: tuple[_Upto0_1, _Upto0_1] = Field((0.009, 0.018), description="Inner/outer radius of the surface annulus for the hole axis fit [m].")
     surface_model: Literal["quadric", "plane"] = Field("quadric", description="Local surface fitted in the annulus: a quadric height field (unbiased on a bend) or a plane.")
     centre_method: Literal["ray_surface", "triangulation"] = Field("ray_surface", description="Hole centre: the viewing rays of every view and imager cut with the fitted surface, or the stereo triangulation of the centroids.")
     hole_diameter_m: float = Field(0.0124, ge=0.0, lt=0.1, description="Nominal (drawing) hole diameter, used only to correct the perspective shift of the centroid of a hole's image [m]; 0 disables the correction.")
@@ -316,7 +326,7 @@ class LocalizeConfig(Section):
 class ApproachConfig(Section):
     delta1_m: float = Field(0.03, gt=0.0, lt=0.3, description="Δ1: height of P1 above the hole along its axis [m].")
     k_alignment: float = Field(1.0, gt=0.0, le=1e3, description="k of eq. (8).")
-    K_position: _vec(3, 1e-6, 1e4) = Field((150.0, 150.0, 150.0), description="K of eq. (8) (diagonal).")
+    K_position: tuple[_Pos1e4, _Pos1e4, _Pos1e4] = Field((150.0, 150.0, 150.0), description="K of eq. (8) (diagonal).")
     duration_s: float = Field(4.0, gt=0.1, lt=60.0, description="Duration of the trajectory to P1 [s] (to the pre-approach point P0 when pre_approach_m > 0).")
     pre_approach_m: float = Field(0.05, ge=0.0, lt=0.5, description="P0, the first waypoint, is this much farther out than P1 along the hole axis; the tip then moves down the axis to P1 (0: straight to P1) [m].")
     final_duration_s: float = Field(2.0, gt=0.1, lt=60.0, description="Duration of the segment P0 → P1 along the hole axis [s].")
@@ -329,11 +339,11 @@ class ApproachConfig(Section):
 class InsertConfig(Section):
     delta2_m: float = Field(0.031, gt=0.0, lt=0.2, description="Δ2: depth of P2 below the hole along -a_h [m] (δ plus a further push; the fingers land on the surface at depth δ, so the push is taken up by the admittance).")
     duration_s: float = Field(8.0, gt=0.1, lt=120.0, description="Duration of the quintic trajectory P1 → P2 [s].")
-    K_o: _vec(7, 1e-3, 999.0) = Field((100, 100, 100, 100, 150, 150, 150), description="Observer gains K_o of eq. (10) (diagonal) [1/s]. Beyond Table I (10, 10, 10, 10, 15, 15, 15), which stays selectable: its 1/K_o = 0.1 s lag is slow next to a stiff steel rim (force builds at ~1-2 kN/s), so the admittance reacted after the peak and contacts limit-cycled at 55-75 N with a 0.1-1 mm lateral error; 10x the gains (same 1:1.5 ratio, K_o dt = 0.15 at 1 kHz) keep the peak true force under 20 N at 0.1-0.2 mm.")
-    K_p: _vec(6, 0.0, 1e5) = Field((45, 45, 150, 0.15, 0.15, 0.15), description="Admittance stiffness K_p of eq. (13) (diagonal).")
-    D_p: _vec(6, 1e-6, 1e6) = Field((500, 500, 1000, 25, 25, 25), description="Admittance damping D_p of eq. (13) (diagonal).")
-    M_p: _vec(6, 1e-6, 1e4) = Field((10, 10, 10, 0.5, 0.5, 0.5), description="Admittance inertia M_p of eq. (13) (diagonal).")
-    Lambda: _vec(6, 0.0, 1e4) = Field((150, 150, 150, 20, 20, 20), description="Λ of eq. (15) (diagonal).")
+    K_o: tuple[_KObserver, _KObserver, _KObserver, _KObserver, _KObserver, _KObserver, _KObserver] = Field((100, 100, 100, 100, 150, 150, 150), description="Observer gains K_o of eq. (10) (diagonal) [1/s]. Beyond Table I (10, 10, 10, 10, 15, 15, 15), which stays selectable: its 1/K_o = 0.1 s lag is slow next to a stiff steel rim (force builds at ~1-2 kN/s), so the admittance reacted after the peak and contacts limit-cycled at 55-75 N with a 0.1-1 mm lateral error; 10x the gains (same 1:1.5 ratio, K_o dt = 0.15 at 1 kHz) keep the peak true force under 20 N at 0.1-0.2 mm.")
+    K_p: tuple[_Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5] = Field((45, 45, 150, 0.15, 0.15, 0.15), description="Admittance stiffness K_p of eq. (13) (diagonal).")
+    D_p: tuple[_Pos1e6, _Pos1e6, _Pos1e6, _Pos1e6, _Pos1e6, _Pos1e6] = Field((500, 500, 1000, 25, 25, 25), description="Admittance damping D_p of eq. (13) (diagonal).")
+    M_p: tuple[_Pos1e4, _Pos1e4, _Pos1e4, _Pos1e4, _Pos1e4, _Pos1e4] = Field((10, 10, 10, 0.5, 0.5, 0.5), description="Admittance inertia M_p of eq. (13) (diagonal).")
+    Lambda: tuple[_Upto1e4, _Upto1e4, _Upto1e4, _Upto1e4, _Upto1e4, _Upto1e4] = Field((150, 150, 150, 20, 20, 20), description="Λ of eq. (15) (diagonal).")
     dead_zone_force_N: float = Field(3.0, ge=0.0, le=50.0, description="Force dead zone (threshold subtracted above it) [N].")
     dead_zone_moment_Nm: float = Field(1.0, ge=0.0, le=10.0, description="Moment dead zone (threshold subtracted above it) [N m].")
     lowpass_cutoff_Hz: float = Field(20.0, gt=0.0, lt=500.0, description="Cut-off of the low-pass filter on the estimated wrench [Hz].")
@@ -342,8 +352,8 @@ class InsertConfig(Section):
     hold_s: float = Field(0.5, ge=0.0, lt=10.0, description="Time spent at P2 after the trajectory before the motion ends [s].")
     contact_speed_m_s: float = Field(0.001, ge=0.0, lt=0.05, description="Cap on the reference speed while the tip crosses the rim zone, where the chamfer meets the hole edge (0: no cap) [m/s]. 1 mm/s (was 2): the force on a stiff rim grows with the approach speed faster than the observer can follow.")
     seat_speed_m_s: float = Field(0.00025, ge=0.0, lt=0.05, description="Cap on the reference speed in the seat zone, where the fingers land on the surface (0: no cap) [m/s].")
-    pause_force_N: _vec(2, 0.0, 150.0) = Field((3.0, 10.0), description="The reference slows down linearly from the first to the second filtered estimated force and waits above it, so that it never runs away from a blocked peg (equal values: off) [N]. Starts at the force dead zone (was 5-15 N) so the reference slows as soon as a rim contact is seen.")
-    rim_zone_m: _vec(2, 0.0, 0.05) = Field((0.002, 0.0015), description="Capped-speed zone around the rim: from this far above the hole's top surface to this far below it, along the axis [m].")
+    pause_force_N: tuple[_Upto150, _Upto150] = Field((3.0, 10.0), description="The reference slows down linearly from the first to the second filtered estimated force and waits above it, so that it never runs away from a blocked peg (equal values: off) [N]. Starts at the force dead zone (was 5-15 N) so the reference slows as soon as a rim contact is seen.")
+    rim_zone_m: tuple[_Upto0_05, _Upto0_05] = Field((0.002, 0.0015), description="Capped-speed zone around the rim: from this far above the hole's top surface to this far below it, along the axis [m].")
     seat_zone_m: float = Field(0.0015, ge=0.0, lt=0.05, description="Capped-speed zone before the seat: from depth δ − this down to P2 [m].")
     workspace_lateral_m: float = Field(0.01, gt=0.0, lt=0.1, description="Safety: stop when the tip is farther than this from the (estimated) hole axis [m].")
     workspace_margin_m: float = Field(0.01, gt=0.0, lt=0.1, description="Safety: stop when the tip is this far above the start or below P2 along the axis [m].")
@@ -467,7 +477,7 @@ def _short(value: Any) -> str:
         return f"<{type(value).__name__}>"
 
 
-def _clip(text: str, limit: int = 200) -> str:
+def _clip(text: object, limit: int = 200) -> str:
     text = " ".join(str(text).split())  # one line
     return text if len(text) <= limit else text[: limit - 3] + "..."
 

@@ -411,7 +411,7 @@ def read_image(path: Path, max_pixels: int | None = None, max_side_px: int | Non
     """
     from peghole_cli.config import LimitsConfig
 
-    d = LimitsConfig()
+    d = LimitsConfig.model_validate({})
     max_pixels = d.image_max_pixels if max_pixels is None else max_pixels
     max_side_px = d.image_max_side_px if max_side_px is None else max_side_px
     max_file_bytes = d.image_max_file_bytes if max_file_bytes is None else max_file_bytes
