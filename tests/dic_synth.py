@@ -52,3 +52,19 @@ def render_stereo(surface, rig, T_world_left, *, seed=0, pat=None):
                                    return_mask=True)  # fmt: skip
     right = synth.render_view(surface, pat, rig.right, T_world_right, seed=seed + 1)
     return left, right, mask
+
+
+def true_right(surface, rig, T_world_left, uv_left):
+    """Exact right-image pixels of left pixels ``uv_left`` on ``surface`` (NaN: no hit)."""
+    uv = np.asarray(uv_left, float).reshape(-1, 2)
+    K = rig.left
+    d_cam = np.column_stack([(uv[:, 0] - K.ppx) / K.fx, (uv[:, 1] - K.ppy) / K.fy,
+                             np.ones(len(uv))])  # fmt: skip
+    R, o = T_world_left[:3, :3], T_world_left[:3, 3]
+    t, _, _ = surface.intersect(o, d_cam @ R.T)
+    hit = np.isfinite(t) & (t > 0)
+    p_left = d_cam * np.where(hit, t, np.nan)[:, None]  # ray directions have unit z in the cam
+    p_right = p_left @ rig.right_from_left.R_to_from.T + rig.right_from_left.t_to_from_m
+    Kr = rig.right
+    return np.column_stack([Kr.fx * p_right[:, 0] / p_right[:, 2] + Kr.ppx,
+                            Kr.fy * p_right[:, 1] / p_right[:, 2] + Kr.ppy])  # fmt: skip

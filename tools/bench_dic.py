@@ -7,7 +7,12 @@ JSON (default .bench/dic.json):
 - correlate points/s end to end (prefilter, initial guess and IC-GN included; JIT warmed up),
 - pyvale (C++/OpenMP) on the same pair in its own virtual environment, and the ratio,
 - bias / std of the displacement over a 0-1 px shift sweep, valid fraction,
-- stereo reconstruction points/s of one full-frame pair (SGBM guess + IC-GN + triangulation),
+- correlate points/s with the row-chain engine of before (``propagation="chains"``), same run,
+- stereo reconstruction points/s end to end (image normalisation, feature guess, reliability-
+  guided IC-GN with the epipolar check, triangulation) of one full-frame pair on the parallel
+  D435-like rig, and of a converging rig (25 degrees between the axes), judged against the
+  exact matches (valid fraction of the points whose match is in the right image, false
+  matches > 1 px),
 - 3-D RMS error on a rendered plane and cylinder at 300 mm with the D435-like rig,
 - merge error over 4 synthetic views.
 
@@ -106,6 +111,46 @@ def bench_correlate(threads):
         "bias_px": err.mean(0).tolist(),
         "std_px": err.std(0).tolist(),
     }
+
+
+def bench_chains(ref, tgt, threads):
+    pts = grid_points((H, W), step=5, subset=21)
+    t_best, t_med, r = best_time(lambda: correlate(ref, tgt, pts, num_threads=threads,
+                                                   propagation="chains"))  # fmt: skip
+    return {"points_per_s": len(pts) / t_best, "points_per_s_median": len(pts) / t_med,
+            "valid_fraction": r.valid_fraction}  # fmt: skip
+
+
+def bench_converging(threads):
+    """A converging rig (25 degrees) on a plane turned 5 degrees: throughput end to end and
+    the matches against the exact ones of the render."""
+    from tests import dic_synth as S
+
+    rig, T = synth.converging_rig(25.0, 0.3, width=1280, height=960, f_px=1600.0)
+    R = _rot_y(5)
+    plane = synth.Plane(np.array([0.0, 0, 0.3]), R @ [0, 0, -1.0], R @ [1.0, 0, 0], (0.2, 0.2))
+    pat = synth.make_pattern((-150, -150, 150, 150), radius=0.4, edge_sigma=0.1, black=15,
+                             white=240, seed=3)  # fmt: skip
+    left, right, mask = S.render_stereo(plane, rig, T, seed=1, pat=pat)
+    tb, tm, pc = best_time(lambda: reconstruct_pair(left, right, rig, mask=mask,
+                                                    num_threads=threads), repeats=2)  # fmt: skip
+    truth = S.true_right(plane, rig, T, pc.uv_left)
+    m = 15
+    inside = ((truth[:, 0] > m) & (truth[:, 0] < right.shape[1] - 1 - m) & (truth[:, 1] > m)
+              & (truth[:, 1] < right.shape[0] - 1 - m) & (pc.reason != 3))  # fmt: skip
+    err = np.linalg.norm(pc.uv_right - truth, axis=1)
+    d = plane.distance(pc.xyz[pc.valid] @ T[:3, :3].T + T[:3, 3])
+    disp = pc.uv_right[pc.valid, 0] - pc.uv_left[pc.valid, 0]
+    return {
+        "image": [1280, 960], "points": len(pc), "seconds_best": tb, "points_per_s": len(pc) / tb,
+        "points_per_s_median": len(pc) / tm, "guess_s": pc.stats["time_guess_s"],
+        "seeds": pc.stats["seeds"], "feature_matches": pc.stats.get("feature_matches"),
+        "disparity_range_px": [float(disp.min()), float(disp.max())],
+        "valid_fraction_of_matchable": float(pc.valid[inside].mean()),
+        "false_match_fraction": float(np.mean(~(err[pc.valid] <= 1.0))),
+        "median_error_px": float(np.median(err[pc.valid])),
+        "rms_mm": float(np.sqrt(np.mean(d**2)) * 1e3), "reasons": pc.stats["reasons"],
+    }  # fmt: skip
 
 
 def bench_sweep(threads):
@@ -318,6 +363,12 @@ def main(argv=None):
     else:
         print(f"pyvale:    NOT RUN -- {p['why']}")
 
+    res["chains"] = bench_chains(ref, tgt, args.threads)
+    print(f"correlate, row-chain engine of before (same run): "
+          f"{res['chains']['points_per_s']:,.0f} points/s, valid "
+          f"{100 * res['chains']['valid_fraction']:.2f} % -> reliability-guided / chains = "
+          f"{c['points_per_s'] / res['chains']['points_per_s']:.2f}x")  # fmt: skip
+
     res["sweep"] = bench_sweep(args.threads)
     s = res["sweep"]
     print(f"shift sweep 0-1 px (sigma = 2 GL): max |bias| {s['max_abs_bias_px']:.4f} px, "
@@ -329,8 +380,20 @@ def main(argv=None):
 
     res["stereo"] = bench_stereo(args.threads)
     for k, v in res["stereo"].items():
-        extra = f", {v['points_per_s']:,.0f} points/s" if "points_per_s" in v else ""
+        extra = (f", {v['points_per_s']:,.0f} points/s end to end (guess included), valid "
+                 f"{100 * v['valid_fraction']:.2f} %" if "points_per_s" in v else "")
         print(f"stereo {k}: RMS {v['rms_mm']:.4f} mm{extra}")
+
+    res["converging"] = cv = bench_converging(args.threads)
+    print(f"stereo converging rig 25 deg, {cv['image'][0]}x{cv['image'][1]}: "
+          f"{cv['points_per_s']:,.0f} points/s end to end (guess {cv['guess_s']:.2f} s of "
+          f"{cv['seconds_best']:.2f} s; {cv['seeds']} seeds, {cv['feature_matches']} feature "
+          f"matches), disparity {cv['disparity_range_px'][0]:.0f}..{cv['disparity_range_px'][1]:.0f}"
+          f" px, valid {100 * cv['valid_fraction_of_matchable']:.2f} % of the matchable points, "
+          f"false {100 * cv['false_match_fraction']:.3f} %, median error "
+          f"{cv['median_error_px']:.4f} px, RMS {cv['rms_mm']:.4f} mm")  # fmt: skip
+    if p["available"] and "stereo_points_per_s" in p:
+        print(f"pyvale stereo: {p['stereo_points_per_s']:,.0f} points/s")
 
     res["merge"] = bench_merge(args.threads)
     m = res["merge"]

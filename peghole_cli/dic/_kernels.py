@@ -851,3 +851,355 @@ def correlate_chains(
                 px = x0
                 py = y0
             # a failed point keeps the last good neighbour (within max_gap)
+
+
+# --------------------------------------------------------------- reliability-guided growth
+
+EPIPOLAR = 7  # converged, but the match is farther from the epipolar line than allowed
+BAD_PIXELS = 8  # the subset covers NaN / infinite pixels (reference or target)
+SATURATED = 9  # the reference subset covers saturated pixels
+
+# point states of the growth
+_PENDING = 0
+_DONE = 1
+_FINAL = 2  # rejected before correlating (pre-reason, no texture): never tried again
+
+
+@nb.njit(**_JIT)
+def _undistort(u, v, K, dist):
+    """Undistorted normalised coordinates of pixel (u, v): OpenCV's iteration for the
+    (k1, k2, p1, p2, k3, k4, k5, k6) model (``dist`` zero-padded to 8)."""
+    y0 = (v - K[1, 2]) / K[1, 1]
+    x0 = (u - K[0, 2] - K[0, 1] * y0) / K[0, 0]
+    k1 = dist[0]
+    k2 = dist[1]
+    p1 = dist[2]
+    p2 = dist[3]
+    k3 = dist[4]
+    k4 = dist[5]
+    k5 = dist[6]
+    k6 = dist[7]
+    x = x0
+    y = y0
+    for _ in range(20):
+        r2 = x * x + y * y
+        icd = (1.0 + ((k6 * r2 + k5) * r2 + k4) * r2) / (1.0 + ((k3 * r2 + k2) * r2 + k1) * r2)
+        dx = 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        dy = p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        x = (x0 - dx) * icd
+        y = (y0 - dy) * icd
+    return x, y
+
+
+@nb.njit(**_JIT)
+def _epipolar_px(line, K, dist, u, v):
+    """Distance (pixels of the target camera) of target pixel (u, v) from the epipolar line
+    ``line`` (a, b, c with a^2 + b^2 = 1, in the target's undistorted normalised plane)."""
+    x, y = _undistort(u, v, K, dist)
+    return abs(line[0] * x + line[1] * y + line[2]) * 0.5 * (K[0, 0] + K[1, 1])
+
+
+@nb.njit(**_JIT)
+def _target_clean(tbad, p, x0, y0, M, quad):
+    """Whether the warped subset's footprint (bounding box of its corners and edge midpoints,
+    grown by the spline's support) holds no bad target pixel (``tbad``: integral image)."""
+    Hp = tbad.shape[0] - 1
+    Wp = tbad.shape[1] - 1
+    m = float(M)
+    xa = 1e300
+    xb = -1e300
+    ya = 1e300
+    yb = -1e300
+    for a in range(3):
+        for b in range(3):
+            x, y = _warp_point(p, x0, y0, -m + a * m, -m + b * m)
+            xa = min(xa, x)
+            xb = max(xb, x)
+            ya = min(ya, y)
+            yb = max(yb, y)
+    c0 = min(max(int(math.floor(xa)) - 2, 0), Wp)
+    c1 = min(max(int(math.ceil(xb)) + 3, 0), Wp)
+    r0 = min(max(int(math.floor(ya)) - 2, 0), Hp)
+    r1 = min(max(int(math.ceil(yb)) + 3, 0), Hp)
+    return tbad[r1, c1] - tbad[r0, c1] - tbad[r1, c0] + tbad[r0, c0] == 0
+
+
+@nb.njit(**_JIT)
+def _judge(reason, zncc, need_zncc, p, i, x0, y0, M, quad, epi_on, epi_lines, epi_K, epi_dist,
+           epi_tol, tbad_on, tbad):  # fmt: skip
+    """Final verdict on a converged IC-GN run: ZNCC, epipolar distance, bad target pixels."""
+    if reason != OK:
+        return reason
+    if zncc < need_zncc:
+        return LOW_ZNCC
+    if epi_on and _epipolar_px(epi_lines[i], epi_K, epi_dist, x0 + p[0], y0 + p[6]) > epi_tol:
+        return EPIPOLAR
+    if tbad_on and not _target_clean(tbad, p, x0, y0, M, quad):
+        return BAD_PIXELS
+    return OK
+
+
+@nb.njit(**_JIT)
+def _heap_push(hk, hi, n, key, idx):
+    """Max-heap on (key, -idx) in arrays hk/hi holding n items; returns the new size."""
+    k = n
+    hk[k] = key
+    hi[k] = idx
+    while k > 0:
+        par = (k - 1) // 2
+        if hk[par] > hk[k] or (hk[par] == hk[k] and hi[par] < hi[k]):
+            break
+        t = hk[par]
+        hk[par] = hk[k]
+        hk[k] = t
+        ti = hi[par]
+        hi[par] = hi[k]
+        hi[k] = ti
+        k = par
+    return n + 1
+
+
+@nb.njit(**_JIT)
+def _heap_pop(hk, hi, n):
+    """Remove the top of the heap; returns (idx, new size)."""
+    top = hi[0]
+    n -= 1
+    hk[0] = hk[n]
+    hi[0] = hi[n]
+    k = 0
+    while True:
+        a = 2 * k + 1
+        b = a + 1
+        best = k
+        if a < n and (hk[a] > hk[best] or (hk[a] == hk[best] and hi[a] < hi[best])):
+            best = a
+        if b < n and (hk[b] > hk[best] or (hk[b] == hk[best] and hi[b] < hi[best])):
+            best = b
+        if best == k:
+            break
+        t = hk[best]
+        hk[best] = hk[k]
+        hk[k] = t
+        ti = hi[best]
+        hi[best] = hi[k]
+        hi[k] = ti
+        k = best
+    return top, n
+
+
+@nb.njit(**_JIT)
+def _store(i, p, zncc, reason, iters, out_p, out_zncc, out_reason, out_iter):
+    for a in range(12):
+        out_p[i, a] = p[a]
+    out_zncc[i] = zncc
+    out_reason[i] = reason
+    out_iter[i] += iters
+
+
+@nb.njit(**_JIT)
+def _grow(band, heap_k, heap_i, n_heap, state, attempts, tried_own, band_of, nbr_start, nbr_idx,
+          fimg, fgx, fgy, fcoef, gcoef, Wt, Ht, pts, init, M, quad, max_iter, tol, warm_tol,
+          zncc_min, min_std, init_tol, max_attempts, epi_on, epi_lines, epi_K, epi_dist,
+          epi_tol, tbad_on, tbad, fh, fxb, fyb, Jsum, Jf, H, L, J, p, q,
+          out_p, out_zncc, out_reason, out_iter, out_from):  # fmt: skip
+    """Grow from the heap's points in order of ZNCC: each converged point offers its warp,
+    re-expanded about every pending neighbour, as that neighbour's start.  ``band`` >= 0
+    keeps the growth inside that band (the parallel phase); -1 lets it cross bands."""
+    while n_heap > 0:
+        i, n_heap = _heap_pop(heap_k, heap_i, n_heap)
+        xi0 = pts[i, 0]
+        yi0 = pts[i, 1]
+        for e in range(nbr_start[i], nbr_start[i + 1]):
+            j = nbr_idx[e]
+            if state[j] != _PENDING or attempts[j] >= max_attempts:
+                continue
+            if band >= 0 and band_of[j] != band:
+                continue
+            x0 = pts[j, 0]
+            y0 = pts[j, 1]
+            ok, fnorm = prepare_reference(
+                fimg, fgx, fgy, fcoef, x0, y0, M, quad, min_std, fh, fxb, fyb, Jsum, Jf, H, L, J
+            )
+            if not ok:
+                state[j] = _FINAL
+                out_reason[j] = LOW_TEXTURE
+                continue
+            attempts[j] += 1
+            for a in range(12):
+                q[a] = out_p[i, a]
+            _extrapolate(q, x0 - xi0, y0 - yi0, p)
+            reason, zncc, it = icgn(gcoef, Wt, Ht, x0, y0, M, quad, fh, fxb, fyb, fnorm, Jsum,
+                                    Jf, L, J, p, max_iter, tol, max(tol, warm_tol))  # fmt: skip
+            reason = _judge(reason, zncc, zncc_min, p, j, x0, y0, M, quad, epi_on, epi_lines,
+                            epi_K, epi_dist, epi_tol, tbad_on, tbad)  # fmt: skip
+            iters = it
+            if reason != OK and not tried_own[j] and math.isfinite(init[j, 0]) and math.isfinite(init[j, 6]):
+                # the point's own guess, where it disagrees with the neighbour's warp
+                _extrapolate(q, x0 - xi0, y0 - yi0, p)
+                if abs(p[0] - init[j, 0]) > init_tol or abs(p[6] - init[j, 6]) > init_tol:
+                    tried_own[j] = True
+                    for a in range(12):
+                        p[a] = init[j, a]
+                    reason, zncc, it = icgn(gcoef, Wt, Ht, x0, y0, M, quad, fh, fxb, fyb,
+                                            fnorm, Jsum, Jf, L, J, p, max_iter, tol, tol)  # fmt: skip
+                    reason = _judge(reason, zncc, zncc_min, p, j, x0, y0, M, quad, epi_on,
+                                    epi_lines, epi_K, epi_dist, epi_tol, tbad_on, tbad)  # fmt: skip
+                    iters += it
+            _store(j, p, zncc, reason, iters, out_p, out_zncc, out_reason, out_iter)
+            if reason == OK:
+                state[j] = _DONE
+                out_from[j] = i
+                n_heap = _heap_push(heap_k, heap_i, n_heap, zncc, j)
+    return n_heap
+
+
+@nb.njit(**_JIT)
+def _seed(i, gimg, gcoef, Wt, Ht, pts, init, M, quad, max_iter, tol, seed_zncc, search_px,
+          init_search_px, epi_on, epi_lines, epi_K, epi_dist, epi_tol, tbad_on, tbad,
+          fh, fxb, fyb, fnorm, Jsum, Jf, L, J, p):  # fmt: skip
+    """A point on its own: its guess, then an integer ZNCC search around it (or around zero
+    without a guess); valid only at the seed's stricter ZNCC.  Returns (reason, zncc, iters)."""
+    x0 = pts[i, 0]
+    y0 = pts[i, 1]
+    has_init = math.isfinite(init[i, 0]) and math.isfinite(init[i, 6])
+    reason = NO_INITIAL
+    zncc = -1.0
+    iters = 0
+    if has_init:
+        for a in range(12):
+            p[a] = init[i, a]
+        reason, zncc, it = icgn(gcoef, Wt, Ht, x0, y0, M, quad, fh, fxb, fyb, fnorm, Jsum, Jf,
+                                L, J, p, max_iter, tol, tol)  # fmt: skip
+        reason = _judge(reason, zncc, seed_zncc, p, i, x0, y0, M, quad, epi_on, epi_lines,
+                        epi_K, epi_dist, epi_tol, tbad_on, tbad)  # fmt: skip
+        iters += it
+        if reason == OK:
+            return reason, zncc, iters
+        cu = int(round(init[i, 0]))
+        cv = int(round(init[i, 6]))
+        radius = init_search_px
+    else:
+        cu = 0
+        cv = 0
+        radius = search_px
+    if not (x0 == math.floor(x0) and y0 == math.floor(y0)):
+        # the integer search reads pixels: round the centre (IC-GN refines from there)
+        pass
+    du, dv, zs = integer_search(fh, M, gimg, int(round(x0)), int(round(y0)), cu, cv, radius)
+    if zs <= -2.0:
+        return (reason if has_init else NO_INITIAL), zncc, iters
+    for a in range(12):
+        p[a] = init[i, a] if has_init else 0.0
+    p[0] = du
+    p[6] = dv
+    reason, zncc, it = icgn(gcoef, Wt, Ht, x0, y0, M, quad, fh, fxb, fyb, fnorm, Jsum, Jf, L, J,
+                            p, max_iter, tol, tol)  # fmt: skip
+    reason = _judge(reason, zncc, seed_zncc, p, i, x0, y0, M, quad, epi_on, epi_lines, epi_K,
+                    epi_dist, epi_tol, tbad_on, tbad)  # fmt: skip
+    return reason, zncc, iters + it
+
+
+@nb.njit(cache=True, fastmath=FAST, nogil=True, parallel=True)
+def correlate_rg(
+    fimg, fgx, fgy, fcoef, gimg, gcoef, pts, init, pre_reason, nbr_start, nbr_idx, band_of,
+    band_start, band_order, M, quad, max_iter, tol, warm_tol, zncc_min, seed_zncc, min_std,
+    search_px, init_tol, init_search_px, max_attempts, epi_on, epi_lines, epi_K, epi_dist,
+    epi_tol, tbad_on, tbad,
+    out_p, out_zncc, out_reason, out_iter, out_from,
+):  # fmt: skip
+    """Reliability-guided correlation (the growth of OpenCorr and pyvale's RG engines).
+
+    Points are cut into bands (fixed by the point count, not the thread count: the result
+    does not depend on the threads).  In each band, in parallel, the pending point of best
+    seed priority (``band_order``) is correlated on its own (`_seed`); from every seed the
+    growth (`_grow`) visits the band in order of ZNCC, each point starting from its best
+    converged neighbour's warp; when the growth stops, the next still-pending point seeds
+    again.  Then one sequential growth from all converged points crosses the band edges.
+    ``out_from``: the neighbour a point grew from, -1 for a seed (or a failure)."""
+    Ht = gimg.shape[0]
+    Wt = gimg.shape[1]
+    n = pts.shape[0]
+    side = 2 * M + 1
+    npx = side * side
+    state = np.zeros(n, np.uint8)
+    attempts = np.zeros(n, np.int32)
+    tried_own = np.zeros(n, np.bool_)
+    for i in range(n):
+        out_from[i] = -1
+        out_iter[i] = 0
+        out_zncc[i] = 0.0
+        for a in range(12):
+            out_p[i, a] = 0.0
+        out_reason[i] = NO_INITIAL
+        if pre_reason[i] != OK:
+            out_reason[i] = pre_reason[i]
+            state[i] = _FINAL
+    n_band = band_start.shape[0] - 1
+    for b in nb.prange(n_band):
+        lo = band_start[b]
+        hi = band_start[b + 1]
+        fh = np.empty(npx)
+        fxb = np.empty(npx)
+        fyb = np.empty(npx)
+        Jsum = np.empty(12)
+        Jf = np.empty(12)
+        H = np.empty((12, 12))
+        L = np.zeros((12, 12))
+        J = np.empty(12)
+        p = np.zeros(12)
+        q = np.zeros(12)
+        heap_k = np.empty(hi - lo)
+        heap_i = np.empty(hi - lo, np.int64)
+        for kk in range(lo, hi):
+            i = band_order[kk]
+            if state[i] != _PENDING:
+                continue
+            ok, fnorm = prepare_reference(fimg, fgx, fgy, fcoef, pts[i, 0], pts[i, 1], M, quad,
+                                          min_std, fh, fxb, fyb, Jsum, Jf, H, L, J)  # fmt: skip
+            if not ok:
+                state[i] = _FINAL
+                out_reason[i] = LOW_TEXTURE
+                continue
+            attempts[i] += 1
+            reason, zncc, iters = _seed(i, gimg, gcoef, Wt, Ht, pts, init, M, quad, max_iter,
+                                        tol, seed_zncc, search_px, init_search_px, epi_on,
+                                        epi_lines, epi_K, epi_dist, epi_tol, tbad_on, tbad, fh,
+                                        fxb, fyb, fnorm, Jsum, Jf, L, J, p)  # fmt: skip
+            _store(i, p, zncc, reason, iters, out_p, out_zncc, out_reason, out_iter)
+            if reason != OK:
+                continue
+            state[i] = _DONE
+            nh = _heap_push(heap_k, heap_i, 0, zncc, i)
+            _grow(b, heap_k, heap_i, nh, state, attempts, tried_own, band_of, nbr_start,
+                  nbr_idx, fimg, fgx, fgy, fcoef, gcoef, Wt, Ht, pts, init, M, quad, max_iter,
+                  tol, warm_tol, zncc_min, min_std, init_tol, max_attempts, epi_on, epi_lines,
+                  epi_K, epi_dist, epi_tol, tbad_on, tbad, fh, fxb, fyb, Jsum, Jf, H, L, J, p,
+                  q, out_p, out_zncc, out_reason, out_iter, out_from)  # fmt: skip
+    if n_band > 1:
+        # across the band edges: every converged point with a pending neighbour elsewhere
+        fh = np.empty(npx)
+        fxb = np.empty(npx)
+        fyb = np.empty(npx)
+        Jsum = np.empty(12)
+        Jf = np.empty(12)
+        H = np.empty((12, 12))
+        L = np.zeros((12, 12))
+        J = np.empty(12)
+        p = np.zeros(12)
+        q = np.zeros(12)
+        heap_k = np.empty(n)
+        heap_i = np.empty(n, np.int64)
+        nh = 0
+        for i in range(n):
+            if state[i] != _DONE:
+                continue
+            for e in range(nbr_start[i], nbr_start[i + 1]):
+                j = nbr_idx[e]
+                if band_of[j] != band_of[i] and state[j] == _PENDING and attempts[j] < max_attempts:
+                    nh = _heap_push(heap_k, heap_i, nh, out_zncc[i], i)
+                    break
+        _grow(-1, heap_k, heap_i, nh, state, attempts, tried_own, band_of, nbr_start, nbr_idx,
+              fimg, fgx, fgy, fcoef, gcoef, Wt, Ht, pts, init, M, quad, max_iter, tol, warm_tol,
+              zncc_min, min_std, init_tol, max_attempts, epi_on, epi_lines, epi_K, epi_dist,
+              epi_tol, tbad_on, tbad, fh, fxb, fyb, Jsum, Jf, H, L, J, p, q, out_p, out_zncc,
+              out_reason, out_iter, out_from)  # fmt: skip

@@ -36,6 +36,8 @@ class SplineImage:
     coeffs: np.ndarray
     grad_x: np.ndarray
     grad_y: np.ndarray
+    bad: np.ndarray | None = None  # bool (H, W): NaN / infinite pixels (filled for the spline)
+    saturated: np.ndarray | None = None  # bool (H, W): pixels at the integer type's maximum
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -48,6 +50,11 @@ def as_gray_float32(image: np.ndarray, name: str = "image") -> np.ndarray:
     Raises:
       ValueError: for colour (H, W, 3) images, empty images or non-2D arrays.
     """
+    a = _check_gray(image, name)
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def _check_gray(image, name: str) -> np.ndarray:
     a = np.asarray(image)
     if a.ndim == 3:
         raise ValueError(
@@ -60,16 +67,89 @@ def as_gray_float32(image: np.ndarray, name: str = "image") -> np.ndarray:
         raise ValueError(f"{name} is too small ({a.shape}); DIC needs at least 8 x 8 pixels")
     if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
         raise ValueError(f"{name} must be a real numeric image, got dtype {a.dtype}")
-    return np.ascontiguousarray(a, dtype=np.float32)
+    return a
 
 
-def spline_image(image: np.ndarray, *, prefilter_sigma: float = 0.0) -> SplineImage:
+GREY_SPAN = 255.0
+"""Every image is scaled so that its robust grey-level span (0.1 to 99.9 percentile) is this
+wide: thresholds in grey levels (``min_std``) then mean the same on 8-, 12-, 16-bit and float
+images, relative to each image's own range."""
+
+
+@dataclass(frozen=True)
+class NormalisedImage:
+    """`normalise_image`'s result: ``image`` float32 scaled to `GREY_SPAN`, with NaN pixels
+    filled; ``bad`` (non-finite) and ``saturated`` bool masks, or None where there are none."""
+
+    image: np.ndarray
+    bad: np.ndarray | None
+    saturated: np.ndarray | None
+    offset: float
+    scale: float
+
+
+def normalise_image(image, name: str = "image") -> NormalisedImage:
+    """Any-depth single-channel image -> float32 on a common grey scale.
+
+    Integer images (8/12/16/32-bit) and float images alike are mapped by ``(x - lo) * scale``
+    with ``lo``, ``lo + GREY_SPAN / scale`` the 0.1 and 99.9 percentiles of the finite pixels
+    (an affine map: ZNCC and the ZNSSD optimum do not change, only the thresholds get their
+    meaning).  NaN / infinite pixels are reported in ``bad`` and filled with the median (the
+    spline prefilter is a global filter: one NaN would spread over the whole image); pixels at
+    an integer type's maximum are reported in ``saturated``.
+
+    Raises:
+      ValueError: not a real single-channel image, no finite pixel, or a constant image.
+    """
+    a = _check_gray(image, name)
+    bad = None
+    sat = None
+    if np.issubdtype(a.dtype, np.floating):
+        fin = np.isfinite(a)
+        if not fin.all():
+            bad = ~fin
+            if not fin.any():
+                raise ValueError(f"{name} has no finite pixel (all NaN or infinite)")
+        vals = a[fin] if bad is not None else a.ravel()
+    else:
+        top = np.iinfo(a.dtype).max
+        s = a == top
+        if s.any():
+            sat = s
+        vals = a.ravel()
+    sample = vals[:: max(1, len(vals) // 250_000)].astype(np.float64)
+    lo, hi = np.percentile(sample, [0.1, 99.9])
+    if not hi > lo:
+        lo, hi = float(sample.min()), float(sample.max())
+        if not hi > lo:
+            lo, hi = float(np.min(vals)), float(np.max(vals))
+    if not hi > lo:
+        raise ValueError(
+            f"{name} is constant (every usable pixel is {lo:g}): there is no texture to correlate"
+        )
+    scale = GREY_SPAN / (hi - lo)
+    out = (a.astype(np.float64) - lo) * scale
+    if bad is not None:
+        out[bad] = float(np.median(out[~bad]))
+    return NormalisedImage(np.ascontiguousarray(out, dtype=np.float32), bad, sat, float(lo),
+                           float(scale))  # fmt: skip
+
+
+def spline_image(image: np.ndarray, *, prefilter_sigma: float = 0.0,
+                 normalise: bool = True) -> SplineImage:  # fmt: skip
     """Prefilter ``image`` once: B-spline coefficients and the gradient at the pixel centres.
 
-    ``prefilter_sigma`` > 0 first low-passes the image with a Gaussian of that width (pixels),
-    which trades a little resolution for much less interpolation bias and noise (Pan 2013).
+    The image is first put on the common grey scale by `normalise_image` (``normalise=False``:
+    used as it is, and it must then be finite).  ``prefilter_sigma`` > 0 low-passes the image
+    with a Gaussian of that width (pixels), which trades a little resolution for much less
+    interpolation bias and noise (Pan 2013).
     """
-    img = as_gray_float32(image)
+    bad = sat = None
+    if normalise:
+        n = normalise_image(image)
+        img, bad, sat = n.image, n.bad, n.saturated
+    else:
+        img = as_gray_float32(image)
     if prefilter_sigma > 0:
         k = 2 * int(math.ceil(3.0 * prefilter_sigma)) + 1
         img = cv2.GaussianBlur(img, (k, k), prefilter_sigma, borderType=cv2.BORDER_REFLECT_101)
@@ -84,7 +164,7 @@ def spline_image(image: np.ndarray, *, prefilter_sigma: float = 0.0) -> SplineIm
     h, w = img.shape
     gx = np.ascontiguousarray(gx[PAD : PAD + h, PAD : PAD + w])
     gy = np.ascontiguousarray(gy[PAD : PAD + h, PAD : PAD + w])
-    return SplineImage(img, coeffs, gx, gy)
+    return SplineImage(img, coeffs, gx, gy, bad, sat)
 
 
 @nb.njit(cache=True, fastmath=False, inline="always")  # strict IEEE: see dic/_kernels.py

@@ -287,3 +287,29 @@ def render_view(
             hits += hit
     img = to_uint8(acc / (s * s), noise_sigma, np.random.default_rng(seed))
     return (img, hits == s * s) if return_mask else img
+
+
+def converging_rig(angle_deg: float = 25.0, distance_m: float = 0.3, *, width: int = 640,
+                   height: int = 480, f_px: float = 800.0):  # fmt: skip
+    """Two identical pinholes whose optical axes converge by ``angle_deg`` on a point
+    ``distance_m`` in front of the rig's centre (the DIC users' stereo setup: wide
+    disparities, foreshortening differing between the views).
+
+    Returns (StereoCalibration, T_world_left) in a world frame at the rig's centre (z
+    forward, x to the right): the axes meet at (0, 0, distance_m).
+    """
+    half = math.radians(angle_deg) / 2.0
+    b = 2.0 * distance_m * math.tan(half)
+    def yaw(a):
+        c, s = math.cos(a), math.sin(a)
+        return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+    T_wl = np.eye(4)
+    T_wl[:3, :3] = yaw(half)  # the left camera turns right, towards the centre
+    T_wl[:3, 3] = [-b / 2.0, 0.0, 0.0]
+    T_wr = np.eye(4)
+    T_wr[:3, :3] = yaw(-half)
+    T_wr[:3, 3] = [b / 2.0, 0.0, 0.0]
+    T_rl = np.linalg.inv(T_wr) @ T_wl
+    intr = CameraIntrinsics(width, height, f_px, f_px, (width - 1) / 2.0, (height - 1) / 2.0)
+    return StereoCalibration(intr, intr, Extrinsics(T_rl[:3, :3], T_rl[:3, 3])), T_wl

@@ -40,12 +40,13 @@ from peghole_cli.dic import (
     write_mesh_ply,
     write_ply,
 )
+from peghole_cli.dic.bspline import normalise_image
 from peghole_cli.dic.merge import predict_pixels
 from peghole_cli.errors import StageInputMissing, UserError
 from peghole_cli.vision import calibration as cal
 from peghole_cli.vision.localize import T_base_camera0
 
-VERSION = "1"
+VERSION = "2"  # 2: reliability-guided DIC with feature seeds and an epipolar check
 
 
 # ------------------------------------------------------------------------------- inputs
@@ -102,7 +103,9 @@ def detections_of(dets: dict[str, list[dict]], image: Path) -> list[dict]:
 
 
 def read_gray(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    """The image at its own depth (8/16-bit, float): IMREAD_GRAYSCALE would cut a 16-bit
+    TIFF to 8 bits (grey levels 2..13 of a 12-bit camera, and 0 % valid)."""
+    img = cv2.imread(str(path), cv2.IMREAD_ANYDEPTH)  # single channel, depth kept
     if img is None:
         raise StageInputMissing(f"{path}: missing or not an image")
     return img
@@ -129,8 +132,10 @@ def texture_mask(img: np.ndarray, min_std_gl: float, window_px: int = 7) -> np.n
 
     A subset that straddles the sheet's edge matches well on its speckled half, and its centre
     -- off the sheet -- is then triangulated onto the sheet's plane extended; a subset wholly on
-    the plain table or on a hole's uniform dark disc has no texture.  Both are masked."""
-    f = img.astype(np.float32)
+    the plain table or on a hole's uniform dark disc has no texture.  Both are masked.
+    ``min_std_gl`` is in grey levels of the DIC's common scale (`dic.bspline.normalise_image`:
+    255 over the image's robust range), whatever the image's depth."""
+    f = normalise_image(img).image
     m = cv2.blur(f, (window_px, window_px))
     var = cv2.blur(f * f, (window_px, window_px)) - m * m
     tex = (var > min_std_gl**2).astype(np.uint8)
