@@ -4,9 +4,9 @@
    Python to the command handed back (state conversion, the controller, the pre-send check), for a
    joint move (peghole's JointTrajectoryFollower), against libfranka's compute budget (~300 us of
    the 1 ms period).  Also what the emulator saw: periods without a fresh command.
-2. What libfranka's rate limiter and its 100 Hz low-pass do to the insertion: the insert stage
-   rerun on one calibrated, localized run folder with limit_rate on/off x cutoff 100/1000 Hz
-   (1000 = off), each in a fresh emulator; figures from the stage's metrics.
+2. What libfranka's rate limiter and its 100 Hz low-pass do to the insertion: localize, approach
+   and insert rerun on one calibrated, scanned run folder with limit_rate on/off x cutoff
+   100/1000 Hz (1000 = off), each in a fresh emulator; figures from the insert stage's metrics.
 
 Usage: python tools/bench_libfranka.py [--quick] [--run-dir DIR]
 (--quick: part 1 only.  Without --run-dir part 2 first runs calibrate..approach once, ~1.5 min.)
@@ -85,8 +85,10 @@ def insertion_variants(run_dir: Path | None) -> None:
           f"{'F max N':>8} {'duration s':>10} {'step p99 us':>11}")
     for limit_rate in (True, False):
         for cutoff in (1000.0, 100.0):
-            r = peghole("insert", "-c", str(CONFIG), "--run-dir", str(run_dir), "--only", "insert",
-                        "--force", "--set", f"backend.limit_rate={str(limit_rate).lower()}",
+            # the backend section is part of the robot stages' keys: localize, approach and
+            # insert run again for each setting (calibrate, scan and reconstruct stay)
+            r = peghole("run", "-c", str(CONFIG), "--run-dir", str(run_dir), "--from", "localize",
+                        "--set", f"backend.limit_rate={str(limit_rate).lower()}",
                         "--set", f"backend.cutoff_frequency_Hz={cutoff}")
             if r.returncode != 0:
                 line = (r.stderr.strip().splitlines() or ["?"])[-1]
@@ -103,6 +105,7 @@ def insertion_variants(run_dir: Path | None) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="the callback timing only")
+    ap.add_argument("--insertion-only", action="store_true", help="part 2 only")
     ap.add_argument("--run-dir", type=Path, default=None,
                     help="a finished configs/panda-emulated.yaml run folder to rerun insert on")
     args = ap.parse_args()
@@ -113,7 +116,8 @@ def main() -> int:
         print("bench_libfranka: needs pip install 'peghole[panda]'; skipped")
         return 0
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}")
-    callback_timing()
+    if not args.insertion_only:
+        callback_timing()
     if not args.quick:
         insertion_variants(args.run_dir)
     return 0
