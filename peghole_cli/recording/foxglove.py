@@ -18,6 +18,9 @@ bytes.  Values are for plotting, rounded to fixed decimals (`DECIMALS`) and tran
 2^-20 grid (1 um, 1e-6 rad), which lets zstd compress them; the exact values stay in
 ``/robot/control``.  The protobuf messages are built with Foxglove's own SDK
 (``foxglove-sdk``), their schemas are the SDK's published FileDescriptorSets.
+
+`first_difference` (and `compare_recordings`) finds the earliest difference between these
+channels of a recording and of its replay, for ``peghole replay``.
 """
 
 from __future__ import annotations
@@ -411,3 +414,10 @@ def first_difference(recorded: Iterable, replayed: Iterable,
                                     None if rb is None else decode(topic, rb[1])))
             break
     return min(found, key=lambda d: (d.time_ns, d.topic)) if found else None
+
+
+def compare_recordings(recorded_path, replayed_path) -> Difference | None:
+    """`first_difference` of the Foxglove channels of two recording files."""
+    from peghole_cli.recording.mcap_io import iter_messages
+
+    return first_difference(iter_messages(recorded_path), iter_messages(replayed_path))
