@@ -142,3 +142,19 @@ def test_merge_redoes_a_pair_with_sift_when_the_kinematic_guess_is_wrong(run):
     T_true = np.linalg.inv(run.T_base_cams[0]) @ run.T_base_cams[1]
     assert np.linalg.norm(T[1][:3, 3] - T_true[:3, 3]) < 0.05e-3
     assert pairs[0]["kinematic_disagreement_mm"] > 20.0
+
+
+def test_stage_loader_keeps_the_image_depth(tmp_path):
+    """A 16-bit PNG stays 16-bit (IMREAD_GRAYSCALE made a 12-bit camera's image grey levels
+    2..13 and 0 % valid); a colour file is read as one grey channel."""
+    import cv2
+
+    a = (np.arange(64 * 48, dtype=np.uint32).reshape(48, 64) * 37 % 4096).astype(np.uint16)
+    cv2.imwrite(str(tmp_path / "a.png"), a)
+    back = rec.read_gray(tmp_path / "a.png")
+    assert back.dtype == np.uint16
+    np.testing.assert_array_equal(back, a)
+    cv2.imwrite(str(tmp_path / "c.png"), np.dstack([a.astype(np.uint8)] * 3))
+    assert rec.read_gray(tmp_path / "c.png").ndim == 2
+    with pytest.raises(Exception, match="not an image"):
+        rec.read_gray(tmp_path / "missing.png")
