@@ -27,7 +27,7 @@ def detect_cmd(images, model, threshold, as_json, out_dir, config_path, override
     from peghole_cli.commands.common import load
     from peghole_cli.errors import InputError
     from peghole_cli.stages.detect import overlay
-    from peghole_cli.vision.detector import HoleDetector, read_image
+    from peghole_cli.vision.detector import HoleDetector, check_image_file, read_image
 
     _, cfg = load(config_path, overrides)
     dc = cfg.detect
@@ -36,10 +36,12 @@ def detect_cmd(images, model, threshold, as_json, out_dir, config_path, override
         raise InputError(f"--threshold must lie in (0, 1), got {thr}")
     if out_dir is not None:
         _check_out_dir(out_dir)
-    lim = cfg.limits
-    # Every input checked before any work; sizes from the headers before any pixel is decoded.
-    grays = [(p, read_image(p, lim.image_max_pixels, lim.image_max_side_px,
-                            lim.image_max_file_bytes)) for p in images]
+    limits = (cfg.limits.image_max_pixels, cfg.limits.image_max_side_px,
+              cfg.limits.image_max_file_bytes)
+    # Every input checked before any work, from its header (nothing decoded yet); then one
+    # image in memory at a time, however many are given.
+    for p in images:
+        check_image_file(p, *limits)
     det = HoleDetector(model or dc.model, score_threshold=thr, nms_iou=dc.nms_iou,
                        threads=dc.threads)
     if out_dir is not None:
@@ -48,7 +50,8 @@ def detect_cmd(images, model, threshold, as_json, out_dir, config_path, override
         except OSError as exc:
             raise InputError(f"--out {out_dir}: cannot be created ({exc.strerror})") from None
     result = []
-    for path, gray in grays:
+    for path in images:
+        gray = read_image(path, *limits)
         dets = det.detect(gray)
         result.append({"image": str(path), "width": gray.shape[1], "height": gray.shape[0],
                        "ms": round(det.last_ms, 2), "detections": [d.to_json() for d in dets]})

@@ -401,12 +401,12 @@ def _clip(exc: BaseException, limit: int = 120) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def read_image(path: Path, max_pixels: int | None = None, max_side_px: int | None = None,
-               max_file_bytes: int | None = None) -> np.ndarray:
-    """Read an image file as uint8 grey, or raise `InputError` naming the file.
+def check_image_file(path: Path, max_pixels: int | None = None, max_side_px: int | None = None,
+                     max_file_bytes: int | None = None) -> tuple[int, int]:
+    """(width, height) of an image file within the limits, from its header; else `InputError`.
 
     The limits (defaults: the config's ``limits`` section) are checked on the file size and on
-    the dimensions in the header before anything is decoded: a 400 KB PNG can declare 20000 x
+    the dimensions in the header, before anything is decoded: a 400 KB PNG can declare 20000 x
     20000 pixels.
     """
     from peghole_cli.config import LimitsConfig
@@ -430,6 +430,19 @@ def read_image(path: Path, max_pixels: int | None = None, max_side_px: int | Non
     if w * h > max_pixels:
         raise InputError(f"{path}: {w} x {h} px = {w * h / 1e6:.1f} Mpx, more than "
                          f"{max_pixels / 1e6:.1f} Mpx (limits.image_max_pixels)")
+    return w, h
+
+
+def read_image(path: Path, max_pixels: int | None = None, max_side_px: int | None = None,
+               max_file_bytes: int | None = None) -> np.ndarray:
+    """Read an image file as uint8 grey, or raise `InputError` naming the file; the limits of
+    `check_image_file` are checked first."""
+    from peghole_cli.config import LimitsConfig
+
+    path = Path(path)
+    check_image_file(path, max_pixels, max_side_px, max_file_bytes)
+    if max_pixels is None:
+        max_pixels = LimitsConfig.model_validate({}).image_max_pixels
     data = np.fromfile(str(path), dtype=np.uint8)
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None:
