@@ -50,7 +50,9 @@ class Dist:
 
 def split_args(body: str) -> list[str]:
     """Split on top-level commas (not inside brackets, braces or quotes)."""
-    parts, depth, quote, cur = [], 0, "", []
+    parts: list[str] = []
+    cur: list[str] = []
+    depth, quote = 0, ""
     for ch in body:
         if quote:
             if ch == quote:

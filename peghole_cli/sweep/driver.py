@@ -132,7 +132,7 @@ def run_sweep(spec: SweepSpec, stream=None) -> dict:
         for key, members in groups.items():
             if len(members) < 2:
                 continue  # nothing to share: the trial calibrates in its own run dir
-            shared_dir = spec.out / SHARED / f"calibrate-{key[:16]}"
+            shared_dir = (spec.out / SHARED / f"calibrate-{key[:16]}").absolute()
             for t in members:
                 t["shared_dir"] = str(shared_dir)
             if not stage_verified(shared_dir, "calibrate", key):

@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 
-from peghole_cli.errors import UserError
+from peghole_cli.errors import TaskFailed, UserError
 
 Task = dict
 Failed = Callable[[Task, str], dict]
@@ -23,6 +23,7 @@ Failed = Callable[[Task, str], dict]
 # were in flight are run once more in a fresh pool; a task in flight at two breakages is the
 # one that kills its worker and is recorded as a crash.
 MAX_BREAKS = 2
+RAY_START_ATTEMPTS = 3
 
 
 def _worker_init() -> None:
@@ -102,16 +103,27 @@ class RayExecutor:
     def __enter__(self):
         ray = self.ray
         env = {k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM") if k in os.environ}
-        try:
-            if self.address:
+        if self.address:
+            try:
                 ray.init(address=self.address, runtime_env={"env_vars": env} if env else None,
                          log_to_driver=False)
-            elif not ray.is_initialized():
+            except ConnectionError as exc:
+                raise UserError(f"--address {self.address}: cannot join the Ray cluster ({exc})") from None
+            return self
+        if ray.is_initialized():  # a caller's own Ray (e.g. a notebook): use it, leave it up
+            return self
+        # Ray gives its raylet a fixed 30 s to register; on a loaded machine it can miss that.
+        for attempt in range(1, RAY_START_ATTEMPTS + 1):
+            try:
                 ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
                          object_store_memory=100 * 1024 * 1024)
                 self._started = True
-        except ConnectionError as exc:
-            raise UserError(f"--address {self.address}: cannot join the Ray cluster ({exc})") from None
+                return self
+            except Exception as exc:  # noqa: BLE001 - Ray raises plain Exception here
+                ray.shutdown()
+                if attempt == RAY_START_ATTEMPTS:
+                    raise TaskFailed(f"could not start a local Ray ({attempt} tries): "
+                                     f"{str(exc).splitlines()[0]}") from None
         return self
 
     def __exit__(self, *exc):

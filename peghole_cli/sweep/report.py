@@ -156,15 +156,16 @@ def plot(out_dir: Path, rows: list[dict], vary: list[tuple[str, Any]]) -> list[P
     for key, dist in vary:
         vals = [r["values"].get(key) for r in rows]
         numeric = dist.numeric and all(_num(v) is not None for v in vals)
-        labels = sorted({json.dumps(v) for v in vals}) if not numeric else None
-        xs = np.array([float(v) if numeric else labels.index(json.dumps(v)) for v in vals])
+        labels: list[str] = [] if numeric else sorted({json.dumps(v) for v in vals})
+        xv = np.array([float(v) if numeric else labels.index(json.dumps(v)) for v in vals])
         ok = np.array([r["success"] for r in rows])
         fig, axes = plt.subplots(1, 1 + len(errs), figsize=(3.2 * (1 + len(errs)), 2.8), squeeze=False)
         ax = axes[0][0]
-        edges = np.unique(np.quantile(xs, np.linspace(0, 1, 6))) if numeric else np.arange(len(labels) + 1) - 0.5
+        edges = (np.unique(np.quantile(xv, np.linspace(0, 1, 6))) if numeric
+                 else np.arange(len(labels) + 1) - 0.5)
         if len(edges) < 2:
-            edges = np.array([xs.min() - 0.5, xs.max() + 0.5])
-        idx = np.clip(np.searchsorted(edges, xs, side="right") - 1, 0, len(edges) - 2)
+            edges = np.array([xv.min() - 0.5, xv.max() + 0.5])
+        idx = np.clip(np.searchsorted(edges, xv, side="right") - 1, 0, len(edges) - 2)
         centres, rates, los, his = [], [], [], []
         for b in range(len(edges) - 1):
             m = idx == b
@@ -179,12 +180,12 @@ def plot(out_dir: Path, rows: list[dict], vary: list[tuple[str, Any]]) -> list[P
         ax.set_title("success rate (95 % Wilson)", fontsize=8)
         for a, e in zip(axes[0][1:], errs):
             ys = np.array([_num(r.get(e)) if _num(r.get(e)) is not None else np.nan for r in rows])
-            a.scatter(xs[ok], ys[ok], s=8, c="tab:blue", label="success")
-            a.scatter(xs[~ok], ys[~ok], s=12, c="tab:red", marker="x", label="failed")
+            a.scatter(xv[ok], ys[ok], s=8, c="tab:blue", label="success")
+            a.scatter(xv[~ok], ys[~ok], s=12, c="tab:red", marker="x", label="failed")
             a.set_title(e, fontsize=8)
         for a in axes[0]:
             a.set_xlabel(key, fontsize=8)
-            if labels is not None:
+            if labels:
                 a.set_xticks(range(len(labels)), labels, fontsize=7)
         fig.tight_layout()
         written.append(out_dir / f"vs_{_slug(key)}.png")

@@ -134,8 +134,9 @@ class TrialPlan:
         """What a worker needs, as plain data (a resolved config, no file paths to read)."""
         return {"index": self.index, "name": self.name, "seed": self.seed, "values": self.values,
                 "overrides": self.overrides, "config_yaml": dump_config(self.config),
-                "config_path": str(spec.config_path) if spec.config_path else None,
-                "run_dir": str(self.run_dir), "targets": list(spec.targets),
+                "config_path": str(spec.config_path.absolute()) if spec.config_path else None,
+                # Absolute: a Ray worker's working directory is not the driver's.
+                "run_dir": str(self.run_dir.absolute()), "targets": list(spec.targets),
                 "digest": self.digest, "calibrate_key": self.calibrate_key, "shared_dir": None}
 
 
