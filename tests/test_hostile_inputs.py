@@ -89,6 +89,9 @@ CONFIG_CASES = {
     "long unknown tag": ("backend: {kind: " + "g" * 100_000 + "}\n", "backend"),
     "control characters": ("scene: {seed: \x01}\n", "malformed YAML"),
     "top level list": ("- 1\n- 2\n", "top level must be a mapping"),
+    "10000 unknown keys": ("".join(f"k{i}: {i}\n" for i in range(10000)), "and 9997 more"),
+    "unhashable key": ("scene: {[1, 2]: 3}\n", "malformed YAML"),
+    "binary seed": ("scene: {seed: !!binary aGVsbG8=}\n", "scene.seed"),
     "workpiece that cannot be built": ("scene: {workpiece: {flat_length_m: 0.4}}\n",
                                        "scene.workpiece"),
 }

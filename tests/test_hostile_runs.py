@@ -123,6 +123,50 @@ def test_cli_exit_code_is_the_tasks_state_every_time(tmp_path):
     assert json.loads((run / "summary.json").read_text())["success"] is False
 
 
+def test_a_manifest_nested_too_deep_or_too_big_is_not_current(tmp_path):
+    run = tmp_path / "run"
+    fake_runner(run).run(BOTH)
+    (run / "detect" / MANIFEST).write_text("[" * 200_000 + "]" * 200_000)
+    assert read_manifest(run / "detect") is None
+    with open(run / "reconstruct" / MANIFEST, "w") as f:
+        f.truncate(17 << 20)  # sparse: 17 MiB of zeros, never read
+    assert read_manifest(run / "reconstruct") is None
+    r = fake_runner(run).run(BOTH)
+    assert [o.action for o in r.outcomes] == ["ran", "ran"]
+
+
+# ---------------------------------------------------------------------------- a recording's config
+
+
+@pytest.mark.parametrize("text, needle", [
+    ('a: &a [1, 2, 3]\nb: [*a, *a, *a]\n', "alias"),
+    ("scene: {seed: 1}\nscene: {seed: 2}\n", "duplicate key 'scene'"),
+    ("scene: {seed: [1\n", "malformed YAML at line"),
+    ("scene: {seed: \x00}\n", "malformed YAML"),
+    ("scene: " + "[" * 100 + "]" * 100, "nested deeper than 32"),
+    ("#" * 300_000, "larger than 256 KiB"),
+    ("- 1\n", "top level must be a mapping"),
+])
+def test_a_recordings_stored_config_is_parsed_as_untrusted(text, needle):
+    """`load_config_text` is what replay uses on the config stored in a recording's metadata."""
+    from peghole_cli.config import load_config_text
+    from peghole_cli.errors import ConfigError
+
+    with pytest.raises(ConfigError) as exc:
+        load_config_text(text, "rec.mcap (recorded config)")
+    msg = str(exc.value)
+    assert msg.startswith("rec.mcap (recorded config): ") and needle in msg
+    assert "\n" not in msg and len(msg) < 400
+
+
+def test_a_recordings_stored_config_round_trips():
+    from peghole_cli.config import Config, dump_config, load_config_text, validate_config
+
+    cfg = load_config(REPO / "configs" / "recording-small.yaml")
+    assert validate_config(load_config_text(dump_config(cfg), "rec"), "rec") == cfg
+    assert validate_config(load_config_text("", "rec"), "rec") == Config()
+
+
 # ---------------------------------------------------------------------------- what peghole deletes
 
 
