@@ -15,11 +15,36 @@ from peghole_cli.recording.schemas import TOPICS  # noqa: E402
 from peghole_cli.viz.foxglove_layout import layout_json, shipped_layout_path  # noqa: E402
 
 
-def test_shipped_layout_is_the_generated_one():
-    shipped = shipped_layout_path().read_text()
-    assert shipped == layout_json(), (
-        "regenerate: .venv/bin/python -m peghole_cli.viz.foxglove_layout > "
-        "peghole_cli/assets/foxglove/peghole.layout.json")
+@pytest.mark.parametrize("kind", ["classic", "sdk"])
+def test_shipped_layout_is_the_generated_one(kind):
+    assert shipped_layout_path(kind).read_text() == layout_json(kind), (
+        "regenerate them: see peghole_cli/viz/foxglove_layout.py")
+
+
+def test_classic_form_holds_every_panel_of_the_sdk_form_once():
+    classic = json.loads(shipped_layout_path("classic").read_text())
+    sdk = json.loads(shipped_layout_path("sdk").read_text())
+    ids = set(classic["configById"])
+    placed = []
+
+    def walk(node):
+        if isinstance(node, str):
+            placed.append(node)
+            if node.startswith("Tab!"):
+                for tab in classic["configById"][node]["tabs"]:
+                    walk(tab["layout"])
+        else:
+            assert 0 < node["splitPercentage"] < 100
+            walk(node["first"])
+            walk(node["second"])
+
+    walk(classic["layout"])
+    assert sorted(placed) == sorted(ids)
+    n_sdk = json.dumps(sdk).count('"type": "panel"')
+    assert len([i for i in ids if not i.startswith("Tab!")]) == n_sdk
+    assert sum(i.startswith("3D!") for i in ids) == 1
+    titles = {c.get("foxglovePanelTitle") for c in classic["configById"].values()}
+    assert "Fig. 9: peg alignment error sigma1 (eq. 6)" in titles
 
 
 def _strings(obj):
@@ -35,7 +60,7 @@ def _strings(obj):
 
 
 def test_layout_has_the_papers_plots_the_images_and_the_3d_panel():
-    doc = json.loads(shipped_layout_path().read_text())
+    doc = json.loads(shipped_layout_path("sdk").read_text())
     panels = []
 
     def walk(node):
@@ -68,8 +93,9 @@ def test_layout_has_the_papers_plots_the_images_and_the_3d_panel():
         assert names <= set(schema["properties"]), (topic, names - set(schema["properties"]))
 
 
-def test_every_topic_the_layout_names_is_recorded():
-    doc = json.loads(shipped_layout_path().read_text())
+@pytest.mark.parametrize("kind", ["classic", "sdk"])
+def test_every_topic_the_layout_names_is_recorded(kind):
+    doc = json.loads(shipped_layout_path(kind).read_text())
     named = {s.split(".")[0] for s in _strings(doc) if s.startswith("/") and " " not in s}
     for topic in named:
         known = (topic in TOPICS or fx.json_schema_for(topic) is not None

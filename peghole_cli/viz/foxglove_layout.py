@@ -1,8 +1,10 @@
 """The Foxglove layout shipped with peghole, built with the SDK's layout types.
 
-``peghole_cli/assets/foxglove/peghole.layout.json`` is `layout_json()`; regenerate it with
+``peghole_cli/assets/foxglove/peghole.layout.json`` is `layout_json()` (the form Foxglove's
+*Import from file* reads), ``peghole.sdk-layout.json`` the SDK's own form; regenerate them with
 
     .venv/bin/python -m peghole_cli.viz.foxglove_layout > peghole_cli/assets/foxglove/peghole.layout.json
+    .venv/bin/python -m peghole_cli.viz.foxglove_layout sdk > peghole_cli/assets/foxglove/peghole.sdk-layout.json
 
 (tests/test_foxglove_layout.py checks the shipped file is current).  Left: the 3D scene (robot,
 clouds, mesh, estimated and true holes, frames) over the two IR images with the detections.
@@ -16,6 +18,8 @@ from importlib import resources
 from pathlib import Path
 
 AXES = ("x", "y", "z")
+CLASSIC_TYPES = {"ThreeDee": "3D"}
+"""Panel types whose id in the classic layout form differs from the SDK's name."""
 COLORS = ("#e6194b", "#3cb44b", "#4363d8")
 
 
@@ -115,16 +119,72 @@ def layout():
         fl.SplitItem(proportion=3, content=left), fl.SplitItem(proportion=2, content=tabs)]))
 
 
-def layout_json() -> str:
+def sdk_layout() -> dict:
+    """The layout in the SDK's own (``version: 1``) form."""
     import json
 
-    return json.dumps(json.loads(layout().to_json()), indent=2, sort_keys=True) + "\n"
+    return json.loads(layout().to_json())
 
 
-def shipped_layout_path() -> Path:
-    return Path(str(resources.files("peghole_cli") / "assets" / "foxglove" /
-                    "peghole.layout.json"))
+def classic_layout(sdk: dict) -> dict:
+    """The same layout in the form Foxglove's *Import from file* has always read: panels by id
+    (``Type!n``) in ``configById`` and a binary split tree (``first``/``second``/``direction``/
+    ``splitPercentage``); a tab container is a ``Tab`` panel whose tabs hold their own trees."""
+    config_by_id: dict = {}
+    counter = [0]
+
+    def panel_id(kind: str) -> str:
+        counter[0] += 1
+        return f"{kind}!peghole{counter[0]}"
+
+    def tree(node: dict):
+        kind = node.get("type")
+        if kind == "panel":
+            pid = panel_id(CLASSIC_TYPES.get(node["panelType"], node["panelType"]))
+            cfg = dict(node.get("config", {}))
+            if node.get("title"):
+                cfg["foxglovePanelTitle"] = node["title"]
+            config_by_id[pid] = cfg
+            return pid
+        if kind == "split":
+            return split(node["direction"], node["items"])
+        if kind == "tabs":
+            pid = panel_id("Tab")
+            config_by_id[pid] = {
+                "activeTabIdx": node.get("selectedTabIndex", 0),
+                "tabs": [{"title": t["title"], "layout": tree(t["content"])}
+                         for t in node["tabs"]]}
+            return pid
+        raise ValueError(f"unknown layout node {kind!r}")
+
+    def split(direction: str, items: list):
+        if len(items) == 1:
+            return tree(items[0]["content"])
+        first, rest = items[0], items[1:]
+        total = sum(float(i.get("proportion", 1)) for i in items)
+        return {"direction": direction, "first": tree(first["content"]),
+                "second": split(direction, rest),
+                "splitPercentage": round(100.0 * float(first.get("proportion", 1)) / total, 3)}
+
+    return {"configById": config_by_id, "globalVariables": sdk.get("variables") or {},
+            "userNodes": {}, "playbackConfig": {"speed": 1.0}, "layout": tree(sdk["content"])}
+
+
+def layout_json(kind: str = "classic") -> str:
+    """``classic``: for *Import from file*; ``sdk``: the SDK's form."""
+    import json
+
+    sdk = sdk_layout()
+    doc = classic_layout(sdk) if kind == "classic" else sdk
+    return json.dumps(doc, indent=2, sort_keys=True) + "\n"
+
+
+def shipped_layout_path(kind: str = "classic") -> Path:
+    name = "peghole.layout.json" if kind == "classic" else "peghole.sdk-layout.json"
+    return Path(str(resources.files("peghole_cli") / "assets" / "foxglove" / name))
 
 
 if __name__ == "__main__":
-    print(layout_json(), end="")
+    import sys
+
+    print(layout_json(sys.argv[1] if len(sys.argv) > 1 else "classic"), end="")
