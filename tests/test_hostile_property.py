@@ -143,3 +143,57 @@ def test_any_config_and_overrides_exit_0_1_or_2_without_traceback(text, override
             assert len(lines) == 1, err[-2000:]
             assert len(lines[0]) < 1500
         assert not run_dir.exists(), "a dry run writes nothing"
+
+
+# ---------------------------------------------------------------------------- every number ranged
+
+# robot.q_home_rad is checked against the Panda's joint range by a validator.  The hardware
+# backend's libfranka settings (collision thresholds, impedance, load) belong to the real-Panda
+# work and get their ranges there; listed here so that a new unranged number anywhere else fails.
+RANGE_EXEMPT = {"robot.q_home_rad", "backend.joint_impedance_Nm_per_rad",
+                "backend.lower_torque_thresholds_Nm", "backend.upper_torque_thresholds_Nm",
+                "backend.lower_force_thresholds_N", "backend.upper_force_thresholds_N",
+                "backend.load_com_m", "backend.load_inertia_kgm2"}
+
+
+def _ranged(ann, meta) -> bool:
+    import types
+
+    import annotated_types as at
+
+    origin = typing.get_origin(ann)
+    if ann in (float, int):
+        return (any(isinstance(m, (at.Ge, at.Gt)) for m in meta)
+                and any(isinstance(m, (at.Le, at.Lt)) for m in meta))
+    if origin is typing.Annotated:
+        inner, *extra = typing.get_args(ann)
+        return _ranged(inner, [*meta, *(m for e in extra for m in getattr(e, "metadata", [e]))])
+    if origin is tuple:
+        return all(_ranged(a, []) for a in typing.get_args(ann))
+    if origin in (typing.Union, types.UnionType):
+        return all(_ranged(a, meta) for a in typing.get_args(ann)
+                   if a not in (type(None), str) and typing.get_origin(a) is not typing.Literal)
+    return True
+
+
+def _unranged(model: type[BaseModel], prefix: str = "") -> list[str]:
+    from peghole_cli import config as C
+
+    bad = []
+    for name, field in model.model_fields.items():
+        ann = field.annotation
+        if name == "backend" and model is Config:
+            kinds = [C.MujocoBackendConfig, C.PybulletBackendConfig, C.LibfrankaStubConfig,
+                     C.ReplayBackendConfig]
+            for kind in kinds:
+                bad += _unranged(kind, "backend.")
+        elif isinstance(ann, type) and issubclass(ann, BaseModel):
+            bad += _unranged(ann, f"{prefix}{name}.")
+        elif not _ranged(ann, field.metadata) and f"{prefix}{name}" not in RANGE_EXEMPT:
+            bad.append(f"{prefix}{name}")
+    return bad
+
+
+def test_every_number_in_the_config_has_a_physical_range():
+    """Finite is not enough: a force limit of 1e30 N switches the reflex off as surely as inf."""
+    assert _unranged(Config) == []
