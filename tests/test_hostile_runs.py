@@ -206,7 +206,8 @@ def test_run_folder_ownership(tmp_path):
 def test_a_missing_driver_is_found_before_anything_runs(monkeypatch):
     cfg = load_config(None, ["backend.kind=libfranka_stub"])
     choice = cfg.backend.driver
-    monkeypatch.setitem(preflight._DRIVER_MODULES, choice, ("peghole_no_such_module_x", "panda"))
+    monkeypatch.setitem(preflight._DRIVER_MODULES, ("libfranka_stub", "driver", choice),
+                        ("peghole_no_such_module_x", "panda"))
     with pytest.raises(BackendUnavailable, match=r"peghole_no_such_module_x.*pip install 'peghole\[panda\]'"):
         preflight.check_backend(cfg)
 

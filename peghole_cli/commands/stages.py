@@ -48,6 +48,8 @@ def _verb(name: str, help_: str):
                   stage_names=STAGE_NAMES)
         plan = Runner(cfg, inv.run_dir).plan(inv.targets, force=force, from_stage=from_stage,
                                               only=only)
+        if live and not cfg.recording.enabled:
+            raise UserError("--live needs the recording (recording.enabled: true)")
         if dry_run:
             for stage, forced in plan:
                 click.echo(f"{stage:<12} {'run' if forced else 'run unless up to date'}")

@@ -27,12 +27,15 @@ _MARKER_TEXT = ("This folder is a peghole run directory. peghole replaces only i
                 "recording.mcap and history/.\n")
 MAX_MODEL_BYTES = 512 * 1024 * 1024
 
-# Optional driver modules of the hardware backend's driver / camera choices.
+# Optional modules of the hardware backend's driver / camera choices: (kind, field, value) ->
+# (module, extra).
 _DRIVER_MODULES = {
-    "panda_py": ("panda_py", "panda"),
-    "fci_emulator": ("panda_py", "panda"),
-    "pylibfranka": ("pylibfranka", "franka"),
-    "realsense": ("pyrealsense2", "realsense"),
+    ("libfranka_stub", "driver", "panda_py"): ("panda_py", "panda"),
+    ("libfranka_stub", "driver", "fci_emulator"): ("panda_py", "panda"),
+    ("libfranka_stub", "camera", "realsense"): ("pyrealsense2", "panda"),
+    ("libfranka_stub", "camera", "realsense_file"): ("pyrealsense2", "panda"),
+    # the emulator's frames go through a librealsense software_device
+    ("libfranka_stub", "camera", "emulated"): ("pyrealsense2", "panda"),
 }
 
 
@@ -95,8 +98,8 @@ def check_backend(config) -> None:
     cls = backends.backend_class(bc.kind)  # unknown name, missing extra: BackendUnavailable
     for field in ("driver", "camera"):
         choice = getattr(bc, field, None)
-        if choice in _DRIVER_MODULES:
-            module, extra = _DRIVER_MODULES[choice]
+        if (bc.kind, field, choice) in _DRIVER_MODULES:
+            module, extra = _DRIVER_MODULES[(bc.kind, field, choice)]
             if importlib.util.find_spec(module) is None:
                 raise BackendUnavailable(f"backend.{field} {choice!r} needs the {module} module, "
                                          f"which is not installed; pip install 'peghole[{extra}]'")
