@@ -1,7 +1,10 @@
 """Benchmark the MuJoCo backend: physics and backend overhead per 1 ms control period, and the
 time per 1280 x 720 stereo pair.  Prints the figures and writes them to .bench/backend.json.
+``--backend pybullet`` benchmarks the pybullet backend instead: its control period, and a stereo
+pair with the EGL renderer plugin and with TinyRenderer, measured in the same run, with how far
+their images are from each other (global shift, mean absolute difference).
 
-    python tools/bench_backend.py [--periods 5000] [--pairs 5]
+    python tools/bench_backend.py [--periods 5000] [--pairs 5] [--backend mujoco|pybullet]
 """
 
 from __future__ import annotations
@@ -83,12 +86,72 @@ def bench_capture(b: MujocoBackend, n: int) -> dict:
             "first_pair_s": first}
 
 
+def bench_pybullet(args) -> dict:
+    """Control period and a stereo pair per renderer (EGL plugin vs TinyRenderer), same run."""
+    import cv2
+
+    from backends.pybullet.backend import PybulletBackend
+
+    res: dict = {"backend": "pybullet"}
+    frames = {}
+    q_view = np.array([0.0, 0.2, 0.0, -1.9, 0.0, 2.1, 0.785398])
+    for renderer in ("egl", "tiny"):
+        cfg = Config.model_validate({"backend": {"kind": "pybullet", "renderer": renderer},
+                                     "camera": {"noise_sigma_gl": 0.0}})
+        t = time.perf_counter()
+        try:
+            b = PybulletBackend(cfg)
+        except RuntimeError as exc:
+            print(f"{renderer}: {exc}")
+            continue
+        res[f"build_s_{renderer}"] = time.perf_counter() - t
+        if renderer == "egl":
+            res.update(bench_control_loop(b, args.periods))
+        b._set_joint_positions(q_view)
+        cap = bench_capture(b, args.pairs)
+        res.update({f"{k}_{renderer}": v for k, v in cap.items()})
+        frames[renderer] = b.camera.capture().left.astype(np.float64)
+        b.close()
+    if len(frames) == 2:
+        (dx, dy), _ = cv2.phaseCorrelate(frames["tiny"], frames["egl"])
+        res["egl_vs_tiny_shift_px"] = [dx, dy]
+        res["egl_vs_tiny_mean_abs_diff_gl"] = float(np.abs(frames["egl"] - frames["tiny"]).mean())
+        res["egl_speedup"] = res["stereo_pair_s_tiny"] / res["stereo_pair_s_egl"]
+    import pybullet
+
+    res.update({"image": [cfg.camera.width_px, cfg.camera.height_px],
+                "pybullet_api": pybullet.getAPIVersion(),
+                "machine": platform.processor() or platform.machine(), "cpus": os.cpu_count()})
+    if "backend_us" in res:
+        print(f"backend / period     {res['backend_us']:8.1f} us  (control loop, trivial callback)")
+    for r in ("egl", "tiny"):
+        if f"stereo_pair_s_{r}" in res:
+            print(f"stereo pair {r:<5}    {res[f'stereo_pair_s_{r}'] * 1e3:8.1f} ms  "
+                  f"(median {res[f'stereo_pair_s_median_{r}'] * 1e3:.0f}, first "
+                  f"{res[f'first_pair_s_{r}'] * 1e3:.0f} ms)")
+    if "egl_speedup" in res:
+        print(f"EGL / TinyRenderer   {res['egl_speedup']:8.1f} x faster; images differ by "
+              f"{res['egl_vs_tiny_mean_abs_diff_gl']:.1f} grey levels mean, shift "
+              f"({res['egl_vs_tiny_shift_px'][0]:+.3f}, {res['egl_vs_tiny_shift_px'][1]:+.3f}) px")
+    return res
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--periods", type=int, default=2000)
     ap.add_argument("--pairs", type=int, default=5)
-    ap.add_argument("--out", default=".bench/backend.json")
+    ap.add_argument("--backend", choices=("mujoco", "pybullet"), default="mujoco")
+    ap.add_argument("--out", default=None, help="default .bench/backend.json "
+                    "(.bench/backend_pybullet.json with --backend pybullet)")
     args = ap.parse_args()
+    if args.backend == "pybullet":
+        res = bench_pybullet(args)
+        out = Path(args.out or ".bench/backend_pybullet.json")
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(res, indent=2))
+        print(f"wrote {out}")
+        return
+    args.out = args.out or ".bench/backend.json"
     cfg = Config()
     t = time.perf_counter()
     b = MujocoBackend(cfg)

@@ -36,25 +36,31 @@ LIGHT = {"lightDirection": (0.0, 0.0, 1.0), "lightColor": (1.0, 1.0, 1.0),
 """Room light from above, soft, no shadows (the IR emitter is off), as the MuJoCo scene's."""
 
 
-EGL_PIXEL_CENTRE = (0.0, 0.5)
-"""Where the EGL renderer samples a pixel (x, y), found against the MuJoCo render of the same
-views: rows at their centres as OpenGL does, columns at the left edge as TinyRenderer does (a
-residual -0.09 px along x in both imagers, which calibration takes into the principal point)."""
+EGL_PIXEL_CENTRE = (0.5, 0.5)
+"""Where the EGL renderer samples a pixel (x, y): at its centre, as OpenGL does."""
+EGL_MAX_TILE_PX = (1024, 768)
+"""The EGL plugin's window: a larger image is the window's rendering stretched by nearest-pixel
+resampling (at 1280 x 720 checkerboard corners moved by up to 0.6 px, 0.16 px RMS), so larger
+images are rendered in tiles no larger than this (corners then within 0.03 px RMS)."""
 _NOTE_PRINTED = [False]
 
 
 @contextlib.contextmanager
-def _quiet_stdout():
-    """The EGL plugin prints its GL strings on the C stdout; keep the CLI's output clean."""
+def _quiet():
+    """The EGL plugin prints its device choice and GL strings on the C stdout and stderr when it
+    loads, first renders and unloads; keep the CLI's output clean."""
     sys.stdout.flush()
-    saved = os.dup(1)
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
     try:
         with open(os.devnull, "wb") as null:
             os.dup2(null.fileno(), 1)
+            os.dup2(null.fileno(), 2)
         yield
     finally:
-        os.dup2(saved, 1)
-        os.close(saved)
+        for fd, old in zip((1, 2), saved):
+            os.dup2(old, fd)
+            os.close(old)
 
 
 def load_renderer(client: int, choice: str) -> tuple[int, int | None]:
@@ -69,7 +75,7 @@ def load_renderer(client: int, choice: str) -> tuple[int, int | None]:
     loader = pkgutil.get_loader("eglRenderer")
     plugin = -1
     if loader is not None:
-        with _quiet_stdout():
+        with _quiet():
             plugin = p.loadPlugin(loader.get_filename(), "_eglRendererPlugin",
                                   physicsClientId=client)
     if plugin >= 0:
@@ -86,7 +92,7 @@ def load_renderer(client: int, choice: str) -> tuple[int, int | None]:
 
 def unload_renderer(client: int, plugin: int | None) -> None:
     if plugin is not None and p.isConnected(client):
-        with _quiet_stdout():
+        with _quiet():
             p.unloadPlugin(plugin, physicsClientId=client)
 
 
@@ -113,6 +119,26 @@ def gl_projection(intr: CameraIntrinsics, near: float = Z_NEAR_M, far: float = Z
     return P.T.ravel().tolist()
 
 
+def render_tiles(intr: CameraIntrinsics, renderer: int):
+    """((x0, y0, w, h), projection) of the tiles an image is rendered in: one for TinyRenderer,
+    equal tiles within `EGL_MAX_TILE_PX` for the EGL renderer, each the pinhole of the whole
+    image seen through its window (principal point moved by the tile's corner)."""
+    if renderer != p.ER_BULLET_HARDWARE_OPENGL:
+        return [((0, 0, intr.width, intr.height), gl_projection(intr))]
+    nx = -(-intr.width // EGL_MAX_TILE_PX[0])
+    ny = -(-intr.height // EGL_MAX_TILE_PX[1])
+    xs = np.linspace(0, intr.width, nx + 1).round().astype(int)
+    ys = np.linspace(0, intr.height, ny + 1).round().astype(int)
+    tiles = []
+    for y0, y1 in zip(ys[:-1], ys[1:]):
+        for x0, x1 in zip(xs[:-1], xs[1:]):
+            sub = CameraIntrinsics(int(x1 - x0), int(y1 - y0), intr.fx, intr.fy,
+                                   intr.ppx - x0, intr.ppy - y0)
+            tiles.append(((int(x0), int(y0), sub.width, sub.height),
+                          gl_projection(sub, pixel_centre=EGL_PIXEL_CENTRE)))
+    return tiles
+
+
 def gl_view(T_base_cam: np.ndarray) -> list[float]:
     """View matrix (column-major) of an OpenCV optical frame given in the world (base) frame."""
     T = T_base_cam.copy()
@@ -132,21 +158,25 @@ class PybulletStereoCamera:
         self.flange_pose = flange_pose
         self.rng = rng
         self.clock = clock
-        centre = EGL_PIXEL_CENTRE if renderer == p.ER_BULLET_HARDWARE_OPENGL else (0.0, 0.0)
-        self._proj = gl_projection(nominal_calibration(cam).left, pixel_centre=centre)
+        self._tiles = render_tiles(nominal_calibration(cam).left, renderer)
+        self._first = renderer == p.ER_BULLET_HARDWARE_OPENGL
 
     def device_calibration(self) -> StereoCalibration:
         return nominal_calibration(self.cfg)
 
     def render_radiance(self, T_base_cam: np.ndarray) -> np.ndarray:
         """Float32 grey image in [0, 255] before exposure and noise."""
-        W, H = self.cfg.width_px, self.cfg.height_px
-        _, _, rgba, _, _ = p.getCameraImage(W, H, gl_view(T_base_cam), self._proj,
-                                            renderer=self.renderer,
-                                            flags=p.ER_NO_SEGMENTATION_MASK,
-                                            physicsClientId=self.c, **LIGHT)
-        rgb = np.asarray(rgba, dtype=np.uint8).reshape(H, W, 4)[:, :, :3]
-        return rgb.astype(np.float32) @ LUMA
+        out = np.empty((self.cfg.height_px, self.cfg.width_px), dtype=np.float32)
+        view = gl_view(T_base_cam)
+        for (x0, y0, w, h), proj in self._tiles:
+            with _quiet() if self._first else contextlib.nullcontext():
+                _, _, rgba, _, _ = p.getCameraImage(w, h, view, proj, renderer=self.renderer,
+                                                    flags=p.ER_NO_SEGMENTATION_MASK,
+                                                    physicsClientId=self.c, **LIGHT)
+            self._first = False
+            rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3]
+            out[y0:y0 + h, x0:x0 + w] = rgb.astype(np.float32) @ LUMA
+        return out
 
     def _to_y8(self, radiance: np.ndarray) -> np.ndarray:
         return to_y8(radiance, self.cfg, self.rng)

@@ -49,9 +49,14 @@ MESH_MARGIN_M = 0.001
 """The collision margin pybullet puts around every convex hull of a URDF mesh
 (``gUrdfDefaultCollisionMargin``, not changeable: ``changeDynamics(collisionMargin=)`` sets the
 link's compound, not its children); the hulls are shrunk by it (`shrunk_hull`)."""
+CONTACT_BREAKING_M = 0.0005
+"""Distance under which Bullet keeps (speculative) contact points.  Its default, 20 mm, gave the
+peg in a hole some 50 contacts with the ring and the sheet, all solved every step (13 ms per
+period); 0.5 mm keeps ~12 and is still 50 steps of travel at the insertion's 10 mm/s."""
 MAX_COMPOUND_CHILDREN = 16
 """pybullet's ``MAX_COMPOUND_COLLISION_SHAPES``: children beyond it are dropped without a word."""
 TARGET_AWAY_M = np.array([0.0, 0.0, -2.0])
+CHECKER_UPSAMPLE = 4
 
 
 @dataclass(frozen=True)
@@ -206,7 +211,11 @@ def pybullet_urdf(urdf: str, scene: Scene, tmp: Path) -> Path:
     return path
 
 
-def _texture(tmp: Path, name: str, grey: np.ndarray) -> Path:
+def _texture(tmp: Path, name: str, grey: np.ndarray, upsample: int = 1) -> Path:
+    """The texture as an RGB PNG, ``upsample`` times finer by bilinear interpolation (texel
+    centres kept: u = 0 stays the left edge of column 0)."""
+    if upsample > 1:
+        grey = cv2.resize(grey, None, fx=upsample, fy=upsample, interpolation=cv2.INTER_LINEAR)
     path = tmp / f"{name}.png"
     cv2.imwrite(str(path), cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR))
     return path
@@ -324,7 +333,7 @@ def add_target(c: int, scene: Scene, tmp: Path) -> int:
     coll = p.createCollisionShape(p.GEOM_BOX, halfExtents=((x1 - x0) / 2, (y1 - y0) / 2, t / 2),
                                   collisionFramePosition=(ctr[0], ctr[1], -t / 2 - 1e-5),
                                   physicsClientId=c)
-    tex = _texture(tmp, "checker", tg.texture)
+    tex = _texture(tmp, "checker", tg.texture, CHECKER_UPSAMPLE)
     normals = np.tile((0.0, 0.0, 1.0), (4, 1))
     body = _textured_body(c, tmp, "target_face", verts, faces, uv, normals, tex,
                           pose(np.eye(3), TARGET_AWAY_M), coll)
@@ -363,7 +372,7 @@ def build_world(c: int, scene: Scene, urdf: str, tmp: Path) -> World:
     p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
     p.setTimeStep(cfg.backend.timestep_s, physicsClientId=c)
     p.setPhysicsEngineParameter(numSubSteps=0, deterministicOverlappingPairs=1,
-                                physicsClientId=c)
+                                contactBreakingThreshold=CONTACT_BREAKING_M, physicsClientId=c)
     robot, arm, flange, peg, fingers = load_robot(c, pybullet_urdf(urdf, scene, tmp))
     add_table(c, scene)
     wp = add_workpiece(c, scene, tmp)
