@@ -16,6 +16,10 @@ backend:
   lower_force_thresholds_N: [20, 20, 20, 25, 25, 25]
   upper_force_thresholds_N: [40, 40, 40, 50, 50, 50]
   auto_recover: false
+  # A shared development or CI machine is no real-time PC: a period may wait up to 3 ms for a
+  # late answer (the emulated robot's clock slows) before it counts as lost. 20 lost in a row
+  # still abort (a 25 ms stall does), as on the robot.
+  emulator_grace_ms: 3.0
 recording:
   # The recorder encodes a block of 1000 periods inside the 1 kHz callback (measured 45 ms, plus
   # 20-30 ms when an MCAP chunk is compressed): on a robot that is 45+ lost packets in a row and

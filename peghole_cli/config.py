@@ -152,6 +152,7 @@ class LibfrankaStubConfig(Section):
     emulator_reflex_at_s: float = Field(0.0, ge=0.0, le=3600.0, description="... at this time into it [s].")
     emulator_kill_motion: int = Field(0, ge=0, le=100000, description="Emulator fault: the emulator process dies (SIGKILL) in this motion (0 = never) ...")
     emulator_kill_at_s: float = Field(0.0, ge=0.0, le=3600.0, description="... at this time into it [s].")
+    emulator_grace_ms: float = Field(0.0, ge=0.0, le=20.0, description="Emulator: how long a period may wait for a late answer before it counts as lost (the emulated robot's clock slows instead). 0 = the Panda's behaviour; a machine without a real-time kernel needs a few ms.")
 
 
 class ReplayBackendConfig(Section):

@@ -94,70 +94,7 @@ class TestLibfrankaEmulated(BackendContract):
         assert final.robot_mode != RobotMode.REFLEX
 
 
-@pytest.fixture(scope="module")
-def backend():
-    b = LibfrankaStubBackend(emulated_config(0))
-    yield b
-    b.close()
-
-
-def test_the_client_is_libfranka_0_9_2_speaking_protocol_5(backend):
-    info = backend.connection_info()
-    assert info["libfranka"] == "0.9.2" and info["protocol_version"] == 5
-    assert info["emulator"]["client_protocol_version"] == 5  # what the client's Connect said
-
-
-def test_flange_is_O_T_EE_times_inverse_F_T_EE(backend):
-    """O_T_EE is the hand's end-effector frame (103.4 mm, -45 deg); ours is the flange."""
-    from peghole_cli.control.model import PandaModel
-
-    raw = backend.robot.robot.read_once()
-    O_T_EE = np.array(raw.O_T_EE).reshape(4, 4).T
-    F_T_EE = np.array(raw.F_T_EE).reshape(4, 4).T
-    assert F_T_EE[2, 3] == pytest.approx(0.1034)
-    s = backend.robot.read_once()
-    np.testing.assert_allclose(s.O_T_EE @ F_T_EE, O_T_EE, atol=1e-9)
-    model = PandaModel.from_config(backend.config)
-    np.testing.assert_allclose(s.O_T_EE, model.fk_flange(s.q), atol=1e-6)
-    assert np.linalg.norm(O_T_EE[:3, 3] - s.O_T_EE[:3, 3]) == pytest.approx(0.1034, abs=1e-6)
-
-
-def test_collision_behaviour_load_and_impedance_reach_the_robot(backend):
-    bc = backend.config.backend
-    raw = backend.robot.robot.read_once()
-    assert raw.m_load == pytest.approx(bc.load_mass_kg)
-    np.testing.assert_allclose(raw.F_x_Cload, bc.load_com_m)
-    sent = {e["command"]: e["values"] for e in backend._cell.info()["settings"]}
-    np.testing.assert_allclose(sent["SET_JOINT_IMPEDANCE"], bc.joint_impedance_Nm_per_rad)
-    np.testing.assert_allclose(sent["SET_COLLISION_BEHAVIOR"][34:40], bc.upper_force_thresholds_N)
-
-
-def test_finishing_while_moving_is_refused_by_the_robot(backend):
-    """Straight through libfranka (no adapter): a finish at 0.05 rad/s is refused."""
-    lf = backend.robot.lf
-    n = {"k": 0}
-
-    def cb(state, duration):
-        n["k"] += 1
-        v = min(n["k"], 50) * 1e-3  # 1 rad/s^2, then constant
-        cmd = lf.JointVelocities([0, 0, 0, 0, 0, 0, v])
-        return lf.motion_finished(cmd) if n["k"] >= 60 else cmd
-
-    with pytest.raises(RuntimeError, match="Motion finished commanded, but the robot is still moving"):
-        backend.robot.robot.control_joint_velocity(cb, lf.ControllerMode.kJointImpedance, False, 1000.0)
-    backend.robot.robot.automatic_error_recovery()
-    # the adapter finishes the same motion by bringing the robot's dq_d to rest first
-    k = {"n": 0}
-
-    def ours(state, period_s):
-        k["n"] += 1
-        v = min(k["n"], 50) * 1e-3
-        return JointVelocities(np.array([0, 0, 0, 0, 0, 0, -v]), motion_finished=k["n"] >= 60)
-
-    final = backend.robot.control_joint_velocities(ours)
-    assert np.abs(final.dq_d).max() < 1e-3 and final.robot_mode == RobotMode.IDLE
-
-
+# these two start emulators with faults of their own, before the module's shared one exists
 def test_recovery_needs_the_operator_or_the_flag():
     b = LibfrankaStubBackend(emulated_config(0, auto_recover=False, emulator_reflex="cartesian_reflex",
                                              emulator_reflex_motion=1, emulator_reflex_at_s=0.02))
@@ -194,6 +131,70 @@ def test_a_25ms_stall_aborts_with_communication_constraints_violation_then_a_dea
             run_for(b.robot, 300)  # the emulator dies 50 ms into this motion
     finally:
         b.close()
+
+
+@pytest.fixture(scope="module")
+def backend():
+    b = LibfrankaStubBackend(emulated_config(0))
+    yield b
+    b.close()
+
+
+def test_the_client_is_libfranka_0_9_2_speaking_protocol_5(backend):
+    info = backend.connection_info()
+    assert info["libfranka"] == "0.9.2" and info["protocol_version"] == 5
+    assert info["emulator"]["client_protocol_version"] == 5  # what the client's Connect said
+
+
+def test_flange_is_O_T_EE_times_inverse_F_T_EE(backend):
+    """O_T_EE is the hand's end-effector frame (103.4 mm, -45 deg); ours is the flange."""
+    from peghole_cli.control.model import PandaModel
+
+    raw = backend.robot.robot.read_once()
+    O_T_EE = np.array(raw.O_T_EE).reshape(4, 4).T
+    F_T_EE = np.array(raw.F_T_EE).reshape(4, 4).T
+    assert F_T_EE[2, 3] == pytest.approx(0.1034)
+    s = backend.robot.read_once()
+    np.testing.assert_allclose(s.O_T_EE @ F_T_EE, O_T_EE, atol=1e-9)
+    model = PandaModel.from_config(backend.config)
+    np.testing.assert_allclose(s.O_T_EE, model.fk_flange(s.q), atol=1e-6)
+    assert np.linalg.norm(O_T_EE[:3, 3] - s.O_T_EE[:3, 3]) == pytest.approx(0.1034, abs=1e-6)
+
+
+def test_collision_behaviour_load_and_impedance_reach_the_robot(backend):
+    bc = backend.config.backend
+    raw = backend.robot.robot.read_once()
+    assert raw.m_load == pytest.approx(bc.load_mass_kg)
+    np.testing.assert_allclose(raw.F_x_Cload, bc.load_com_m)
+    sent = {e["command"]: e["values"] for e in backend._cell.info()["settings"]}
+    np.testing.assert_allclose(sent["SET_JOINT_IMPEDANCE"], bc.joint_impedance_Nm_per_rad)
+    np.testing.assert_allclose(sent["SET_COLLISION_BEHAVIOR"][46:52], bc.upper_force_thresholds_N)
+
+
+def test_finishing_while_moving_is_refused_by_the_robot(backend):
+    """Straight through libfranka (no adapter): a finish at 0.05 rad/s is refused."""
+    lf = backend.robot.lf
+    n = {"k": 0}
+
+    def cb(state, duration):
+        n["k"] += 1
+        v = min(n["k"], 50) * 1e-3  # 1 rad/s^2, then constant
+        cmd = lf.JointVelocities([0, 0, 0, 0, 0, 0, v])
+        return lf.motion_finished(cmd) if n["k"] >= 60 else cmd
+
+    with pytest.raises(RuntimeError, match="Motion finished commanded, but the robot is still moving"):
+        backend.robot.robot.control_joint_velocity(cb, lf.ControllerMode.kJointImpedance, False, 1000.0)
+    backend.robot.robot.automatic_error_recovery()
+    # the adapter finishes the same motion by bringing the robot's dq_d to rest first
+    k = {"n": 0}
+
+    def ours(state, period_s):
+        k["n"] += 1
+        v = min(k["n"], 50) * 1e-3
+        return JointVelocities(np.array([0, 0, 0, 0, 0, 0, -v]), motion_finished=k["n"] >= 60)
+
+    final = backend.robot.control_joint_velocities(ours)
+    assert np.abs(final.dq_d).max() < 1e-3 and final.robot_mode == RobotMode.IDLE
 
 
 def test_missing_driver_names_what_to_install(monkeypatch):

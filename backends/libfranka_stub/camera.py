@@ -193,8 +193,9 @@ class RealsenseStereo:
     @staticmethod
     def _intrinsics(p) -> CameraIntrinsics:
         i = p.get_intrinsics()
+        c = [float(v) for v in i.coeffs[:5]]
         return CameraIntrinsics(i.width, i.height, i.fx, i.fy, i.ppx, i.ppy,
-                                tuple(float(c) for c in i.coeffs[:5]))
+                                (c[0], c[1], c[2], c[3], c[4]))
 
     def device_calibration(self) -> StereoCalibration:
         left, right = self.source.profiles

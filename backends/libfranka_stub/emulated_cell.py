@@ -52,7 +52,7 @@ def _free_loopback(tries: int = 50) -> str:
 def emulator_args(bc) -> list[str]:
     args = []
     for name in ("latency_ms", "loss", "stall_ms", "stall_motion", "stall_at_s", "reflex",
-                 "reflex_motion", "reflex_at_s", "kill_motion", "kill_at_s"):
+                 "reflex_motion", "reflex_at_s", "kill_motion", "kill_at_s", "grace_ms"):
         value = getattr(bc, f"emulator_{name}")
         if value:
             args += [f"--{name.replace('_', '-')}", str(value)]
@@ -95,6 +95,7 @@ class EmulatorProcess:
         ready: dict = {}
 
         def read_ready():
+            assert proc.stdout is not None
             for line in proc.stdout:
                 if line.startswith("ready "):
                     ready.update(json.loads(line[6:]))
@@ -111,6 +112,7 @@ class EmulatorProcess:
         return self
 
     def _drain_stderr(self) -> None:
+        assert self.proc.stderr is not None
         for line in self.proc.stderr:
             self.stderr_tail = (self.stderr_tail + [line.rstrip()])[-20:]
             if os.environ.get("PEGHOLE_FCI_VERBOSE"):
@@ -129,7 +131,8 @@ class EmulatorProcess:
                 self.proc.wait(5)
         for stream in (self.proc.stdout, self.proc.stderr):
             try:
-                stream.close()
+                if stream is not None:
+                    stream.close()
             except (OSError, ValueError):
                 pass
         self._config_path.unlink(missing_ok=True)
@@ -154,6 +157,7 @@ class CellClient:
         return self.sock
 
     def _read(self, n: int) -> bytes:
+        assert self.sock is not None
         buf = b""
         while len(buf) < n:
             chunk = self.sock.recv(n - len(buf))

@@ -79,6 +79,7 @@ class Faults:
     reflex_at_s: float = 0.0      # ... at this time into it
     kill_motion: int = 0          # the emulator kills itself (SIGKILL) in this motion ...
     kill_at_s: float = 0.0        # ... at this time into it
+    grace_ms: float = 0.0         # not a fault: how long a tick may wait for a late answer
     seed: int = 0
 
 
@@ -136,6 +137,8 @@ class FciEmulator:
         self._static_dirty = True
         self._reflex_dirty = True
         self._F_T_EE = np.eye(4)
+        self._idle_bytes: bytearray | None = None
+        self._idle_key = -1
         self.pending: deque = deque()  # (usable_at, message_id, dq_c, finished)
         self.state = np.zeros((), P.ROBOT_STATE)
         self.tick_us: deque = deque(maxlen=20000)
@@ -173,12 +176,32 @@ class FciEmulator:
                 # answer (the emulator's jitter is not the client's lost packet)
                 self.stats["rebased"] += 1
                 next_t = now
+            if self.faults.grace_ms > 0 and self.motion is not None:
+                now = self._wait_for_answer(now)
             with self.lock:
                 self._tick(now)
             self.tick_us.append((time.perf_counter() - now) * 1e6)
             next_t += DT
             if self.parent_pid and self.stats["ticks"] % 200 == 0 and os.getppid() != self.parent_pid:
                 os._exit(0)  # whoever started the emulator is gone: never outlive it
+
+    def _wait_for_answer(self, now: float) -> float:
+        """Grace for a machine without a real-time kernel: hold the tick up to ``grace_ms`` for
+        the answer to the last state (the robot's clock slows, nothing is extrapolated).  A real
+        Panda does not wait; 0 (the default) is the robot's behaviour."""
+        import select
+
+        deadline = now + self.faults.grace_ms * 1e-3
+        while True:
+            with self.lock:
+                self._receive(now)
+                if any(item[1] == self.message_id for item in self.pending):
+                    return now
+            left = deadline - now
+            if left <= 0:
+                return now
+            select.select([self.udp], [], [], left)
+            now = time.perf_counter()
 
     def _receive(self, now: float) -> None:
         while True:
@@ -361,6 +384,16 @@ class FciEmulator:
     def _send_state(self) -> None:
         if self.client is None:
             return
+        idle = self.motion is None and not self._static_dirty and not self._reflex_dirty
+        if idle and self._idle_bytes is not None and self._idle_key == self.robot_mode:
+            # at rest nothing but the time changes: patch the message id into the cached bytes
+            struct.pack_into("<Q", self._idle_bytes, 0, self.message_id)
+            try:
+                self.udp.sendto(self._idle_bytes, self.client)
+            except OSError:
+                pass
+            return
+        self._idle_bytes = None
         s = self.state
         if self._static_dirty:
             self._static_fields()
@@ -388,7 +421,7 @@ class FciEmulator:
         s["ddq_d"] = self.ddq_c
         s["motion_generator_mode"] = (P.MotionGeneratorMode.JOINT_VELOCITY if moving
                                       else P.MotionGeneratorMode.IDLE)
-        s["controller_mode"] = (self.motion.controller_mode if moving
+        s["controller_mode"] = (self.motion.controller_mode if self.motion is not None
                                 else P.ControllerMode.JOINT_IMPEDANCE)
         if self._reflex_dirty:
             s["reflex_reason"] = self.reflex_reason
@@ -396,8 +429,11 @@ class FciEmulator:
             self._reflex_dirty = False
         s["robot_mode"] = self.robot_mode
         s["control_command_success_rate"] = self.n_success / len(self.success)
+        data = s.tobytes()
+        if self.motion is None:
+            self._idle_bytes, self._idle_key = bytearray(data), self.robot_mode
         try:
-            self.udp.sendto(s.tobytes(), self.client)
+            self.udp.sendto(data, self.client)
         except OSError:
             pass
 
@@ -420,8 +456,9 @@ class FciEmulator:
                 self.tcp_conn = conn
             try:
                 self._handle_connection(conn, addr)
-            except (OSError, ConnectionError):
-                pass
+            except (OSError, ConnectionError, ValueError, struct.error) as exc:
+                if not isinstance(exc, ConnectionError):
+                    print(f"[fci-emulator] dropped the client: {exc}", file=sys.stderr, flush=True)
             finally:
                 with self.lock:
                     if self.motion is not None:  # the client went away mid-motion
@@ -443,6 +480,8 @@ class FciEmulator:
     def _handle_connection(self, conn: socket.socket, addr) -> None:
         while True:
             command, cid, size = P.parse_header(self._read(conn, P.HEADER.itemsize))
+            if not P.HEADER.itemsize <= size <= 4096:
+                raise ValueError(f"bad message size {size}")  # not libfranka: hang up
             payload = self._read(conn, size - P.HEADER.itemsize) if size > P.HEADER.itemsize else b""
             with self.lock:
                 reply = self._command(command, cid, payload, addr)
@@ -497,22 +536,27 @@ class FciEmulator:
             return status + bytes(8 * 19 + 1)
         if command == C.LOAD_MODEL_LIBRARY:
             return struct.pack("<B", 1)  # kError: no model library to serve
-        values = np.frombuffer(payload, "<f8") if command != C.SET_GUIDING_MODE else None
         if self.motion is not None:
-            return rejected
-        if values is not None and not np.all(np.isfinite(values)):
+            return rejected  # the setters are refused while a motion runs
+        if command not in P.REQUEST_SIZE or len(payload) != P.REQUEST_SIZE[C(command)]:
             return invalid
-        entry = {"command": C(command).name, "values": None if values is None else values.tolist()}
+        if command == C.SET_GUIDING_MODE:
+            self.settings_log.append({"command": C(command).name, "values": list(payload)})
+            return status
+        values = np.frombuffer(payload, "<f8").copy()
+        if not np.all(np.isfinite(values)):
+            return invalid
         if command == C.SET_COLLISION_BEHAVIOR:
-            v = values
-            self.collision = {"lower_torque": v[0:7], "upper_torque": v[7:14],
-                              "lower_force": v[28:34], "upper_force": v[34:40]}
-            if np.any(v < 0):
+            # lower/upper torque (acceleration phase), lower/upper torque (nominal), then the
+            # same four for the forces; the reflex acts on the nominal upper thresholds here
+            if np.any(values < 0):
                 return invalid
+            self.collision = {"lower_torque": values[14:21], "upper_torque": values[21:28],
+                              "lower_force": values[40:46], "upper_force": values[46:52]}
         elif command == C.SET_JOINT_IMPEDANCE:
             if np.any(values < 0):
                 return invalid
-            self.joint_impedance = values.copy()
+            self.joint_impedance = values
         elif command == C.SET_NE_TO_EE:
             self.NE_T_EE = values.reshape(4, 4).T.copy()
         elif command == C.SET_EE_TO_K:
@@ -520,8 +564,8 @@ class FciEmulator:
         elif command == C.SET_LOAD:
             if values[0] < 0:
                 return invalid
-            self.m_load, self.F_x_Cload, self.I_load = float(values[0]), values[1:4].copy(), values[4:13].copy()
-        self.settings_log.append(entry)
+            self.m_load, self.F_x_Cload, self.I_load = float(values[0]), values[1:4], values[4:13]
+        self.settings_log.append({"command": C(command).name, "values": values.tolist()})
         self._static_dirty = True
         return status
 
@@ -599,7 +643,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, typ in (("latency-ms", float), ("loss", float), ("stall-ms", float),
                       ("stall-motion", int), ("stall-at-s", float), ("reflex", str),
                       ("reflex-motion", int), ("reflex-at-s", float), ("kill-motion", int),
-                      ("kill-at-s", float), ("seed", int)):
+                      ("kill-at-s", float), ("grace-ms", float), ("seed", int)):
         ap.add_argument(f"--{name}", type=typ, default=getattr(Faults, name.replace("-", "_")))
     args = ap.parse_args(argv)
     if not args.host.startswith("127."):

@@ -309,15 +309,19 @@ class PandaRobot:
                 cb, lf.ControllerMode.kJointImpedance, self.bc.limit_rate,
                 float(self.bc.cutoff_frequency_Hz))
         except BaseException as exc:  # noqa: BLE001 - sorted below
-            own = box["error"]
-            if own is not None:
-                if isinstance(own, ControlException):
-                    self._reflex = own
-                    raise own from None
-                raise own from None
+            raised = box["error"]  # ours (the check, the controller): libfranka cancelled
+            if raised is not None:
+                if isinstance(raised, ControlException):
+                    self._reflex = raised
+                raise raised from None
             mapped = map_libfranka_error(exc, tuple(self._log))
             if isinstance(mapped, ControlException):
                 self._reflex = mapped
+            if os.environ.get("PEGHOLE_FCI_VERBOSE"):
+                t = np.array(self.callback_s)
+                worst = np.argsort(t)[-5:][::-1]
+                print(f"[libfranka_stub] {len(t)} periods; slowest callbacks: "
+                      + ", ".join(f"#{i} {t[i] * 1e3:.2f} ms" for i in worst), file=sys.stderr)
             raise mapped from None
         return self.read_once()
 
