@@ -13,15 +13,17 @@ import signal
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from typing import Any
 
 from peghole_cli.errors import TaskFailed, UserError
 
 Task = dict
 Failed = Callable[[Task, str], dict]
 
-# A worker that dies (segfault, out of memory) breaks the whole process pool: the tasks that
-# were in flight are run once more in a fresh pool; a task in flight at two breakages is the
-# one that kills its worker and is recorded as a crash.
+# A worker that dies (segfault, out of memory) breaks the whole process pool, and every task
+# in flight or queued fails with it.  They run again in a fresh pool; a task caught in
+# MAX_BREAKS breakages then runs alone, and only one that breaks a pool of its own is recorded
+# as a crash.
 MAX_BREAKS = 2
 RAY_START_ATTEMPTS = 3
 
@@ -50,28 +52,42 @@ class LocalExecutor:
         todo = list(tasks)
         breaks: dict[int, int] = {}
         while todo:
-            pool = ProcessPoolExecutor(max_workers=min(self.workers, len(todo)),
-                                       mp_context=multiprocessing.get_context("spawn"),
-                                       initializer=_worker_init)
-            pending = {pool.submit(fn, t): t for t in todo}
+            # A task caught in two breakages runs alone: only a task that breaks a pool of its
+            # own is recorded as the crash (the others in flight or queued were bystanders).
+            alone = [t for t in todo if breaks.get(id(t), 0) >= MAX_BREAKS]
+            shared = [t for t in todo if breaks.get(id(t), 0) < MAX_BREAKS]
             todo = []
-            try:
-                while pending:
-                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        task = pending.pop(fut)
-                        try:
-                            yield task, fut.result()
-                        except BrokenProcessPool:
-                            n = breaks[id(task)] = breaks.get(id(task), 0) + 1
-                            if n >= MAX_BREAKS:
-                                yield task, failed(task, "the worker process died while running this trial")
-                            else:
-                                todo.append(task)
-                        except Exception as exc:  # the function itself never raises; pickling might
-                            yield task, failed(task, f"{type(exc).__name__}: {exc}")
-            finally:
-                _shutdown(pool)
+            batches = ([(shared, self.workers)] if shared else []) + [([t], 1) for t in alone]
+            for batch, workers in batches:
+                for task, kind, res in self._pool(fn, batch, workers):
+                    if kind == "done":
+                        yield task, res
+                    elif kind == "error":
+                        yield task, failed(task, res)
+                    elif workers == 1 and len(batch) == 1 and breaks.get(id(task), 0) >= MAX_BREAKS:
+                        yield task, failed(task, "the worker process died while running this trial")
+                    else:
+                        breaks[id(task)] = breaks.get(id(task), 0) + 1
+                        todo.append(task)
+
+    def _pool(self, fn, batch: list[Task], workers: int) -> Iterator[tuple[Task, str, Any]]:
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(batch)),
+                                   mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_worker_init)
+        pending = {pool.submit(fn, t): t for t in batch}
+        try:
+            while pending:
+                done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    task = pending.pop(fut)
+                    try:
+                        yield task, "done", fut.result()
+                    except BrokenProcessPool:
+                        yield task, "broken", None
+                    except Exception as exc:  # the function itself never raises; pickling might
+                        yield task, "error", f"{type(exc).__name__}: {exc}"
+        finally:
+            _shutdown(pool)
 
 
 def _shutdown(pool: ProcessPoolExecutor) -> None:
