@@ -26,7 +26,7 @@ channels of a recording and of its replay, for ``peghole replay``.
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -184,10 +184,37 @@ def frame_transform(T: np.ndarray, time_ns: int, parent: str, child: str):
 
 def frame_transforms(items: Iterable[tuple[str, str, np.ndarray]], time_ns: int) -> bytes:
     """Encoded foxglove.FrameTransforms of ``(parent, child, T_parent_child)`` items."""
-    import foxglove.messages as fm
+    return frame_transforms_batch([list(items)], [time_ns])[0]
 
-    return fm.FrameTransforms(transforms=[frame_transform(T, time_ns, parent, child)
-                                          for parent, child, T in items]).encode()
+
+def frame_transforms_batch(messages: Sequence[Sequence[tuple[str, str, np.ndarray]]],
+                           times_ns: Sequence[int]) -> list[bytes]:
+    """`frame_transforms` of many messages, with the rotations converted in one batch (one scipy
+    call for a whole motion instead of one per transform)."""
+    import foxglove.messages as fm
+    from scipy.spatial.transform import Rotation
+
+    flat = [T for items in messages for _, _, T in items]
+    if not flat:
+        return [fm.FrameTransforms(transforms=[]).encode() for _ in messages]
+    T = np.asarray(flat, dtype=float)
+    quat = Rotation.from_matrix(T[:, :3, :3]).as_quat()
+    quat[quat[:, 3] < 0] *= -1.0  # one sign (w >= 0): deterministic
+    quat = (np.round(quat * GRID) / GRID).tolist()
+    trans = (np.round(T[:, :3, 3] * GRID) / GRID).tolist()
+    out, i = [], 0
+    for items, t_ns in zip(messages, times_ns):
+        ts = timestamp(t_ns)
+        tfs = []
+        for parent, child, _ in items:
+            (x, y, z), (qx, qy, qz, qw) = trans[i], quat[i]
+            tfs.append(fm.FrameTransform(timestamp=ts, parent_frame_id=parent,
+                                         child_frame_id=child,
+                                         translation=fm.Vector3(x=x, y=y, z=z),
+                                         rotation=fm.Quaternion(x=qx, y=qy, z=qz, w=qw)))
+            i += 1
+        out.append(fm.FrameTransforms(transforms=tfs).encode())
+    return out
 
 
 # ----------------------------------------------------------------------------- frames
@@ -325,12 +352,14 @@ class FoxgloveTelemetry:
         if T_ff is not None:
             self.frames.T_flange_pegtip = T_ff
         w = self.writer
-        for i, (k, s, _) in enumerate(samples):
+        n = len(samples)
+        tfs = frame_transforms_batch(
+            [self.frames.transforms(s.O_T_EE, s.q, i % LINKS_EVERY == 0 or i == n - 1)
+             for i, (_, s, _) in enumerate(samples)], [int(s.time_ns) for _, s, _ in samples])
+        for (k, s, _), tf in zip(samples, tfs):
             t = int(s.time_ns)
             w.write(SIGNALS_TOPIC, signals_message(k, s), t)
-            links = i % LINKS_EVERY == 0 or i == len(samples) - 1
-            w.write_raw(TF_TOPIC, frame_transforms(self.frames.transforms(s.O_T_EE, s.q, links),
-                                                   t), t)
+            w.write_raw(TF_TOPIC, tf, t)
         got = controller_messages(controller, samples)
         if got is not None:
             topic, msgs = got

@@ -89,8 +89,9 @@ def triangles(V: np.ndarray, F: np.ndarray, rgba, T: np.ndarray | None = None,
               grid: float = MESH_GRID):
     import foxglove.messages as fm
 
+    Vg = (np.round(np.asarray(V, dtype=float) * grid) / grid).tolist()
     return fm.TriangleListPrimitive(pose=fx.pose(np.eye(4) if T is None else T),
-                                    points=[_point(p, grid) for p in V],
+                                    points=[fm.Point3(x=x, y=y, z=z) for x, y, z in Vg],
                                     color=_color(rgba),
                                     indices=[int(i) for i in np.asarray(F).ravel()])
 
