@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from backends.libfranka_stub import fci_protocol as P
-from backends.libfranka_stub.fci_emulator import FciEmulator, Faults
+from backends.libfranka_stub.fci_emulator import Faults, FciEmulator
 from tests.backend_contract import contract_config
 
 HOST = "127.77.0.1"
