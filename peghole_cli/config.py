@@ -375,7 +375,7 @@ class InsertConfig(Section):
 class LimitsConfig(Section):
     """Limits on what peghole reads from outside (no stage reads this section: no stage key changes)."""
 
-    image_max_pixels: int = Field(50_000_000, ge=1024, le=1_000_000_000, description="Largest image (width x height) `peghole detect` decodes; read from the file's header before decoding (a D435 frame is 0.9 Mpx).")
+    image_max_pixels: int = Field(50_000_000, ge=1024, le=178_000_000, description="Largest image (width x height) `peghole detect` decodes; read from the file's header before decoding (a D435 frame is 0.9 Mpx; at most Pillow's own decompression-bomb ceiling of 179 Mpx).")
     image_max_side_px: int = Field(16384, ge=32, le=65535, description="Largest image width or height `peghole detect` decodes [px].")
     image_max_file_bytes: int = Field(256 * 1024 * 1024, ge=1024, le=1 << 34, description="Largest image file read [bytes].")
 
