@@ -196,9 +196,14 @@ def test_run_folder_ownership(tmp_path):
     (legacy / "calibrate" / MANIFEST).write_text(json.dumps({"stage": "calibrate"}))
     (legacy / "config.yaml").write_text("{}")
     preflight.check_run_dir(legacy, names)
+    crashed = tmp_path / "crashed"  # an older peghole killed in its first stage
+    crashed.mkdir()
+    (crashed / "summary.json").write_text(json.dumps({"backend": "mujoco", "stages": {}, "success": False}))
+    preflight.check_run_dir(crashed, names)
     foreign = tmp_path / "foreign"
     (foreign / "calibrate").mkdir(parents=True)
     (foreign / "calibrate" / MANIFEST).write_text(json.dumps({"stage": "something else"}))
+    (foreign / "summary.json").write_text(json.dumps({"total": 3}))
     with pytest.raises(Exception, match="not a peghole run folder"):
         preflight.check_run_dir(foreign, names)
 

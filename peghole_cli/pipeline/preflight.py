@@ -7,7 +7,7 @@ marks it as peghole's.
 
 A run directory is peghole's when it holds the marker file `MARKER` (written when peghole
 creates or first adopts it), or was written by an earlier peghole (a stage folder with its
-manifest).  peghole adopts a new or empty folder, and refuses any other: it never writes a
+manifest, or peghole's summary.json).  peghole adopts a new or empty folder, and refuses any other: it never writes a
 config.yaml into, or deletes ``.tmp-*``/``.old-*`` entries from, a folder of someone else's
 files (``--run-dir ~``).
 """
@@ -49,7 +49,11 @@ def _is_peghole_dir(path: Path, stage_names: tuple[str, ...]) -> bool:
             continue
         if isinstance(m, dict) and m.get("stage") == name:
             return True
-    return False
+    try:  # or one whose first stage never finished: its summary.json is still ours
+        summary = json.loads((path / "summary.json").read_text())
+    except (OSError, ValueError, RecursionError):
+        return False
+    return isinstance(summary, dict) and set(summary) == {"backend", "stages", "success"}
 
 
 def check_run_dir(run_dir: Path, stage_names: tuple[str, ...]) -> None:
