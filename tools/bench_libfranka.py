@@ -42,10 +42,8 @@ def callback_timing(n_moves: int = 4) -> None:
         q0 = b.robot.read_once().q
         offs = np.array([0.3, -0.2, 0.3, 0.3, -0.4, 0.3, 0.5])
         wall0 = time.perf_counter()
-        periods = 0
         for k in range(n_moves):
-            res = move_joints(b.robot, q0 + (offs if k % 2 == 0 else 0.0), speed_scale=0.5)
-            periods += res.n_periods if hasattr(res, "n_periods") else 0
+            move_joints(b.robot, q0 + (offs if k % 2 == 0 else 0.0), speed_scale=0.5)
         wall = time.perf_counter() - wall0
         t = np.array(b.robot.callback_s) * 1e6
         emu = b._cell.info()["stats"]
