@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +24,7 @@ from peghole_cli.scene.robot_description import panda_urdf
 from peghole_cli.scene.tool import finger_half_opening_m
 from peghole_cli.scene.world import Scene, build_scene, stream
 
-from .camera import PybulletStereoCamera, load_renderer, unload_renderer
+from .camera import PybulletStereoCamera, load_renderer, quiet_plugin_output, unload_renderer
 from .robot import PybulletRobot
 from .world import TARGET_AWAY_M, build_world, xyzw
 
@@ -58,7 +59,9 @@ class PybulletBackend(BackendBase):
             # Before any visual shape exists: the EGL plugin draws only shapes created after it.
             renderer, self._render_plugin = load_renderer(self.client, config.backend.renderer)
             urdf = panda_urdf(self.scene.plant_dynamics, finger_half_opening_m(config.scene.peg))
-            self.world = build_world(self.client, self.scene, urdf, self._tmp)
+            # The EGL plugin prints its GL strings when it converts the first visual shapes.
+            with quiet_plugin_output() if self._render_plugin is not None else nullcontext():
+                self.world = build_world(self.client, self.scene, urdf, self._tmp)
             self._target_present = False
             self._robot = PybulletRobot(self.client, self.world, config, self.scene.plant_dynamics,
                                         contact_force_N=self._contact_force_norm)

@@ -15,6 +15,7 @@ same pixel as ``K`` says.  The device reports the NOMINAL calibration; the true 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import pkgutil
 import sys
@@ -45,8 +46,11 @@ images are rendered in tiles no larger than this (corners then within 0.03 px RM
 _NOTE_PRINTED = [False]
 
 
+_LIBC = ctypes.CDLL(None)
+
+
 @contextlib.contextmanager
-def _quiet():
+def quiet_plugin_output():
     """The EGL plugin prints its device choice and GL strings on the C stdout and stderr when it
     loads, first renders and unloads; keep the CLI's output clean."""
     sys.stdout.flush()
@@ -58,6 +62,7 @@ def _quiet():
             os.dup2(null.fileno(), 2)
         yield
     finally:
+        _LIBC.fflush(None)  # what C stdio buffered while muted goes to /dev/null too
         for fd, old in zip((1, 2), saved):
             os.dup2(old, fd)
             os.close(old)
@@ -75,7 +80,7 @@ def load_renderer(client: int, choice: str) -> tuple[int, int | None]:
     loader = pkgutil.get_loader("eglRenderer")
     plugin = -1
     if loader is not None:
-        with _quiet():
+        with quiet_plugin_output():
             plugin = p.loadPlugin(loader.get_filename(), "_eglRendererPlugin",
                                   physicsClientId=client)
     if plugin >= 0:
@@ -92,7 +97,7 @@ def load_renderer(client: int, choice: str) -> tuple[int, int | None]:
 
 def unload_renderer(client: int, plugin: int | None) -> None:
     if plugin is not None and p.isConnected(client):
-        with _quiet():
+        with quiet_plugin_output():
             p.unloadPlugin(plugin, physicsClientId=client)
 
 
@@ -159,7 +164,7 @@ class PybulletStereoCamera:
         self.rng = rng
         self.clock = clock
         self._tiles = render_tiles(nominal_calibration(cam).left, renderer)
-        self._first = renderer == p.ER_BULLET_HARDWARE_OPENGL
+        self._egl = renderer == p.ER_BULLET_HARDWARE_OPENGL
 
     def device_calibration(self) -> StereoCalibration:
         return nominal_calibration(self.cfg)
@@ -169,11 +174,10 @@ class PybulletStereoCamera:
         out = np.empty((self.cfg.height_px, self.cfg.width_px), dtype=np.float32)
         view = gl_view(T_base_cam)
         for (x0, y0, w, h), proj in self._tiles:
-            with _quiet() if self._first else contextlib.nullcontext():
+            with quiet_plugin_output() if self._egl else contextlib.nullcontext():
                 _, _, rgba, _, _ = p.getCameraImage(w, h, view, proj, renderer=self.renderer,
                                                     flags=p.ER_NO_SEGMENTATION_MASK,
                                                     physicsClientId=self.c, **LIGHT)
-            self._first = False
             rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3]
             out[y0:y0 + h, x0:x0 + w] = rgb.astype(np.float32) @ LUMA
         return out
