@@ -101,3 +101,50 @@ def test_every_topic_the_layout_names_is_recorded(kind):
         known = (topic in TOPICS or fx.json_schema_for(topic) is not None
                  or fx.protobuf_type_for(topic) is not None)
         assert known, topic
+
+
+@pytest.mark.slow
+def test_shipped_robot_display_meshes_are_current():
+    """The coarse Panda meshes shipped for /robot/model are what the URDF's visual meshes give
+    now (regenerate: .venv/bin/python -m peghole_cli.viz.foxglove_scene)."""
+    import numpy as np
+
+    from peghole_cli.config import Config
+    from peghole_cli.viz.foxglove_scene import _robot_display, robot_display_meshes
+    from peghole_cli.viz.robot import robot_visual
+
+    rv = robot_visual(Config())
+    fresh = robot_display_meshes(rv.names, rv.meshes())
+    shipped = _robot_display(Config())
+    assert list(shipped) == list(fresh) == rv.names
+    for name in rv.names:
+        for a, b in zip(shipped[name], fresh[name]):
+            assert np.array_equal(a, b), name
+        V, F, _ = shipped[name]
+        assert len(F) and F.max() < len(V)
+    from peghole_cli.viz.foxglove_scene import robot_asset_path, visual_mounts
+
+    joints, placements = visual_mounts(rv)
+    with np.load(robot_asset_path()) as z:
+        assert list(z["joints"]) == joints and np.array_equal(z["placements"], placements)
+
+
+@pytest.mark.slow
+def test_shipped_mounts_place_the_visuals_where_pinocchio_does():
+    import numpy as np
+
+    from peghole_cli.config import Config
+    from peghole_cli.viz.foxglove_scene import VisualPlacer, robot_links
+    from peghole_cli.viz.robot import robot_visual
+
+    cfg = Config()
+    links = robot_links(cfg)
+    assert isinstance(links, VisualPlacer)  # the shipped mounts describe the configured robot
+    rv = robot_visual(cfg)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        q = np.asarray(cfg.robot.q_home_rad) + rng.normal(0.0, 0.5, 7)
+        ours, theirs = links(q), list(zip(rv.names, rv.placements(q)))
+        assert [n for n, _ in ours] == [n for n, _ in theirs]
+        for (_, a), (_, b) in zip(ours, theirs):
+            np.testing.assert_allclose(a, b, atol=1e-12)

@@ -14,7 +14,9 @@ run directory is the single source, as for the meshcat view), stamped with the r
 - in simulation, once: ``/truth/scene`` (the true workpiece and hole frames) and base ->
   true/workpiece, true/hole_N on ``/tf``;
 - once, at the first motion: ``/robot/model`` (the Panda's visual meshes, coarsened by vertex
-  clustering, each entity locked to its link frame that ``/tf`` moves).
+  clustering, each entity locked to its visual's frame that ``/tf`` moves).  The coarse meshes
+  and each visual's mount on its joint are shipped (`ROBOT_ASSET`, made by `make_robot_asset`
+  from the URDF's meshes, checked current by a test), so a run loads no mesh file for them.
 
 Sizes are kept small for the committed recordings: clouds are thinned to `CLOUD_VOXEL_M`
 voxels, float32 on a 61 um grid, meshes are coarsened to `ROBOT_CELL_M` / `MESH_CELL_M` cells and their
@@ -168,7 +170,7 @@ def scene_update(entities) -> bytes:
 # ----------------------------------------------------------------------------- frames
 
 
-def rig_frames(config, run_dir: Path | None, truth=None, robot_links: bool = True) -> fx.RigFrames:
+def rig_frames(config, run_dir: Path | None, truth=None, with_links: bool = True) -> fx.RigFrames:
     """The rig's frames from the run directory: the calibrated hand-eye and stereo extrinsics of
     ``calibrate/calibration.json`` where it exists, else the config's nominal mount."""
     import json
@@ -192,15 +194,7 @@ def rig_frames(config, run_dir: Path | None, truth=None, robot_links: bool = Tru
             T_lr = np.linalg.inv(T_rl)
         except (OSError, ValueError, KeyError, TypeError):
             pass
-    links = None
-    if robot_links:
-        from peghole_cli.viz.robot import robot_visual
-
-        rv = robot_visual(config)
-
-        def links(q, rv=rv):
-            return list(zip(rv.names, rv.placements(q)))
-
+    links = robot_links(config) if with_links else None
     return fx.RigFrames(T_fc, T_lr, nominal_T_flange_pegtip(config.scene.peg),
                         None if truth is None else truth.T_flange_camera,
                         None if truth is None else truth.T_flange_pegtip, links)
@@ -314,15 +308,112 @@ def truth_messages(config, truth, time_ns: int) -> list[tuple[str, bytes]]:
     return [("/truth/scene", scene_update(ents)), (fx.TF_TOPIC, fx.frame_transforms(frames, time_ns))]
 
 
-def robot_model_messages(config, time_ns: int) -> list[tuple[str, bytes]]:
-    """The Panda's visual meshes, one entity per visual locked to its frame on /tf."""
+ROBOT_ASSET = "panda_display.npz"
+"""The coarse display meshes of the robot's visuals, made by `make_robot_asset` from the visual
+meshes the URDF names (parsing those OBJ files takes seconds; this file loads in milliseconds)."""
+
+
+def robot_display_meshes(names, meshes) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """name -> (vertices (N, 3) float32, faces (M, 3) uint32, rgb (3,)) at `ROBOT_CELL_M`."""
+    out = {}
+    for name, m in zip(names, meshes):
+        V, F = cluster_mesh(m.vertices.astype(float), m.faces, ROBOT_CELL_M)
+        rgb = m.colors.mean(axis=0) if len(m.colors) else np.array(WHITE[:3])
+        out[name] = (V.astype(np.float32), F.astype(np.uint32), np.asarray(rgb, dtype=np.float32))
+    return out
+
+
+def robot_asset_path() -> Path:
+    from importlib import resources
+
+    return Path(str(resources.files("peghole_cli") / "assets" / "foxglove" / ROBOT_ASSET))
+
+
+def make_robot_asset(config, path: Path | None = None) -> Path:
+    """Write the display meshes of ``config``'s robot (``python -m
+    peghole_cli.viz.foxglove_scene``; tests/test_foxglove_layout.py checks it is current)."""
     from peghole_cli.viz.robot import robot_visual
 
     rv = robot_visual(config)
+    path = robot_asset_path() if path is None else Path(path)
+    arrays = {}
+    for name, (V, F, rgb) in robot_display_meshes(rv.names, rv.meshes()).items():
+        arrays[f"{name}/V"], arrays[f"{name}/F"], arrays[f"{name}/rgb"] = V, F, rgb
+    joints, placements = visual_mounts(rv)
+    with open(path, "wb") as fh:
+        np.savez_compressed(fh, names=np.array(rv.names), joints=np.array(joints),
+                            placements=placements, **arrays)
+    return path
+
+
+def visual_mounts(rv) -> tuple[list[str], np.ndarray]:
+    """Each visual's parent joint and its placement in that joint's frame (pinocchio's
+    ``GeometryObject.parentJoint`` / ``.placement``): with them a plain kinematic model places
+    the visuals without loading any mesh."""
+    names = [rv.model.model.names[g.parentJoint] for g in rv.geom.geometryObjects]
+    return names, np.array([g.placement.homogeneous for g in rv.geom.geometryObjects])
+
+
+class VisualPlacer:
+    """``q -> [(visual, T_base_visual)]`` from the shipped mounts and the controller's kinematic
+    model (no geometry, no meshes: a robot description loads in milliseconds)."""
+
+    def __init__(self, config, names, joints, placements):
+        import pinocchio as pin
+
+        from peghole_cli.control.model import PandaModel
+
+        self._pin = pin
+        self.model = PandaModel.from_config(config).model
+        self.data = self.model.createData()
+        self.names = list(names)
+        self.joint_ids = [self.model.getJointId(str(j)) for j in joints]
+        if any(j >= self.model.njoints for j in self.joint_ids):
+            raise ValueError("the robot description has other joints than the shipped mounts")
+        self.placements = np.asarray(placements, dtype=float)
+
+    def __call__(self, q) -> list[tuple[str, np.ndarray]]:
+        q = np.asarray(q, dtype=float)
+        if q.shape[0] < self.model.nq:  # fingers: at their neutral position
+            q = np.concatenate([q, self._pin.neutral(self.model)[q.shape[0]:]])
+        self._pin.forwardKinematics(self.model, self.data, q)
+        return [(n, self.data.oMi[j].homogeneous @ M)
+                for n, j, M in zip(self.names, self.joint_ids, self.placements)]
+
+
+def robot_links(config):
+    """The visuals' placements function for ``RigFrames.links``: from the shipped asset when it
+    describes this robot, else from the robot's own geometry (`viz.robot.RobotVisual`)."""
+    p = robot_asset_path()
+    if p.exists():
+        with np.load(p, allow_pickle=False) as z:
+            names, joints, placements = list(z["names"]), list(z["joints"]), z["placements"]
+        try:
+            return VisualPlacer(config, names, joints, placements)
+        except ValueError:
+            pass
+    from peghole_cli.viz.robot import robot_visual
+
+    rv = robot_visual(config)
+    return lambda q: list(zip(rv.names, rv.placements(q)))
+
+
+def _robot_display(config):
+    p = robot_asset_path()
+    if p.exists():
+        with np.load(p, allow_pickle=False) as z:
+            names = [str(n) for n in z["names"]]
+            return {n: (z[f"{n}/V"], z[f"{n}/F"], z[f"{n}/rgb"]) for n in names}
+    from peghole_cli.viz.robot import robot_visual
+
+    rv = robot_visual(config)
+    return robot_display_meshes(rv.names, rv.meshes())
+
+
+def robot_model_messages(config, time_ns: int) -> list[tuple[str, bytes]]:
+    """The robot's display meshes, one entity per visual locked to its frame on /tf."""
     ents = []
-    for name, m in zip(rv.names, rv.meshes()):
-        V, F = cluster_mesh(m.vertices.astype(float), m.faces, ROBOT_CELL_M)
-        rgb = m.colors.mean(axis=0) if len(m.colors) else np.array(WHITE[:3])
+    for name, (V, F, rgb) in _robot_display(config).items():
         ents.append(entity(f"robot/{name}", time_ns, name, frame_locked=True,
                            triangles=[triangles(V, F, (*map(float, rgb), 1.0),
                                                 grid=ROBOT_GRID)]))
@@ -386,7 +477,7 @@ class FoxgloveScene:
 
     def _stage_end(self, stage: str, time_ns: int) -> None:
         if stage == "calibrate" and self.telemetry is not None:
-            frames = rig_frames(self.config, self.run_dir, self._truth, robot_links=False)
+            frames = rig_frames(self.config, self.run_dir, self._truth, with_links=False)
             self.telemetry.frames.T_flange_camera = frames.T_flange_camera
             self.telemetry.frames.T_left_right = frames.T_left_right
         elif stage == "detect":
@@ -396,3 +487,9 @@ class FoxgloveScene:
             self._emit(reconstruct_messages(self.run_dir, self.config, time_ns))
         elif stage == "localize":
             self._emit(localize_messages(self.run_dir, self.config, time_ns))
+
+
+if __name__ == "__main__":
+    from peghole_cli.config import Config
+
+    print(make_robot_asset(Config()))
