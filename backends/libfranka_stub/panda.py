@@ -104,6 +104,9 @@ def map_libfranka_error(exc: BaseException, log: tuple) -> Exception:
     if "udp receive" in low or "tcp" in low or "server closed connection" in low or \
             "connection" in low or "network" in low:
         return NetworkException(f"lost the connection to the robot: {first}")
+    if "realtime" in low or "real-time" in low:
+        return CommandException(f"{first} (a real-time kernel is needed with backend.realtime: "
+                                "enforce; 'ignore' runs without one, at the risk of lost periods)")
     flags = reasons_from_message(text)
     if flags:
         return ControlException(",".join(flags), " ".join(text.split()), log)
