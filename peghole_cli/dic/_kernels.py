@@ -988,6 +988,14 @@ def _heap_pop(hk, hi, n):
 
 
 @nb.njit(**_JIT)
+def _key(zncc):
+    """Heap key: the ZNCC to 1e-3 (finer differences are noise), so that among equally
+    reliable points the lower index -- row-major order -- goes first: the growth then sweeps
+    the image like a raster and stays in cache instead of hopping about."""
+    return math.floor(zncc * 1000.0)
+
+
+@nb.njit(**_JIT)
 def _store(i, p, zncc, reason, iters, out_p, out_zncc, out_reason, out_iter):
     for a in range(12):
         out_p[i, a] = p[a]
@@ -1049,7 +1057,7 @@ def _grow(band, heap_k, heap_i, n_heap, state, attempts, tried_own, band_of, nbr
             if reason == OK:
                 state[j] = _DONE
                 out_from[j] = i
-                n_heap = _heap_push(heap_k, heap_i, n_heap, zncc, j)
+                n_heap = _heap_push(heap_k, heap_i, n_heap, _key(zncc), j)
     return n_heap
 
 
@@ -1169,7 +1177,7 @@ def correlate_rg(
             if reason != OK:
                 continue
             state[i] = _DONE
-            nh = _heap_push(heap_k, heap_i, 0, zncc, i)
+            nh = _heap_push(heap_k, heap_i, 0, _key(zncc), i)
             _grow(b, heap_k, heap_i, nh, state, attempts, tried_own, band_of, nbr_start,
                   nbr_idx, fimg, fgx, fgy, fcoef, gcoef, Wt, Ht, pts, init, M, quad, max_iter,
                   tol, warm_tol, zncc_min, min_std, init_tol, max_attempts, epi_on, epi_lines,
@@ -1196,7 +1204,7 @@ def correlate_rg(
             for e in range(nbr_start[i], nbr_start[i + 1]):
                 j = nbr_idx[e]
                 if band_of[j] != band_of[i] and state[j] == _PENDING and attempts[j] < max_attempts:
-                    nh = _heap_push(heap_k, heap_i, nh, out_zncc[i], i)
+                    nh = _heap_push(heap_k, heap_i, nh, _key(out_zncc[i]), i)
                     break
         _grow(-1, heap_k, heap_i, nh, state, attempts, tried_own, band_of, nbr_start, nbr_idx,
               fimg, fgx, fgy, fcoef, gcoef, Wt, Ht, pts, init, M, quad, max_iter, tol, warm_tol,

@@ -122,12 +122,13 @@ def _integral(bad: np.ndarray) -> np.ndarray:
     return out
 
 
-def _neighbours(pts: np.ndarray, max_gap: float) -> tuple[np.ndarray, np.ndarray]:
-    """CSR lists of each point's (up to) 8 nearest neighbours within ``max_gap`` pixels."""
+def _neighbours(pts: np.ndarray, max_gap: float, n_nbr: int = 4) -> tuple[np.ndarray, np.ndarray]:
+    """CSR lists of each point's (up to) ``n_nbr`` nearest neighbours within ``max_gap``
+    pixels: on a grid the 4-connected ones, whose warps extrapolate over one step only."""
     from scipy.spatial import cKDTree
 
     n = len(pts)
-    k = min(9, n)
+    k = min(n_nbr + 1, n)
     fin = np.isfinite(pts).all(1)
     safe = np.where(fin[:, None], pts, -1e9 - np.arange(n)[:, None] * 1e3)
     d, j = cKDTree(safe).query(safe, k=k, distance_upper_bound=max_gap)

@@ -218,7 +218,7 @@ def _to_u8(img) -> np.ndarray:
     return normalise_image(a).image.clip(0, 255).round().astype(np.uint8)
 
 
-def feature_matches(left, right, *, mask=None, detector: str = "orb", n_features: int = 6000):
+def feature_matches(left, right, *, mask=None, detector: str = "orb", n_features: int = 3000):
     """(uv_left, uv_right) of OpenCV feature matches: ORB (or SIFT) keypoints, a k-NN
     descriptor match with Lowe's ratio test (0.8)."""
     L8, R8 = _to_u8(left), _to_u8(right)
@@ -262,22 +262,27 @@ def _consistent(a, b, tol_px: float = 4.0, rounds: int = 2):
     return a, b
 
 
-def fit_guess(a, b, pts, k: int = 8):
-    """(params (N, 6) affine `AFFINE_PARAMS`, priority (N,)) from matches a -> b: at each
-    point the affine displacement field fitted to its ``k`` nearest matches (translation only
-    where the fit is ill-posed); priority = distance to the third nearest match + 10 x the
-    fit's RMS residual (pixels; lower is more trustworthy)."""
+def fit_guess(a, b, pts, k: int = 8, cell_px: float = 20.0):
+    """(params (N, 6) affine `AFFINE_PARAMS`, priority (N,)) from matches a -> b: the affine
+    displacement field fitted to the ``k`` matches nearest each ``cell_px`` cell's centre
+    (translation only where the fit is ill-posed), re-expanded about every point of the cell;
+    priority = distance to the third nearest match + 10 x the fit's RMS residual (pixels;
+    lower is more trustworthy)."""
     from scipy.spatial import cKDTree
 
     pts = np.asarray(pts, np.float64).reshape(-1, 2)
-    n = len(pts)
+    cell = np.floor(pts / cell_px).astype(np.int64)
+    keys, inv = np.unique(cell, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    c = (keys + 0.5) * cell_px
+    n = len(c)
     d = b - a
     kk = min(k, len(a))
-    dist, j = cKDTree(a).query(pts, k=kk)
+    dist, j = cKDTree(a).query(c, k=kk)
     dist = dist.reshape(n, kk)
     j = j.reshape(n, kk)
     nbd = d[j]  # (n, kk, 2)
-    A = np.concatenate([np.ones((n, kk, 1)), a[j] - pts[:, None, :]], axis=2)
+    A = np.concatenate([np.ones((n, kk, 1)), a[j] - c[:, None, :]], axis=2)
     sol = np.zeros((n, 3, 2))
     sol[:, 0] = np.median(nbd, axis=1)
     if kk >= 6:
@@ -286,13 +291,16 @@ def fit_guess(a, b, pts, k: int = 8):
         sane = np.abs(fit[:, 1:]).max(axis=(1, 2)) < 0.5
         sol[sane] = fit[sane]
     resid = np.sqrt(np.mean((np.einsum("nki,nic->nkc", A, sol) - nbd) ** 2, axis=(1, 2)))
-    params = np.column_stack([sol[:, 0, 0], sol[:, 1, 0], sol[:, 2, 0],
-                              sol[:, 0, 1], sol[:, 1, 1], sol[:, 2, 1]])  # fmt: skip
-    return params, dist[:, min(2, kk - 1)] + 10.0 * resid
+    s = sol[inv]  # (N, 3, 2): rows d0, d/dx, d/dy; columns u, v
+    rel = pts - c[inv]
+    d0 = s[:, 0] + rel[:, :1] * s[:, 1] + rel[:, 1:] * s[:, 2]
+    params = np.column_stack([d0[:, 0], s[:, 1, 0], s[:, 2, 0], d0[:, 1], s[:, 1, 1], s[:, 2, 1]])
+    near = np.linalg.norm(a[j[inv, 0]] - pts, axis=1)  # the point's own distance to a match
+    return params, (dist[inv, min(2, kk - 1)] + 10.0 * resid[inv] + 1e-3 * near)
 
 
 def feature_guess(left, right, uv_left, calib=None, *, mask=None, detector: str = "orb",
-                  n_features: int = 6000, epipolar_tol_px: float = 2.0) -> FeatureGuess:  # fmt: skip
+                  n_features: int = 3000, epipolar_tol_px: float = 2.0) -> FeatureGuess:  # fmt: skip
     """Initial guesses for DIC on any rig, parallel or converging, from OpenCV feature
     matches (`feature_matches`); with a calibration only the matches within
     ``epipolar_tol_px`` of their epipolar line and in front of both cameras are kept; then
