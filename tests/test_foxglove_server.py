@@ -123,3 +123,43 @@ def test_a_broken_artefact_skips_its_channel_and_never_fails_the_run(tmp_path, c
     logged = [m.json()["message"] for m in iter_messages(tmp_path / "r.mcap")
               if m.topic == "/log/foxglove"]
     assert len(logged) == 1 and "box_xyxy" in logged[0]
+
+
+def test_foxglove_live_sends_each_message_as_it_is_recorded(tmp_path):
+    """``--foxglove-live``: the recording is unchanged and a connected client gets the decodable
+    channels' messages as they are written."""
+    from peghole_cli.viz.foxglove_server import LiveRecording
+
+    live = LiveRecording(RecordingWriter(tmp_path / "live.mcap"), port=0)
+    try:
+        with ws_client.connect(live.url, subprotocols=["foxglove.sdk.v1",
+                                                        "foxglove.websocket.v1"],
+                               open_timeout=10) as ws:
+            json.loads(ws.recv(timeout=10))  # serverInfo
+            frames = fx.RigFrames(np.eye(4), np.eye(4), np.eye(4))
+            tf = fx.frame_transforms(frames.transforms(np.eye(4), np.zeros(7)), 1_000_000)
+            live.write_raw("/tf", tf, 1_000_000)  # advertises /tf
+            live.write_raw("/robot/control", b"\x00" * 16, 1_000_000)  # peghole-only: not sent
+            channels = {}
+            while "/tf" not in channels:
+                msg = json.loads(ws.recv(timeout=10))
+                if msg.get("op") == "advertise":
+                    channels |= {c["topic"]: c for c in msg["channels"]}
+            assert "/robot/control" not in channels
+            ws.send(json.dumps({"op": "subscribe", "subscriptions": [
+                {"id": 3, "channelId": channels["/tf"]["id"]}]}))
+            time.sleep(1.0)  # the server registers the subscription asynchronously
+            live.write_raw("/tf", tf, 2_000_000)
+            while True:
+                frame = ws.recv(timeout=10)
+                if isinstance(frame, bytes) and frame[0] == 0x01:
+                    sub, t = struct.unpack_from("<IQ", frame, 1)
+                    assert (sub, t, frame[13:]) == (3, 2_000_000, tf)
+                    break
+    finally:
+        live.close()
+    from mcap.reader import make_reader
+
+    with open(tmp_path / "live.mcap", "rb") as fh:
+        got = [(ch.topic, m.log_time) for _, ch, m in make_reader(fh).iter_messages()]
+    assert got == [("/tf", 1_000_000), ("/robot/control", 1_000_000), ("/tf", 2_000_000)]

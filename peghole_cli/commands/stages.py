@@ -15,10 +15,14 @@ def _verb(name: str, help_: str):
     @stage_options
     @click.option("--live", is_flag=True,
                   help="Show the robot moving in meshcat while it runs (simulated backends).")
+    @click.option("--foxglove-live", is_flag=True,
+                  help="Also stream the recording as it is written to Foxglove's WebSocket "
+                       "server on ws://127.0.0.1:8765.")
     @click.option("--dry-run", is_flag=True,
                   help="Check the config, backend, model files and run folder, print what would "
                        "run, and write nothing.")
-    def command(config_path, overrides, run_dir, force, from_stage, only, live, dry_run):
+    def command(config_path, overrides, run_dir, force, from_stage, only, live, foxglove_live,
+                dry_run):
         from peghole_cli.errors import UserError
 
         for opt, value in (("--from", from_stage), ("--only", only)):
@@ -40,7 +44,8 @@ def _verb(name: str, help_: str):
 
         inv = Invocation(verb=name, targets=VERBS[name], config=cfg, config_path=path,
                          run_dir=run_dir or default_run_dir(path), overrides=tuple(overrides),
-                         force=force, from_stage=from_stage, only=only, live=live)
+                         force=force, from_stage=from_stage, only=only, live=live,
+                         foxglove_live=foxglove_live)
         # Everything is checked before the run folder is touched: the config (above), the
         # run folder, the plan (--only needs current inputs), backend, drivers, model files.
         needed = {t for t in inv.targets} | {u for t in inv.targets for u in upstream(t)}
@@ -50,6 +55,8 @@ def _verb(name: str, help_: str):
                                               only=only)
         if live and not cfg.recording.enabled:
             raise UserError("--live needs the recording (recording.enabled: true)")
+        if foxglove_live and not cfg.recording.enabled:
+            raise UserError("--foxglove-live needs the recording (recording.enabled: true)")
         if dry_run:
             for stage, forced in plan:
                 click.echo(f"{stage:<12} {'run' if forced else 'run unless up to date'}")

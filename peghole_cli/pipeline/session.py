@@ -34,6 +34,8 @@ class Invocation:
     from_stage: str | None = None
     only: str | None = None
     live: bool = False
+    foxglove_live: bool = False
+    """Also send the recording, as it is written, to a Foxglove WebSocket server on 127.0.0.1."""
 
 
 def default_run_dir(config_path: Path | None) -> Path:
@@ -118,6 +120,11 @@ def execute(inv: Invocation, backend_factory=None, on_event=None) -> RunResult:
         })
     clock: dict = {}
     scene = None
+    if writer is not None and inv.foxglove_live:
+        from peghole_cli.viz.foxglove_server import LiveRecording
+
+        writer = LiveRecording(writer)
+        print(f"foxglove live: {writer.url} (127.0.0.1 only)", flush=True)
     if writer is not None:
         from peghole_cli.viz.foxglove_scene import FoxgloveScene
 

@@ -136,3 +136,60 @@ def serve(path: Path, port: int = 8765, rate: float = 1.0, loop: bool = False,
     finally:
         replay.close()
     return 0
+
+
+class LiveRecording:
+    """A `RecordingWriter` that also sends what it writes, as it is written, to the SDK's
+    WebSocket server on 127.0.0.1 (``peghole run --foxglove-live``): the recording is unchanged;
+    each decodable topic becomes a live channel on its first message."""
+
+    def __init__(self, writer, port: int = 8765, host: str = "127.0.0.1"):
+        import foxglove
+        from foxglove import Capability, Context
+
+        self._inner = writer
+        self.context = Context()
+        self._channels: dict[str, object | None] = {}
+        try:
+            self.server = foxglove.start_server(
+                name="peghole live", host=host, port=port, context=self.context,
+                capabilities=[Capability.Time], session_id=f"peghole-live-{writer.path}")
+        except Exception as exc:  # noqa: BLE001 - e.g. the port is taken
+            raise InputError(f"cannot start the Foxglove server on {host}:{port}: {exc}") from None
+        self.url = f"ws://{host}:{self.server.port}"
+
+    def _channel(self, topic: str):
+        if topic not in self._channels:
+            from foxglove import Channel, Schema
+
+            from peghole_cli.recording.schemas import topic as topic_of
+
+            t = topic_of(topic)
+            ch = None
+            if (t.encoding, t.schema_encoding) in DECODABLE:
+                ch = Channel(topic, schema=Schema(name=t.schema_name, encoding=t.schema_encoding,
+                                                  data=t.schema_data),
+                             message_encoding=t.encoding, context=self.context)
+            self._channels[topic] = ch
+        return self._channels[topic]
+
+    def write(self, topic: str, message: dict, time_ns: int) -> None:
+        from peghole_cli.recording.codec import dumps
+
+        self.write_raw(topic, dumps(message), time_ns)
+
+    def write_raw(self, topic: str, data: bytes, time_ns: int) -> None:
+        self._inner.write_raw(topic, data, time_ns)
+        ch = self._channel(topic)
+        if ch is not None:
+            self.server.broadcast_time(int(time_ns))
+            ch.log(data, log_time=int(time_ns))
+
+    def close(self) -> None:
+        try:
+            self._inner.close()
+        finally:
+            self.server.stop()
+
+    def __getattr__(self, name: str):  # metadata, path, ...
+        return getattr(self._inner, name)
