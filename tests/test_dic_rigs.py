@@ -84,15 +84,16 @@ def test_converging_rig_valid_true_and_accurate(converging):
 
 def test_parallel_rig_valid_true_and_accurate(parallel):
     rig, T, plane, left, right, mask = parallel
-    pc = reconstruct_pair(left, right, rig, mask=mask)
+    pc = reconstruct_pair(left, right, rig, mask=mask, guess="features")
     eligible, false, err = _judge(parallel, pc)
     assert eligible.sum() > 3000
     assert pc.valid[eligible].mean() >= 0.95
     assert false.sum() <= 0.0005 * pc.valid.sum()
     d = plane.distance(pc.xyz[pc.valid])
     assert np.sqrt(np.mean(d**2)) < 0.1e-3  # f = 400 px: the existing plane test's bound
-    # the SGBM guess still serves a parallel rig, and gives the same matches
-    sg = reconstruct_pair(left, right, rig, mask=mask, guess="sgbm")
+    # "auto" takes the cheaper SGBM guess where its range covers the rig: same matches
+    sg = reconstruct_pair(left, right, rig, mask=mask)
+    assert sg.stats["guess"] == "sgbm"
     both = sg.valid & pc.valid
     assert both.sum() >= 0.99 * pc.valid.sum()
     assert np.abs(sg.uv_right[both] - pc.uv_right[both]).max() < 0.01

@@ -332,10 +332,10 @@ def feature_guess(left, right, uv_left, calib=None, *, mask=None, detector: str 
     return FeatureGuess(params, priority, a, b, n_raw)
 
 
-def coarse_disparity_guess(left, right, uv_left, calib, *, depth_range_m=(0.15, 1.2), scale=0.5):
-    """Integer-accuracy right-image positions of ``uv_left`` from SGBM on rectified,
-    down-scaled images; NaN where SGBM has no disparity."""
-    rig = as_rig(calib)
+def _sgbm_setup(rig, depth_range_m, scale):
+    """Rectification and the SGBM disparity range for ``depth_range_m``: (R1, R2, P1, P2,
+    (sw, sh), min_d, num_d, covered); ``covered`` is False where the range had to be clipped
+    to the image (a converging rig) or is empty."""
     w, h = rig.size
     sw, sh = int(round(w * scale)), int(round(h * scale))
     R1, R2, P1, P2, *_ = cv2.stereoRectify(
@@ -346,16 +346,37 @@ def coarse_disparity_guess(left, right, uv_left, calib, *, depth_range_m=(0.15, 
     base = abs(P2[0, 3] / P2[0, 0])
     d_lo = f_rect * base / depth_range_m[1]
     d_hi = f_rect * base / depth_range_m[0]
-    bs = 5
     # never a disparity range wider than the rectified image: a converging rig's depth range
     # can ask for thousands of pixels (cv2 then fails to allocate 2^64 - n bytes); what SGBM
     # cannot cover is left NaN for the caller's other guesses
-    min_d = max(int(np.floor(d_lo)) - 2, -(sw // 2))
-    max_num = ((sw - max(min_d, 0) - abs(min(min_d, 0)) - 2 * bs) // 16) * 16
-    out = np.full((len(np.asarray(uv_left).reshape(-1, 2)), 2), np.nan)
+    want_min = int(np.floor(d_lo)) - 2
+    min_d = max(want_min, -(sw // 2))
+    max_num = ((sw - max(min_d, 0) - abs(min(min_d, 0)) - 2 * _SGBM_BLOCK) // 16) * 16
     if max_num < 16 or not np.isfinite(d_hi):
+        return R1, R2, P1, P2, (sw, sh), min_d, 0, False
+    want_num = int(np.ceil((d_hi - min_d) / 16.0) * 16)
+    num_d = min(want_num, max_num)
+    return R1, R2, P1, P2, (sw, sh), min_d, num_d, (num_d == want_num and min_d == want_min)
+
+
+_SGBM_BLOCK = 5
+
+
+def sgbm_covers(calib, depth_range_m=(0.15, 1.2), scale=0.5) -> bool:
+    """Whether rectified SGBM can search this rig's whole disparity range (a near-parallel
+    rig) -- a converging rig's range is wider than its rectified image."""
+    return bool(_sgbm_setup(as_rig(calib), depth_range_m, scale)[-1])
+
+
+def coarse_disparity_guess(left, right, uv_left, calib, *, depth_range_m=(0.15, 1.2), scale=0.5):
+    """Integer-accuracy right-image positions of ``uv_left`` from SGBM on rectified,
+    down-scaled images; NaN where SGBM has no disparity (or its range cannot reach)."""
+    rig = as_rig(calib)
+    R1, R2, P1, P2, (sw, sh), min_d, num_d, _ = _sgbm_setup(rig, depth_range_m, scale)
+    out = np.full((len(np.asarray(uv_left).reshape(-1, 2)), 2), np.nan)
+    if num_d < 16:
         return out
-    num_d = int(min(np.ceil((d_hi - min_d) / 16.0) * 16, max_num))
+    bs = _SGBM_BLOCK
     sigma = 0.5 / scale
     ims = []
     for img, K, d, R, P in ((left, rig.K_left, rig.dist_left, R1, P1),
@@ -449,7 +470,9 @@ def reconstruct_pair(
       depth_range_m: (near, far) bounds of the SGBM disparity search ("sgbm" guesses).
       guess: where the seeds' initial guesses come from: "features" (ORB matches filtered by
         the epipolar geometry, any rig), "sgbm" (rectified SGBM: near-parallel rigs whose
-        disparity range fits the image), "auto" (features, and SGBM where features fail).
+        disparity range fits the image), "auto" (SGBM where it covers the rig's whole range,
+        as it costs a third of the features' time; features otherwise or where SGBM finds
+        nothing; and SGBM where features fail).
       epipolar_tol_px: a match farther than this from its epipolar line (right-image pixels)
         is invalid (Reason.EPIPOLAR); None: no check.
       correlate_kw: passed to `correlate` (e.g. ``prefilter_sigma``, ``max_iter``).
@@ -482,17 +505,25 @@ def reconstruct_pair(
     initial = None
     priority = None
     why = None
-    if guess in ("features", "auto"):
+    use_sgbm_first = guess == "sgbm" or (guess == "auto" and sgbm_covers(rig, depth_range_m))
+    if use_sgbm_first:
+        g = coarse_disparity_guess(u8[0], u8[1], pts, rig, depth_range_m=depth_range_m)
+        if np.isfinite(g).all(1).mean() >= 0.05 or guess == "sgbm":
+            if np.isfinite(g).any():
+                initial = _fill_along_rows(pts, g) - pts
+                stats.update(guess="sgbm")
+        why = "SGBM found (almost) no disparity"
+    if initial is None and guess in ("features", "auto"):
         try:
             fg = feature_guess(u8[0], u8[1], pts, rig, mask=mask)
             initial, priority = fg.params, fg.priority
             stats.update(guess="features", feature_matches=len(fg.uv_left),
                          feature_matches_raw=fg.n_raw)  # fmt: skip
         except ValueError as exc:
-            why = str(exc)
+            why = str(exc) if not use_sgbm_first else f"{why}; {exc}"
             if guess == "features":
                 raise
-    if initial is None:
+    if initial is None and not use_sgbm_first:
         g = coarse_disparity_guess(u8[0], u8[1], pts, rig, depth_range_m=depth_range_m)
         if not np.isfinite(g).any():
             raise ValueError(
@@ -501,6 +532,8 @@ def reconstruct_pair(
             )
         initial = _fill_along_rows(pts, g) - pts
         stats.update(guess="sgbm", features_failed=why)
+    if initial is None:
+        raise ValueError(f"no initial guess: {why}")
     t_guess = time.perf_counter() - t0
     epi = None
     if epipolar_tol_px is not None:
