@@ -50,3 +50,87 @@ def test_holes_image_where_the_ground_truth_projects():
                 assert left[v - 1:v + 2, u - 1:u + 2].max() < 40, (u, v)
         assert seen >= 3
         assert np.median(left) > 40  # the speckle around the holes is not all dark
+
+
+def _view_pair(renderer: str, **camera):
+    """A noise-free left image of the same view, rendered by ``renderer``."""
+    import numpy as np
+
+    from backends.pybullet.backend import PybulletBackend
+
+    cam = {**{"width_px": 320, "height_px": 180, "fx_px": 160.0, "fy_px": 160.0,
+              "noise_sigma_gl": 0.0}, **camera}
+    cfg = contract_config(0, kind="pybullet", camera=cam)
+    cfg.backend.renderer = renderer
+    with PybulletBackend(cfg) as b:
+        b._set_joint_positions(np.array([0.0, 0.2, 0.0, -1.9, 0.0, 2.1, 0.785398]))
+        return b, b.camera.capture().left.astype(np.float64)
+
+
+def test_egl_and_tiny_renderer_images_agree():
+    """The two renderers' pixel conventions: the same view lands on the same pixels (global
+    shift well under a pixel; the images differ in filtering, not in geometry)."""
+    import cv2
+
+    from backends.pybullet.camera import p
+
+    b, egl = _view_pair("auto")
+    if b.camera.renderer != p.ER_BULLET_HARDWARE_OPENGL:
+        pytest.skip("the EGL renderer plugin does not load here")
+    _, tiny = _view_pair("tiny")
+    (dx, dy), response = cv2.phaseCorrelate(tiny, egl)
+    assert response > 0.3
+    assert abs(dx) < 0.1 and abs(dy) < 0.1, (dx, dy)
+
+
+def test_egl_tiles_stitch_into_the_untiled_image(monkeypatch):
+    """Tiles (the plugin's window is 1024 x 768) are windows of one pinhole: a 320 x 180 image
+    rendered in 2 x 2 tiles equals the one rendered whole."""
+    import numpy as np
+
+    from backends.pybullet import camera
+
+    b, whole = _view_pair("auto")
+    if b.camera.renderer != camera.p.ER_BULLET_HARDWARE_OPENGL:
+        pytest.skip("the EGL renderer plugin does not load here")
+    monkeypatch.setattr(camera, "EGL_MAX_TILE_PX", (200, 100))
+    b, tiled = _view_pair("auto")
+    assert len(b.camera._tiles) == 4
+    diff = np.abs(tiled - whole)
+    assert diff.mean() < 0.5 and np.percentile(diff, 99) <= 8, (diff.mean(), diff.max())
+
+
+def test_every_workpiece_box_collides():
+    """pybullet keeps 16 children per compound: all the scene's boxes are in the world."""
+    import pybullet as p
+
+    from backends.pybullet.backend import PybulletBackend
+
+    with PybulletBackend(contract_config(0, kind="pybullet")) as b:
+        n = sum(len(p.getCollisionShapeData(w, -1, physicsClientId=b.client))
+                for w in b.world.workpiece)
+        assert n == len(b.scene.workpiece.boxes) > 16
+
+
+def test_fingers_on_the_sheet_push_the_tool_not_the_peg():
+    """tool_contact_wrench sees every arm/tool contact (what the observer sees), contact_wrench
+    the peg's only: with the peg in a hole and the fingers pressed on the sheet, the first
+    pushes back along the hole axis and the second is zero."""
+    import numpy as np
+
+    from backends.pybullet.backend import PybulletBackend
+    from peghole_cli.control.ik import ik
+    from peghole_cli.control.model import PandaModel
+    from tests.backend_contract import run_for
+
+    cfg = contract_config(0, kind="pybullet")
+    with PybulletBackend(cfg) as b:
+        gt = b.ground_truth()
+        T_h = gt.holes[0].T_base_hole
+        T = T_h @ np.diag([1.0, -1.0, -1.0, 1.0])
+        T[:3, 3] = T_h[:3, 3] - 0.0302 * T_h[:3, 2]  # fingers 0.2 mm into the sheet
+        b._set_joint_positions(ik(PandaModel.from_config(cfg), T, np.array(cfg.robot.q_home_rad),
+                                  gt.T_flange_pegtip).q)
+        run_for(b.robot, 3)
+        assert b.tool_contact_wrench()[:3] @ T_h[:3, 2] > 1.0
+        assert np.abs(b.contact_wrench()).max() < 1e-6

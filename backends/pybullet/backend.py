@@ -4,8 +4,8 @@ Construct with the whole `peghole_cli.config.Config`.  DIRECT mode (no GUI); the
 shared robot description (`peghole_cli.scene.robot_description.panda_urdf`) and the world the
 backend-neutral `Scene`, as in the MuJoCo backend.  Time advances only inside
 ``robot.control_joint_velocities`` (exactly 1 ms per period).  Sim-only extras for metrics and
-tests: `ground_truth`, `contact_wrench`, `distance_to_workpiece`, `_set_joint_positions`
-(teleport, tests only).
+tests: `ground_truth`, `contact_wrench`, `tool_contact_wrench`, `distance_to_workpiece`,
+`_set_joint_positions` (teleport, tests only).
 """
 
 from __future__ import annotations
@@ -29,15 +29,18 @@ from .robot import PybulletRobot
 from .world import TARGET_AWAY_M, build_world, xyzw
 
 
-def peg_contact_wrench(client: int, body: int, link: int, p_tip_base: np.ndarray) -> np.ndarray:
-    """Sum of the contact forces the environment exerts on a link, as [f; mu] at the tip (base).
+def peg_contact_wrench(client: int, body: int, link: int | None,
+                       p_tip_base: np.ndarray) -> np.ndarray:
+    """Sum of the contact forces the environment exerts on a link (every link of ``body`` for
+    ``link=None``), as [f; mu] at the tip (base).
 
     pybullet's contact normal points from B to A, so the normal force on A (the link) is +f_n n;
     the solver applies the friction impulses to A along ``lateralFrictionDir1/2`` (and the
     opposite to B), so they add with a plus sign too.
     """
     h = np.zeros(6)
-    for cp in p.getContactPoints(bodyA=body, linkIndexA=link, physicsClientId=client):
+    only = {} if link is None else {"linkIndexA": link}
+    for cp in p.getContactPoints(bodyA=body, physicsClientId=client, **only):
         f = cp[9] * np.asarray(cp[7]) + cp[10] * np.asarray(cp[11]) + cp[12] * np.asarray(cp[13])
         h[:3] += f
         h[3:] += np.cross(np.asarray(cp[5]) - p_tip_base, f)
@@ -104,6 +107,12 @@ class PybulletBackend(BackendBase):
         Sim only (metrics/tests). Contacts are those of the last physics step.
         """
         return peg_contact_wrench(self.client, self.world.robot, self.world.peg_link,
+                                  self.T_base_pegtip()[:3, 3])
+
+    def tool_contact_wrench(self) -> np.ndarray:
+        """True wrench of ALL world contacts on the arm and tool (peg, fingers, camera) at the
+        peg tip, base frame: what the momentum observer sees (sim only, metrics)."""
+        return peg_contact_wrench(self.client, self.world.robot, None,
                                   self.T_base_pegtip()[:3, 3])
 
     def distance_to_workpiece(self, part: str, max_m: float = 0.01) -> float:
