@@ -14,9 +14,9 @@ from peghole_cli.sweep.executors import make_executor
 from peghole_cli.sweep.spec import SweepSpec, TrialPlan, plan_trials
 from peghole_cli.sweep.trial import (
     RESULT,
+    SHARED_CALIBRATION,
     crash_row,
-    run_shared_calibration,
-    run_trial,
+    run_task,
     stage_verified,
 )
 
@@ -81,6 +81,12 @@ def _say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def _failed(task: dict, why: str) -> dict:
+    if task.get("kind") == SHARED_CALIBRATION:
+        return {"ok": False, "error": why}
+    return crash_row(task, why)
+
+
 def preflight(spec: SweepSpec, plans: list[TrialPlan]) -> None:
     """What `peghole run` checks before it writes anything, for every trial, before any runs:
     the scene, backend, model file and each trial's run folder; and the sweep folder itself."""
@@ -136,7 +142,7 @@ def run_sweep(spec: SweepSpec, stream=None) -> dict:
             for t in members:
                 t["shared_dir"] = str(shared_dir)
             if not stage_verified(shared_dir, "calibrate", key):
-                shared_tasks.append({**members[0], "run_dir": str(shared_dir),
+                shared_tasks.append({**members[0], "kind": SHARED_CALIBRATION, "run_dir": str(shared_dir),
                                      "name": f"calibrate-{key[:16]}"})
         n_keys = len({t["calibrate_key"] for t in tasks})
         _say(f"calibration: {n_keys} distinct calibrate key(s) among {len(tasks)} trial(s) to run; "
@@ -148,16 +154,21 @@ def run_sweep(spec: SweepSpec, stream=None) -> dict:
     interrupted = False
     try:
         with make_executor(spec.executor, spec.workers, spec.address) as ex:
+            # First the shared calibrations, together with the trials that need none of them;
+            # then the trials that wait for a shared calibration.
+            first = shared_tasks + [t for t in tasks if not t["shared_dir"]]
+            then = [t for t in tasks if t["shared_dir"]]
             if shared_tasks:
                 _say(f"running {len(shared_tasks)} shared calibration(s)")
-                for task, res in ex.run(run_shared_calibration, shared_tasks,
-                                        lambda t, why: {"ok": False, "error": why}):
-                    if not res["ok"]:
-                        _say(f"shared calibration {task['name']} failed ({res['error']}); "
-                             f"its trials calibrate themselves")
-            for task, row in ex.run(run_trial, tasks, crash_row):
-                rows[task["index"]] = row
-                progress.update(row)
+            for batch in (first, then):
+                for task, res in ex.run(run_task, batch, _failed):
+                    if task.get("kind") == SHARED_CALIBRATION:
+                        if not res["ok"]:
+                            _say(f"shared calibration {task['name']} failed ({res['error']}); "
+                                 f"its trials calibrate themselves")
+                        continue
+                    rows[task["index"]] = res
+                    progress.update(res)
     except KeyboardInterrupt:
         interrupted = True
         raise

@@ -262,6 +262,16 @@ def run_shared_calibration(task: dict) -> dict:
             "wall_s": round(time.perf_counter() - t0, 3), "run_dir": str(run_dir)}
 
 
+SHARED_CALIBRATION = "shared_calibration"
+
+
+def run_task(task: dict) -> dict:
+    """What an executor runs: a shared calibration or a trial."""
+    if task.get("kind") == SHARED_CALIBRATION:
+        return run_shared_calibration(task)
+    return run_trial(task)
+
+
 def crash_row(task: dict, reason: str) -> dict:
     """The row of a trial whose worker died (segfault, out of memory, a lost node)."""
     row = {"trial": task["index"], "name": task["name"], "seed": task["seed"],
