@@ -175,7 +175,10 @@ def bench_sweep(threads):
 def ensure_pyvale() -> tuple[Path | None, str]:
     py = PYVALE_VENV / "bin" / "python"
     if py.exists():
-        return py, "existing venv"
+        ok = subprocess.run([str(py), "-c", "import pyvale.dic"], capture_output=True).returncode == 0
+        if ok:
+            return py, "existing venv"
+        return None, f"{PYVALE_VENV} exists but cannot import pyvale.dic (an unfinished install?)"
     try:
         subprocess.run([sys.executable, "-m", "venv", str(PYVALE_VENV)], check=True)
         pip = [str(py), "-m", "pip", "install", "-q"]
@@ -392,8 +395,7 @@ def main(argv=None):
           f" px, valid {100 * cv['valid_fraction_of_matchable']:.2f} % of the matchable points, "
           f"false {100 * cv['false_match_fraction']:.3f} %, median error "
           f"{cv['median_error_px']:.4f} px, RMS {cv['rms_mm']:.4f} mm")  # fmt: skip
-    if p["available"] and "stereo_points_per_s" in p:
-        print(f"pyvale stereo: {p['stereo_points_per_s']:,.0f} points/s")
+    print("pyvale stereo: not run (the bench compares pyvale's 2-D engine only)")
 
     res["merge"] = bench_merge(args.threads)
     m = res["merge"]

@@ -1090,9 +1090,7 @@ def _seed(i, gimg, gcoef, Wt, Ht, pts, init, M, quad, max_iter, tol, seed_zncc, 
         cu = 0
         cv = 0
         radius = search_px
-    if not (x0 == math.floor(x0) and y0 == math.floor(y0)):
-        # the integer search reads pixels: round the centre (IC-GN refines from there)
-        pass
+    # the integer search reads pixels around the rounded centre; IC-GN refines from there
     du, dv, zs = integer_search(fh, M, gimg, int(round(x0)), int(round(y0)), cu, cv, radius)
     if zs <= -2.0:
         return (reason if has_init else NO_INITIAL), zncc, iters
