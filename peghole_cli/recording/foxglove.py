@@ -28,6 +28,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -270,9 +271,12 @@ def controller_log(controller) -> dict | None:
 
 
 def _T_ff(controller) -> np.ndarray | None:
-    P = getattr(controller, "P", None)
+    """The flange -> peg-tip frame a peghole controller uses (its ``P[0]["T_ff"]``), or None."""
+    P: Any = getattr(controller, "P", None)
+    if P is None:
+        return None
     try:
-        return np.asarray(P[0]["T_ff"], dtype=float).copy()
+        return np.array(P[0]["T_ff"], dtype=np.float64)
     except (TypeError, ValueError, KeyError, IndexError):
         return None
 

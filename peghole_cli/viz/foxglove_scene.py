@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -336,13 +337,13 @@ def make_robot_asset(config, path: Path | None = None) -> Path:
 
     rv = robot_visual(config)
     path = robot_asset_path() if path is None else Path(path)
-    arrays = {}
+    arrays: dict[str, Any] = {}
     for name, (V, F, rgb) in robot_display_meshes(rv.names, rv.meshes()).items():
         arrays[f"{name}/V"], arrays[f"{name}/F"], arrays[f"{name}/rgb"] = V, F, rgb
     joints, placements = visual_mounts(rv)
+    arrays |= {"names": np.array(rv.names), "joints": np.array(joints), "placements": placements}
     with open(path, "wb") as fh:
-        np.savez_compressed(fh, names=np.array(rv.names), joints=np.array(joints),
-                            placements=placements, **arrays)
+        np.savez_compressed(fh, **arrays)
     return path
 
 
