@@ -101,3 +101,100 @@ def test_motions_longer_than_a_block_replay_and_diverge_in_the_right_period(tmp_
     with pytest.raises(ReplayDivergence) as exc:
         replay_backend(path).robot.control_joint_velocities(late_change)
     assert exc.value.time_ns == 1_700_000_000
+
+
+def test_the_first_divergence_stays_the_answer(recording):
+    """A cleanup call after a divergence (calibrate's `place_calibration_target(False)`) must
+    not replace it: every later call re-raises the first one."""
+    path, _ = recording
+    b = replay_backend(path)
+    b.robot.read_once()
+    b.camera.device_calibration()
+    b.camera.capture()
+    with pytest.raises(ReplayDivergence) as first:
+        b.robot.control_joint_velocities(controller(1.0001))
+    for later in (b.robot.read_once, b.camera.capture, lambda: b.place_calibration_target(False)):
+        with pytest.raises(ReplayDivergence) as again:
+            later()
+        assert again.value is first.value
+    assert b.diverged is first.value and first.value.topic == "/robot/control"
+
+
+def test_cleanup_keeps_the_block_failure():
+    from peghole_cli.pipeline.cleanup import cleanup
+
+    def undo():
+        raise RuntimeError("second")
+
+    with pytest.raises(ValueError, match="first") as exc:
+        with cleanup(undo):
+            raise ValueError("first")
+    assert "cleanup also failed" in exc.value.__notes__[0]
+    done = []
+    with cleanup(lambda: done.append(1)):
+        pass
+    assert done == [1]
+
+
+def ramp_controller(last_nonzero: float, periods=20):
+    """Ramps to zero and finishes on an exact zero, like `SoftStop`; ``last_nonzero`` is the
+    command of the period before the zero (what last-bit noise may turn into 0)."""
+    def cb(state, period):
+        k = state.time_ns // 1_000_000
+        if k < periods:
+            return JointVelocities(np.full(7, 1e-3))
+        if k == periods:
+            v = np.zeros(7)
+            v[6] = last_nonzero
+            return JointVelocities(v, motion_finished=not np.any(v))
+        return JointVelocities.finished(np.zeros(7))
+
+    return cb
+
+
+def ramp_session(backend, last_nonzero):
+    return backend.robot.control_joint_velocities(ramp_controller(last_nonzero))
+
+
+@pytest.fixture
+def ramp_recording(tmp_path):
+    path = tmp_path / "ramp.mcap"
+    with RecordingWriter(path) as w:
+        ramp_session(RecordingBackend(FakeBackend(), w), 1e-20)  # recorded: one more period
+    return path
+
+
+def tolerant_backend(path):
+    from peghole_cli.recording.compare import Tolerance
+
+    return ReplayBackend(load_config(None, ["backend.kind=replay", f"backend.recording={path}"]),
+                         tolerance=Tolerance.tolerant("test"))
+
+
+def test_a_finish_flag_flipped_at_zero_follows_the_recording(ramp_recording):
+    # On another platform the ramp hit exactly zero one period earlier: the recording decides.
+    b = tolerant_backend(ramp_recording)
+    final = ramp_session(b, 0.0)
+    assert b.robot.finish_flips == 1 and b.remaining() == [] and final.time_ns > 0
+    assert "followed the recording" in b.tolerance.describe()
+    # Bit-exact (the recording's own platform) it is a divergence.
+    with pytest.raises(ReplayDivergence, match="command differs"):
+        ramp_session(replay_backend(ramp_recording), 0.0)
+
+
+def test_a_finish_flag_flipped_away_from_zero_is_a_divergence(ramp_recording):
+    # A motion that ends while it still commands 1e-4 rad/s is a change of behaviour anywhere.
+    with pytest.raises(ReplayDivergence):
+        ramp_session(tolerant_backend(ramp_recording), 1e-4)
+
+
+def test_tolerance_is_relative_and_absolute():
+    from peghole_cli.recording.compare import COMMAND_ATOL, Tolerance
+
+    tol = Tolerance.tolerant("test")
+    rec = np.array([1.0, 1e-3, 0.0])
+    assert tol.commands_match(rec, rec * (1 + 1e-12))[0]
+    assert tol.commands_match(rec, rec + COMMAND_ATOL / 2)[0]
+    assert not tol.commands_match(rec, rec * (1 + 1e-4))[0]  # a 0.01 % change of a gain
+    assert not tol.commands_match(rec, rec + 1e-5)[0]
+    assert not Tolerance().commands_match(rec, rec * (1 + 1e-16) + 1e-300)[0]

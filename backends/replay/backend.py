@@ -25,6 +25,7 @@ from peghole_cli.interfaces import (
     StereoFrame,
 )
 from peghole_cli.recording import codec
+from peghole_cli.recording.compare import Tolerance
 from peghole_cli.recording.mcap_io import RecordedMessage, iter_messages
 
 # Topics that are calls across the backend boundary, in the order they happened.
@@ -72,6 +73,17 @@ class _Cursor:
     ground_truth: dict | None = None
     pending: list = field(default_factory=list)
     last_ns: int = 0
+    diverged: ReplayDivergence | None = None
+
+    def fail(self, div: ReplayDivergence) -> ReplayDivergence:
+        """The first divergence is the answer; a later one is only a consequence of it."""
+        if self.diverged is None:
+            self.diverged = div
+        return self.diverged
+
+    def check(self) -> None:
+        if self.diverged is not None:
+            raise self.diverged
 
     def next(self, expected: str):
         """The next boundary message (or control period); stage events and ground truth update
@@ -98,8 +110,9 @@ class _Cursor:
                 self._absorb_ground_truth()
                 self.last_ns = m.log_time_ns
                 return m
-        raise ReplayDivergence(self.last_time(), self.stage, expected, "end of recording",
-                               expected, "the pipeline asked for more than was recorded")
+        raise self.fail(ReplayDivergence(
+            self.last_time(), self.stage, expected, "end of recording", expected,
+            "the pipeline asked for more than was recorded"))
 
     def _absorb_ground_truth(self) -> None:
         # The recorder writes ground truth right after the call that changed it (e.g. placing
@@ -113,84 +126,107 @@ class _Cursor:
 
 
 class ReplayRobot:
-    def __init__(self, cursor: _Cursor, atol: float):
+    def __init__(self, cursor: _Cursor, tolerance: Tolerance):
         self._c = cursor
-        self.atol = atol
+        self.tolerance = tolerance
         self.commands_checked = 0
+        self.finish_flips = 0
         self._last: RobotState | None = None
 
+    def _diverge(self, *args, **kwargs) -> ReplayDivergence:
+        return self._c.fail(ReplayDivergence(*args, **kwargs))
+
     def _expect(self, topic: str, what: str) -> RecordedMessage:
+        self._c.check()
         m = self._c.next(topic)
         if m.topic != topic:
-            raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, m.topic, what,
-                                   f"the recording has {m.topic} next, the pipeline did {what}")
+            raise self._diverge(m.log_time_ns, self._c.stage, m.topic, m.topic, what,
+                                f"the recording has {m.topic} next, the pipeline did {what}")
         return m
 
     def _expect_event(self, event: str, what: str) -> dict:
         m = self._expect("/robot/event", what)
         e = m.json()
         if e["event"] != event:
-            raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, e["event"], event,
-                                   f"recorded robot event {e['event']!r}, the pipeline did {what}")
+            raise self._diverge(m.log_time_ns, self._c.stage, m.topic, e["event"], event,
+                                f"recorded robot event {e['event']!r}, the pipeline did {what}")
         return e
 
     def read_once(self) -> RobotState:
         m = self._expect("/robot/state", "read_once()")
         msg = m.json()
         if msg.get("source") != "read_once":
-            raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, "a control period",
-                                   "read_once()")
+            raise self._diverge(m.log_time_ns, self._c.stage, m.topic, "a control period",
+                                "read_once()")
         self._last = codec.decode_state(msg)
         return self._last
+
+    def _next_period(self) -> _Period:
+        item = self._c.next("/robot/period")
+        if item.topic == "/robot/event":
+            e = item.json()
+            if e["event"] == "control_exception":
+                raise ControlException(e["reason"], e["message"] + " (replayed)")
+            raise self._diverge(item.log_time_ns, self._c.stage, item.topic, e["event"],
+                                "a control period")
+        if item.topic != "/robot/period":
+            raise self._diverge(item.log_time_ns, self._c.stage, item.topic, item.topic,
+                                "a control period")
+        return item
 
     def control_joint_velocities(self, callback) -> RobotState:
         self._expect_event("motion_start", "control_joint_velocities()")
         period = 0.0
         while True:
-            item = self._c.next("/robot/period")
-            if item.topic == "/robot/event":
-                e = item.json()
-                if e["event"] == "control_exception":
-                    raise ControlException(e["reason"], e["message"] + " (replayed)")
-                raise ReplayDivergence(item.log_time_ns, self._c.stage, item.topic, e["event"],
-                                       "a control period")
-            if item.topic != "/robot/period":
-                raise ReplayDivergence(item.log_time_ns, self._c.stage, item.topic, item.topic,
-                                       "a control period")
+            item = self._next_period()
             state, rec = item.state, item.command
             cmd = callback(state, period)
             period = 1e-3
             if rec is None:
-                raise ReplayDivergence(item.log_time_ns, self._c.stage, "/robot/control",
-                                       "the recorded controller raised here", cmd)
+                raise self._diverge(item.log_time_ns, self._c.stage, "/robot/control",
+                                    "the recorded controller raised here", cmd)
             self._compare(item.log_time_ns, rec, cmd)
             self.commands_checked += 1
             self._last = state
             if rec.motion_finished:
                 break
         # After the finishing command: the final state, then motion_end (or a reflex).
+        self._c.check()
         m = self._c.next("/robot/state")
         if m.topic == "/robot/event" and m.json()["event"] == "control_exception":
             e = m.json()
             raise ControlException(e["reason"], e["message"] + " (replayed)")
         if m.topic != "/robot/state" or m.json().get("source") != "final":
-            raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, m.topic, "final state")
+            raise self._diverge(m.log_time_ns, self._c.stage, m.topic, m.topic, "final state")
         final = codec.decode_state(m.json())
         self._expect_event("motion_end", "end of motion")
         self._last = final
         return final
 
     def _compare(self, t: int, rec, cmd) -> None:
+        tol = self.tolerance
         dq = np.asarray(cmd.dq, dtype=float)
-        same = (np.array_equal(dq, rec.dq) if self.atol == 0.0
-                else dq.shape == rec.dq.shape and bool(np.all(np.abs(dq - rec.dq) <= self.atol)))
+        same, dev = tol.commands_match(rec.dq, dq)
+        tol.see("rad/s", dev, f"/robot/control in {self._c.stage}")
         if not same:
-            raise ReplayDivergence(t, self._c.stage, "/robot/control", rec.dq, dq,
-                                   "joint velocity command differs")
-        if bool(cmd.motion_finished) != rec.motion_finished:
-            raise ReplayDivergence(t, self._c.stage, "/robot/control",
-                                   f"motion_finished={rec.motion_finished}",
-                                   f"motion_finished={bool(cmd.motion_finished)}")
+            raise self._diverge(t, self._c.stage, "/robot/control", rec.dq, dq,
+                                "joint velocity command differs"
+                                + ("" if tol.exact else f" (|delta| {dev:.3g} rad/s beyond "
+                                                        "tolerance)"))
+        finished = bool(cmd.motion_finished)
+        if finished == rec.motion_finished:
+            return
+        # The recording's own decision drives the replay: the motion goes on (the controller is
+        # called again, as the recorded robot called it) or ends where it did when recorded.
+        # The flip is last-bit noise only where both commands are at zero within tolerance:
+        # there the ramp-down decides to finish on an exact zero.
+        if tol.exact or not (tol.near_zero(rec.dq) and tol.near_zero(dq)):
+            raise self._diverge(t, self._c.stage, "/robot/control",
+                                f"motion_finished={rec.motion_finished}, dq={_short(rec.dq)}",
+                                f"motion_finished={finished}, dq={_short(dq)}",
+                                "the motion ends at another period")
+        self.finish_flips += 1
+        tol.flips.append(f"t={t / 1e9:.3f} s ({self._c.stage})")
 
     def stop(self) -> None:
         self._expect_event("stop", "stop()")
@@ -205,18 +241,21 @@ class ReplayCamera:
         self._cal = calibration
 
     def device_calibration(self) -> StereoCalibration:
+        self._c.check()
         if self._cal is None:
-            raise ReplayDivergence(self._c.last_time(), self._c.stage,
-                                   "/camera/device_calibration", "none recorded",
-                                   "device_calibration()")
+            raise self._c.fail(ReplayDivergence(
+                self._c.last_time(), self._c.stage, "/camera/device_calibration",
+                "none recorded", "device_calibration()"))
         return self._cal
 
     def capture(self) -> StereoFrame:
+        self._c.check()
         images = []
         for side in ("left", "right"):
             m = self._c.next(f"/camera/{side}/image")
             if m.topic != f"/camera/{side}/image":
-                raise ReplayDivergence(m.log_time_ns, self._c.stage, m.topic, m.topic, "capture()")
+                raise self._c.fail(ReplayDivergence(m.log_time_ns, self._c.stage, m.topic,
+                                                    m.topic, "capture()"))
             images.append((m.log_time_ns, codec.decode_image(m.json())))
         return StereoFrame(images[0][1], images[1][1], images[0][0])
 
@@ -224,7 +263,7 @@ class ReplayCamera:
 class ReplayBackend(BackendBase):
     name = "replay"
 
-    def __init__(self, config):
+    def __init__(self, config, tolerance: Tolerance | None = None):
         bc = config.backend
         if not bc.recording:
             raise RecordingError("backend.recording: the replay backend needs a recording path")
@@ -236,8 +275,12 @@ class ReplayBackend(BackendBase):
             if m.topic == "/camera/device_calibration":
                 cal = codec.decode_stereo_calibration(m.json())
                 break
+        if tolerance is None:
+            tolerance = (Tolerance() if not bc.atol
+                         else Tolerance.tolerant("--atol", atol=bc.atol))
+        self.tolerance = tolerance
         self.cursor = _Cursor(self.messages)
-        self._robot = ReplayRobot(self.cursor, bc.atol)
+        self._robot = ReplayRobot(self.cursor, tolerance)
         self._camera = ReplayCamera(self.cursor, cal)
 
     @property
@@ -247,6 +290,10 @@ class ReplayBackend(BackendBase):
     @property
     def camera(self) -> ReplayCamera:
         return self._camera
+
+    @property
+    def diverged(self) -> ReplayDivergence | None:
+        return self.cursor.diverged
 
     def ground_truth(self) -> GroundTruth | None:
         gt = self.cursor.ground_truth
@@ -258,8 +305,8 @@ class ReplayBackend(BackendBase):
         e = self._robot._expect_event("calibration_target", f"place_calibration_target({present})")
         want = "present" if present else "absent"
         if e["reason"] != want:
-            raise ReplayDivergence(self.cursor.last_time(), self.cursor.stage, "/robot/event",
-                                   e["reason"], want)
+            raise self.cursor.fail(ReplayDivergence(self.cursor.last_time(), self.cursor.stage,
+                                                    "/robot/event", e["reason"], want))
 
     def remaining(self) -> list[str]:
         """Boundary messages the replay has not consumed (a run that did less than recorded)."""

@@ -20,6 +20,7 @@ from peghole_cli.control.model import PandaModel
 from peghole_cli.control.motion import move_joints
 from peghole_cli.control.realtime import no_gc_pauses
 from peghole_cli.interfaces import JointVelocities, Robot
+from peghole_cli.pipeline.cleanup import cleanup
 from peghole_cli.scene.target import make_target, placed_T_base_target
 from peghole_cli.scene.tool import nominal_T_flange_camera
 from peghole_cli.vision import calibration as cal
@@ -99,7 +100,7 @@ def run(ctx) -> dict:
     gt = None
     t_motion = t_detect = 0.0
     backend.place_calibration_target(True)
-    try:
+    with cleanup(lambda: backend.place_calibration_target(False)):
         for k in ctx.progress(order, "views"):
             t0 = time.perf_counter()
             move_joints(robot, reach.q[k], speed_scale=sec.speed_scale)
@@ -121,8 +122,6 @@ def run(ctx) -> dict:
                 pts_l.append(cl)
                 pts_r.append(cr)
                 flanges.append(state.O_T_EE.copy())
-    finally:
-        backend.place_calibration_target(False)
 
     n_used = len(pts_l)
     if n_used < sec.min_views:
