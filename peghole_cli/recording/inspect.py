@@ -38,12 +38,30 @@ def describe(path: str | Path) -> str:
         if meta:
             lines.append(f"verb: {meta.get('verb')}  git: {meta.get('git_revision', '')[:12]}  "
                          f"peghole {meta.get('version.peghole')}")
+            lines += _platform_lines(meta)
     lines.append("topics:")
     lines += [f"  {t:<28} {n}" for t, n in sorted(counts.items())]
     if stages:
         lines.append("stage events:")
         lines += stages
     return "\n".join(lines)
+
+
+def _platform_lines(meta: dict[str, str]) -> list[str]:
+    from peghole_cli.recording import platform
+
+    rec = {k[len("platform."):]: v for k, v in meta.items() if k.startswith("platform.")}
+    if not rec:
+        return ["platform: not recorded (made before platform fingerprints): a replay compares "
+                "within tolerance"]
+    here = platform.fingerprint()
+    same = rec.get("fingerprint") == here
+    lines = [f"platform: fingerprint {rec.get('fingerprint')} "
+             f"({'this machine: a replay here is bit-exact' if same else f'this machine is {here}: a replay here compares within tolerance'})"]
+    lines += [f"  {k:<32} {v}" for k, v in rec.items() if k != "fingerprint"]
+    if not same:
+        lines += [f"  differs here: {d}" for d in platform.differences(rec)]
+    return lines
 
 
 def summary_json(path: str | Path) -> str:

@@ -25,6 +25,8 @@ from peghole_cli.recording.schemas import topic as topic_of
 
 PROFILE = "peghole"
 LIBRARY = "peghole-recorder/1"
+METADATA_TOPIC = "/peghole/metadata"
+"""The run's metadata again as a message: inside a chunk, so covered by its CRC."""
 
 
 class RecordingWriter:
@@ -177,6 +179,30 @@ def read_metadata(path: str | Path) -> dict[str, dict[str, str]]:
         return {m.name: dict(m.metadata) for m in reader.iter_metadata()}
     except Exception as exc:  # noqa: BLE001
         raise _broken(path, exc) from None
+
+
+def read_verified_metadata(path: str | Path) -> dict[str, str]:
+    """The ``peghole`` metadata, checked against its CRC-protected copy on `METADATA_TOPIC`.
+
+    MCAP metadata records have no CRC, so a flipped byte there would go unnoticed; the copy in
+    a chunk is validated by the chunk's CRC. Recordings made before the copy existed return the
+    record as it is, with ``"integrity": "unchecked"``.
+    """
+    meta = read_metadata(path).get("peghole")
+    if not meta:
+        raise RecordingError(f"{path}: no peghole metadata (config) in this recording")
+    copy = None
+    for m in iter_messages(path, topics=[METADATA_TOPIC]):
+        copy = m.json()
+        break
+    if copy is None:
+        return {**meta, "integrity": "unchecked (recorded before metadata copies)"}
+    copy = {k: str(v) for k, v in copy.items()}
+    if copy != meta:
+        bad = sorted(k for k in set(copy) | set(meta) if copy.get(k) != meta.get(k))
+        raise RecordingError(f"{path}: the metadata record was altered after recording "
+                             f"(differs from its CRC-checked copy in: {', '.join(bad[:5])})")
+    return {**meta, "integrity": "verified"}
 
 
 def replace_atomically(tmp: Path, final: Path) -> None:

@@ -19,6 +19,7 @@ The model contract (any model that honours it can be dropped in, DESIGN §5 "det
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -248,13 +249,32 @@ class Detection:
         }
 
 
+ORT_OPTIMIZATION_ENV = "PEGHOLE_ORT_OPTIMIZATION"
+"""all (default) | extended | basic | disable: ONNX Runtime's graph optimization level. Other
+levels fuse other kernels and so round differently: the one switch ONNX Runtime offers to run the
+network on other kernels, as another CPU would (its instruction set is chosen by cpuid)."""
+
+
+def ort_optimization_level():
+    import onnxruntime as ort
+
+    levels = {"all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+              "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+              "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+              "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL}
+    name = os.environ.get(ORT_OPTIMIZATION_ENV, "all")
+    if name not in levels:
+        raise InputError(f"{ORT_OPTIMIZATION_ENV}={name!r}: expected one of {', '.join(levels)}")
+    return levels[name]
+
+
 def load_session(path: Path, threads: int = 2):
     import onnxruntime as ort
 
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
-    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.graph_optimization_level = ort_optimization_level()
     so.log_severity_level = 3
     try:
         return ort.InferenceSession(str(path), sess_options=so, providers=["CPUExecutionProvider"])
