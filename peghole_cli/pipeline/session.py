@@ -15,7 +15,10 @@ from peghole_cli.config import Config, dump_config
 from peghole_cli.errors import UserError
 from peghole_cli.pipeline.runner import Runner, RunResult
 from peghole_cli.recording import codec
-from peghole_cli.recording.mcap_io import RecordingWriter
+from peghole_cli.recording.compare import digest_dir
+from peghole_cli.recording.mcap_io import METADATA_TOPIC, RecordingWriter
+from peghole_cli.recording.platform import describe as platform_facts
+from peghole_cli.recording.platform import fingerprint as platform_fingerprint
 
 RECORDING = "recording.mcap"
 _VERSIONED = ("numpy", "scipy", "mujoco", "pin", "pybullet", "opencv-python-headless",
@@ -109,13 +112,19 @@ def execute(inv: Invocation, backend_factory=None, on_event=None) -> RunResult:
             _to_history(inv.run_dir, partial)
         writer = RecordingWriter(partial,
                                  chunk_size=inv.config.recording.chunk_size_bytes)
-        writer.metadata("peghole", {
+        meta = {
             "config": dump_config(inv.config),
             "verb": inv.verb,
             "targets": ",".join(inv.targets),
             "git_revision": git_revision(),
             **{f"version.{k}": v for k, v in library_versions().items()},
-        })
+            **{f"platform.{k}": v for k, v in platform_facts().items()},
+            "platform.fingerprint": platform_fingerprint(),
+        }
+        writer.metadata("peghole", meta)
+        # MCAP metadata records carry no CRC; the same dict inside a (CRC-checked) chunk lets a
+        # reader prove that what it replays is what was recorded.
+        writer.write(METADATA_TOPIC, meta, 0)
     clock: dict = {}
     viewer = None
     if inv.live:
@@ -145,6 +154,11 @@ def execute(inv: Invocation, backend_factory=None, on_event=None) -> RunResult:
         if writer is not None:
             # Metrics stay out of the recording: some are wall-clock timings, and a recording
             # must be byte-identical for the same seed. They are in the manifests.
+            if event["event"] == "end" and event.get("outputs"):
+                # Numeric digests of the outputs: what a replay on another platform compares
+                # within tolerance where the file hashes differ in their last bits.
+                event = {**event, "digest": digest_dir(inv.run_dir / event["stage"],
+                                                       sorted(event["outputs"]))}
             recorded = {k: v for k, v in event.items() if k != "metrics"}
             writer.write("/pipeline/stage", codec.to_jsonable(recorded), now())
         if on_event is not None:
