@@ -21,10 +21,9 @@ backend:
   # still abort (a 25 ms stall does), as on the robot.
   emulator_grace_ms: 3.0
 recording:
-  # The recorder encodes a block of 1000 periods inside the 1 kHz callback (measured 45 ms, plus
-  # 20-30 ms when an MCAP chunk is compressed): on a robot that is 45+ lost packets in a row and
-  # a communication_constraints_violation reflex once a second. Off until it writes off the loop.
-  enabled: false
+  # On: the recorder encodes a motion's 1 kHz periods after the motion, never inside the
+  # callback (a block took 45-75 ms there, a communication_constraints_violation on a robot).
+  enabled: true
 scene:
   seed: 7
 camera:

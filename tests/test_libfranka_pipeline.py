@@ -44,24 +44,16 @@ def test_calibrate_to_insert_through_libfranka_0_9_2_against_the_emulator(tmp_pa
     assert insert.get("success") is True, insert
     assert insert["insertion_depth_mm"] > 25.0 and not insert["reflex"]
     assert summary["stages"]["calibrate"]["n_views_used"] >= 6
-
-
-@pytest.mark.slow
-def test_a_recorded_scan_says_which_libfranka_and_protocol_drove_the_robot(tmp_path):
-    """Calibrate and scan with the recording on (their motions are about the recorder's
-    1000-period block or shorter: at most one block is encoded inside the 1 kHz loop, which the
-    emulator's grace absorbs; the approach and insertion, 3000+ periods, would not pass): the
-    recording's ground truth of the emulated cell carries what the client connected with."""
+    # ... and the run's own recording says so (the 1 kHz periods are encoded after each motion,
+    # off the real-time loop)
     from peghole_cli.recording.mcap_io import iter_messages
 
-    run_dir = tmp_path / "run"
-    r = peghole("scan", "-c", CONFIG, "--run-dir", str(run_dir), "--set", "recording.enabled=true")
-    assert r.returncode == 0, r.stderr[-3000:]
     gts = [m.json() for m in iter_messages(run_dir / "recording.mcap", ["/ground_truth"])]
-    assert gts
-    conn = gts[0]["extras"]["fci_connection"]
+    conn = gts[-1]["extras"]["fci_connection"]
     assert conn["libfranka"] == "0.9.2" and conn["protocol_version"] == 5
     assert conn["panda_python"] == "1.1.1" and conn["emulator"]["client_protocol_version"] == 5
+    periods = sum(1 for _ in iter_messages(run_dir / "recording.mcap", ["/robot/control"]))
+    assert periods > 10
 
 
 FAULTS = {

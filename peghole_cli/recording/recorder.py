@@ -61,11 +61,17 @@ class RecordingRobot:
         self._state(s, "read_once")
         return s
 
-    def _flush(self, block: list) -> None:
-        if block:
+    def _flush(self, periods: list) -> None:
+        """Write the motion's periods as blocks of `codec.BLOCK_PERIODS`.
+
+        Only after the motion: encoding and compressing a block inside the 1 kHz callback took
+        45-75 ms, which a real robot (libfranka) aborts as a communication violation.
+        """
+        for i in range(0, len(periods), codec.BLOCK_PERIODS):
+            block = periods[i: i + codec.BLOCK_PERIODS]
             t0 = int(block[0][0].time_ns)
             self._w.write_raw("/robot/control", codec.encode_control_block(block), t0)
-            block.clear()
+        periods.clear()
 
     def _motion_end(self, samples: list, last: list, callback) -> None:
         if last and (not samples or samples[-1][0] != last[0][0]):
@@ -89,8 +95,6 @@ class RecordingRobot:
             last[:] = [(k, state, cmd)]
             if k % SAMPLE_EVERY == 0:
                 samples.append(last[0])
-            if len(block) >= codec.BLOCK_PERIODS:
-                self._flush(block)
             return cmd
 
         self._event("motion_start")
