@@ -182,3 +182,12 @@ def test_same_seed_twice_gives_byte_identical_recordings(tmp_path):
     a = (tmp_path / "run1" / "recording.mcap").read_bytes()
     b = (tmp_path / "run2" / "recording.mcap").read_bytes()
     assert len(a) > 100_000 and a == b
+
+
+def test_replay_writes_only_into_its_own_run_folders(tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("a user's file")
+    r = peghole("replay", str(SMALL), "--run-dir", str(mine))
+    assert r.returncode == 2 and "not a peghole run folder" in r.stderr
+    assert sorted(p.name for p in mine.iterdir()) == ["notes.txt"]

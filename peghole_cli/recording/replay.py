@@ -158,6 +158,11 @@ def replay(path: str | Path, run_dir: Path | None = None, atol: float = 0.0,
             "so their robot and camera traffic is not in it; record with `--force` to replay them")
     cfg.backend = ReplayBackendConfig(recording=str(path), atol=atol)
     run_dir = run_dir or Path("runs") / f"replay-{path.stem}"
+    from peghole_cli.pipeline.preflight import check_run_dir, claim_run_dir
+
+    # The replay writes a run folder like any run: only a new, empty or peghole's own one.
+    check_run_dir(run_dir, tuple(s.name for s in STAGES))
+    claim_run_dir(run_dir)
     holder: dict = {}
     notes: list[str] = []
 
