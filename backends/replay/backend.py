@@ -20,6 +20,7 @@ from peghole_cli.interfaces import (
     BackendBase,
     ControlException,
     GroundTruth,
+    JointVelocities,
     RobotState,
     StereoCalibration,
     StereoFrame,
@@ -38,7 +39,7 @@ class _Period:
     """One recorded control period, unpacked from a /robot/control block."""
 
     state: RobotState
-    command: object  # JointVelocities, or None where the recorded controller raised
+    command: JointVelocities | None  # None where the recorded controller raised
     topic: str = "/robot/period"
 
     @property

@@ -224,7 +224,7 @@ def _image_digest(path: Path) -> dict:
     px = img[:gh * bh, :gw * bw].reshape(gh, bh, gw, bw, -1).astype(np.int64)
     blocks = px.sum(axis=(1, 3)) / float(bh * bw)
     block_px = bh * bw
-    full = float(np.iinfo(img.dtype).max) if img.dtype.kind in "ui" else 1.0
+    full = float(np.iinfo(img.dtype.type).max) if img.dtype.kind in "ui" else 1.0  # type: ignore[type-var]
     return {"image": {"kind": "image", "shape": list(img.shape), "dtype": img.dtype.str,
                       "sha256": hashlib.sha256(img.tobytes()).hexdigest(),
                       "blocks": blocks.ravel().tolist(),

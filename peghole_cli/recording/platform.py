@@ -28,7 +28,7 @@ _ISA_FLAGS = ("sse4_1", "sse4_2", "avx", "avx2", "fma", "f16c", "avx512f", "avx5
 
 
 def _cpu_model_and_flags() -> tuple[str, list[str]]:
-    model, flags = platform.processor() or platform.machine(), set()
+    model, flags = platform.processor() or platform.machine(), set[str]()
     try:
         with open("/proc/cpuinfo", encoding="ascii", errors="replace") as fh:
             for line in fh:
@@ -91,7 +91,7 @@ def _numba_target() -> str:
         import numba
         from llvmlite import binding
 
-        return numba.config.CPU_NAME or binding.get_host_cpu_name()
+        return getattr(numba.config, "CPU_NAME", None) or binding.get_host_cpu_name()
     except Exception:  # noqa: BLE001
         return "absent"
 

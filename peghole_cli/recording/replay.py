@@ -106,7 +106,9 @@ def _first_divergence(exc: BaseException) -> BaseException:
     """The earliest `ReplayDivergence` in an exception's context chain, else the exception."""
     from backends.replay.backend import ReplayDivergence
 
-    found, seen, e = None, set(), exc
+    found: BaseException | None = None
+    seen: set[int] = set()
+    e: BaseException | None = exc
     while e is not None and id(e) not in seen:
         seen.add(id(e))
         if isinstance(e, ReplayDivergence):
