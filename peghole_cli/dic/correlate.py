@@ -391,7 +391,7 @@ def correlate(
         else:
             epi_on, lines, eK, edist, etol = _epipolar_args(epipolar, n)
             tbad_on = tgt.bad is not None
-            tbad = _integral(tgt.bad) if tbad_on else np.zeros((1, 1), np.int64)
+            tbad = _integral(tgt.bad) if tgt.bad is not None else np.zeros((1, 1), np.int64)
             nbr_start, nbr_idx = _neighbours(pts, float(2 * M))
             prio = None
             if seed_priority is not None:

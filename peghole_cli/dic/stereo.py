@@ -223,12 +223,14 @@ def feature_matches(left, right, *, mask=None, detector: str = "orb", n_features
     descriptor match with Lowe's ratio test (0.8)."""
     L8, R8 = _to_u8(left), _to_u8(right)
     if detector == "sift":
-        det = cv2.SIFT_create(nfeatures=n_features)
+        det = cv2.SIFT_create(nfeatures=n_features)  # type: ignore[attr-defined]
         norm = cv2.NORM_L2
     elif detector == "orb":
         # small patches and a fine pyramid: speckle is a texture of a few pixels
-        det = cv2.ORB_create(nfeatures=n_features, scaleFactor=1.3, nlevels=6, edgeThreshold=15,
-                             patchSize=15, fastThreshold=10)  # fmt: skip
+        det = cv2.ORB_create(  # type: ignore[attr-defined]
+            nfeatures=n_features, scaleFactor=1.3, nlevels=6, edgeThreshold=15, patchSize=15,
+            fastThreshold=10,
+        )
         norm = cv2.NORM_HAMMING
     else:
         raise ValueError(f"detector must be 'orb' or 'sift', got {detector!r}")
@@ -555,7 +557,7 @@ def reconstruct_pair(
     x0, y0 = pts[:, 0].min(), pts[:, 1].min()
     grid_ij = np.column_stack([np.rint((pts[:, 1] - y0) / step), np.rint((pts[:, 0] - x0) / step)])
     stats.update(time_guess_s=t_guess, time_total_s=time.perf_counter() - t0,
-                 reasons=res.reason_counts(), seeds=int(np.sum(res.valid & (res.grown_from < 0))))  # fmt: skip
+                 reasons=res.reason_counts(), seeds=int(np.sum(res.valid & (np.asarray(res.grown_from) < 0))))  # fmt: skip
     return PointCloud(
         xyz, grid_ij.astype(np.int64), pts, res.points, res.zncc, valid, step, res.reason, stats
     )
