@@ -72,8 +72,13 @@ def test_target_selection(located):
     cfg = Config(localize={"target_hole": 0})
     RS.run_stage("localize", run.root, cfg)
     assert json.loads((run.root / "localize" / "holes.json").read_text())["target"] == 0
+    # A hole the workpiece does not have is refused with the config, before any stage runs; one
+    # it has but the scan did not find, by the stage.
+    with pytest.raises(ValueError, match="does not exist"):
+        Config(localize={"target_hole": 5})
+    wider = Config(scene={"workpiece": {"n_holes": 6}}, localize={"target_hole": 5})
     with pytest.raises(UserError, match="only holes"):
-        RS.run_stage("localize", run.root, Config(localize={"target_hole": 5}))
+        RS.run_stage("localize", run.root, wider)
     with pytest.raises(UserError, match="no hole"):
         L.select_target([], "best")
 
