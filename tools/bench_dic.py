@@ -13,6 +13,8 @@ JSON (default .bench/dic.json):
   D435-like rig, and of a converging rig (25 degrees between the axes), judged against the
   exact matches (valid fraction of the points whose match is in the right image, false
   matches > 1 px),
+- pyvale's stereo (``calculate_3d``, its default multi-window reliability-guided engine) on the
+  same full-frame parallel-rig pair, and the ratio (a parallel rig: no Euler-angle convention),
 - 3-D RMS error on a rendered plane and cylinder at 300 mm with the D435-like rig,
 - merge error over 4 synthetic views.
 
@@ -70,6 +72,59 @@ dic.calculate_2d(str(d / "ref.bmp"), [d / "def.bmp"], roi, [w // 2, h // 2], sub
                  max_displacement=8, output_basepath=str(out), print_level=0)
 print("PYVALE_JSON" + json.dumps({"seconds": time.perf_counter() - t}))
 """
+
+
+PYVALE_STEREO_RUNNER = r"""
+import sys, time, json, pathlib
+import numpy as np, cv2
+import pyvale.dic as dic
+from pyvale.calib.calibdataclass import Calib, CamIntrinsics
+d = pathlib.Path(sys.argv[1]); threads = int(sys.argv[2]); f = float(sys.argv[3])
+base_mm = float(sys.argv[4]); disp = int(sys.argv[5])
+L = cv2.imread(str(d / "L.bmp"), cv2.IMREAD_GRAYSCALE); R = cv2.imread(str(d / "R.bmp"), cv2.IMREAD_GRAYSCALE)
+h, w = L.shape
+cam = CamIntrinsics(fx=f, fy=f, fs=0.0, cx=(w - 1) / 2, cy=(h - 1) / 2, distortion=np.zeros(5))
+# a parallel rig: no rotation, so no Euler-angle convention to get wrong; camera 1 at +x
+cal = Calib(cam0=cam, cam1=cam, translation=np.array([base_mm, 0.0, 0.0]), rotation=np.zeros(3))
+roi = np.zeros((h, w), bool); roi[10:h - 10, 10:w - 10] = True
+out = d / "out3d"; out.mkdir(exist_ok=True)
+t = time.perf_counter()
+dic.calculate_3d([L, R], [L, R], roi, cal, [w // 2, h // 2], subset_size=21, subset_step=5,
+                 num_threads=threads, epi_search_distance=disp, max_displacement=disp,
+                 output_basepath=str(out), print_level=0)
+print("PYVALE_JSON" + json.dumps({"seconds": time.perf_counter() - t}))
+"""
+
+
+def bench_pyvale_stereo(left, right, rig, threads, truth_fn):
+    """pyvale's stereo (calculate_3d, its default multi-window reliability-guided engine) on
+    the full-frame pair of the parallel rig; valid = its stereo_converged flag."""
+    py, how = ensure_pyvale()
+    if py is None:
+        return {"available": False, "why": how}
+    f = float(rig.left.fx)
+    base_mm = float(np.linalg.norm(rig.right_from_left.t_to_from_m) * 1e3)
+    with tempfile.TemporaryDirectory(prefix="pyvale3d_") as d:
+        d = Path(d)
+        cv2.imwrite(str(d / "L.bmp"), left)
+        cv2.imwrite(str(d / "R.bmp"), right)
+        (d / "run.py").write_text(PYVALE_STEREO_RUNNER)
+        p = subprocess.run([str(py), str(d / "run.py"), str(d), str(threads), str(f), str(base_mm),
+                            "200"], capture_output=True, text=True, timeout=1800)  # fmt: skip
+        if p.returncode != 0:
+            tail = (p.stderr or p.stdout).strip().splitlines()[-3:]
+            return {"available": False, "why": "pyvale stereo failed: " + " | ".join(tail)}
+        line = [x for x in p.stdout.splitlines() if x.startswith("PYVALE_JSON")][-1]
+        secs = json.loads(line[len("PYVALE_JSON") :])["seconds"]
+        t = np.genfromtxt(next((d / "out3d").glob("*.csv")), delimiter=",", names=True)
+    conv = t["stereo_converged"] == 1
+    uvl = np.column_stack([t["subset_x"], t["subset_y"]])
+    uvr = uvl + np.column_stack([t["stereo_disp_u_px"], t["stereo_disp_v_px"]])
+    err = np.linalg.norm(uvr - truth_fn(uvl), axis=1)
+    return {"available": True, "points": int(len(t)), "seconds": secs,
+            "points_per_s": len(t) / secs, "valid_fraction": float(conv.mean()),
+            "median_error_px": float(np.nanmedian(err[conv])),
+            "false_match_fraction": float(np.mean(~(err[conv] <= 1.0)))}  # fmt: skip
 
 
 def speckle_pattern(seed=1):
@@ -248,7 +303,9 @@ def _render(surface, rig, T, pat, seed):
     return left, right, mask
 
 
-def bench_stereo(threads):
+def bench_stereo(threads, pyvale=False):
+    from tests import dic_synth as S
+
     rig = synth.d435_like_rig()
     pat = _surface_pattern()
     R = _rot_y(15)
@@ -265,6 +322,13 @@ def bench_stereo(threads):
             "points_per_s_median": len(pc) / tm, "valid_fraction": float(pc.valid.mean()),
             "rms_mm": float(np.sqrt(np.mean(d**2)) * 1e3),
         }  # fmt: skip
+        e = np.linalg.norm(pc.uv_right - S.true_right(big, rig, np.eye(4), pc.uv_left), axis=1)
+        out[f"fullframe_{shape}"].update(median_error_px=float(np.median(e[pc.valid])),
+                                         false_match_fraction=float(np.mean(~(e[pc.valid] <= 1))),
+                                         guess=pc.stats["guess"])  # fmt: skip
+    if pyvale:
+        out["pyvale_stereo"] = bench_pyvale_stereo(
+            left, right, rig, threads, lambda uv: S.true_right(big, rig, np.eye(4), uv))
     # the workpiece-sized patches (250 x 160 mm) of the accuracy targets, at 300 mm
     R20 = _rot_y(20)
     scenes = {
@@ -381,7 +445,18 @@ def main(argv=None):
               f"({r['bias'][0]:+.4f}, {r['bias'][1]:+.4f}) std ({r['std'][0]:.4f}, "
               f"{r['std'][1]:.4f}) valid {100 * r['valid_fraction']:.2f} %")  # fmt: skip
 
-    res["stereo"] = bench_stereo(args.threads)
+    res["stereo"] = bench_stereo(args.threads, pyvale=not args.no_pyvale)
+    ps = res["stereo"].pop("pyvale_stereo", {"available": False, "why": "--no-pyvale"})
+    res["pyvale_stereo"] = ps
+    if ps["available"]:
+        ours = res["stereo"]["fullframe_affine"]
+        res["ratio_vs_pyvale_stereo"] = ours["points_per_s"] / ps["points_per_s"]
+        print(f"pyvale stereo (calculate_3d, same full-frame pair, {args.threads} threads): "
+              f"{ps['points_per_s']:,.0f} points/s, valid {100 * ps['valid_fraction']:.2f} %, "
+              f"median error {ps['median_error_px']:.4f} px -> peghole affine / pyvale = "
+              f"{res['ratio_vs_pyvale_stereo']:.1f}x")  # fmt: skip
+    else:
+        print(f"pyvale stereo: NOT RUN -- {ps['why']}")
     for k, v in res["stereo"].items():
         extra = (f", {v['points_per_s']:,.0f} points/s end to end (guess included), valid "
                  f"{100 * v['valid_fraction']:.2f} %" if "points_per_s" in v else "")
@@ -395,7 +470,6 @@ def main(argv=None):
           f" px, valid {100 * cv['valid_fraction_of_matchable']:.2f} % of the matchable points, "
           f"false {100 * cv['false_match_fraction']:.3f} %, median error "
           f"{cv['median_error_px']:.4f} px, RMS {cv['rms_mm']:.4f} mm")  # fmt: skip
-    print("pyvale stereo: not run (the bench compares pyvale's 2-D engine only)")
 
     res["merge"] = bench_merge(args.threads)
     m = res["merge"]
