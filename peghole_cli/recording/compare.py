@@ -309,7 +309,8 @@ def _compare_floats(rec: dict, now: dict, rtol: float, where: str, tol: Toleranc
 
 # Fit residuals and uncertainties (a hand-eye consistency error, an RMS, a sigma) are small
 # differences of large numbers: their rounding is relative to what they are the residual of.
-_RESIDUAL_WORDS = ("error", "residual", "rms", "std", "sigma", "uncertainty", "_err", "cond")
+_RESIDUAL_WORDS = ("error", "residual", "rms", "std", "sigma", "uncertainty", "disagree", "_err",
+                   "cond")
 # A small quantity beside large ones in the same file (distortion coefficients beside focal
 # lengths, a fit's correction beside positions) is as well determined as its file's numbers, not
 # relative to itself: the scale of each comparison is at least this share of the file's.
