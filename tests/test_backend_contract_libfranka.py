@@ -24,8 +24,11 @@ from peghole_cli.interfaces import (  # noqa: E402
 )
 from tests.backend_contract import BackendContract, contract_config, run_for  # noqa: E402
 
+# A test machine is no real-time PC (CI shares its cores): a period may wait up to 3 ms for a
+# late answer, as in configs/panda-emulated.yaml; 20 periods lost in a row still abort.
 EMULATED = {"kind": "libfranka_stub", "driver": "fci_emulator", "camera": "emulated",
-            "robot_ip": "auto", "realtime": "ignore", "auto_recover": True}
+            "robot_ip": "auto", "realtime": "ignore", "auto_recover": True,
+            "emulator_grace_ms": 3.0}
 
 
 def emulated_config(seed: int = 0, **backend):
