@@ -36,8 +36,9 @@ BUILTIN: dict[str, BackendEntry] = {
         BackendEntry("pybullet", "backends.pybullet.backend:PybulletBackend", "pybullet",
                      ("pybullet", "pinocchio"), "pybullet simulation"),
         BackendEntry("libfranka_stub", "backends.libfranka_stub.backend:LibfrankaStubBackend",
-                     "franka", ("pinocchio",),
-                     "real Panda + D435 via libfranka/librealsense (driver: emulated FCI by default; hardware drivers not verified)"),
+                     "panda", ("pinocchio",),
+                     "real Panda (libfranka 0.9.2 via panda-python) + D435 (librealsense), or the "
+                     "FCI emulator; not verified on a physical robot"),
         BackendEntry("replay", "backends.replay.backend:ReplayBackend", None, ("mcap",),
                      "serves a recording and checks every command against it"),
     )

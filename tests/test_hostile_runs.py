@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from peghole_cli.config import load_config
-from peghole_cli.errors import BackendUnavailable
+from peghole_cli.errors import BackendUnavailable, UserError
 from peghole_cli.pipeline import preflight
 from peghole_cli.pipeline.context import Progress
 from peghole_cli.pipeline.graph import STAGES, StageSpec
@@ -284,3 +284,29 @@ def test_mujoco_writes_no_log_into_the_working_directory(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     assert "QPOS" in r.stdout + r.stderr  # the warning is still printed
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
+
+
+def test_two_invocations_cannot_share_a_run_folder(tmp_path):
+    """The second peghole in a run folder is refused (exit 2, one line) while the first holds
+    it; the lock goes with the first process, however it ends."""
+    import fcntl
+
+    from peghole_cli.pipeline.preflight import MARKER, claim_run_dir
+    from peghole_cli.pipeline.session import _lock_run_dir
+
+    run = tmp_path / "run"
+    claim_run_dir(run)
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import fcntl, sys, time; f = open(sys.argv[1], 'a'); "
+        "fcntl.flock(f, fcntl.LOCK_EX); print('held', flush=True); time.sleep(60)"),
+        str(run / MARKER)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(UserError, match="another peghole is running in this folder"):
+            _lock_run_dir(run)
+    finally:
+        holder.kill()
+        holder.wait()
+    lock = _lock_run_dir(run)  # free again once the holder is gone
+    fcntl.flock(lock, fcntl.LOCK_UN)
+    lock.close()

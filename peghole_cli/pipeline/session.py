@@ -22,7 +22,8 @@ from peghole_cli.recording.platform import fingerprint as platform_fingerprint
 
 RECORDING = "recording.mcap"
 _VERSIONED = ("numpy", "scipy", "mujoco", "pin", "pybullet", "opencv-python-headless",
-              "onnxruntime", "mcap", "numba", "pydantic")
+              "onnxruntime", "mcap", "numba", "pydantic", "panda-python", "pyrealsense2",
+              "foxglove-sdk", "ray")
 
 
 @dataclass
@@ -101,10 +102,37 @@ def _finish_recording(run_dir: Path, partial: Path, ran_any: bool) -> None:
 
 def execute(inv: Invocation, backend_factory=None, on_event=None) -> RunResult:
     """Run the invocation's stages; the recording is finalised even when a stage fails."""
+    from peghole_cli.pipeline.preflight import claim_run_dir
+
+    claim_run_dir(inv.run_dir)
+    lock = _lock_run_dir(inv.run_dir)
+    try:
+        return _execute(inv, backend_factory, on_event)
+    finally:
+        lock.close()  # releases the lock (the kernel releases it too if the process dies)
+
+
+def _lock_run_dir(run_dir: Path):
+    """An exclusive lock on the run folder's marker for this invocation: two peghole processes
+    in one run folder would interleave their stages' temporary folders and recordings."""
+    import fcntl
+
+    from peghole_cli.pipeline.preflight import MARKER
+
+    fh = open(run_dir / MARKER, "a")  # noqa: SIM115 - held for the invocation's length
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise UserError(f"--run-dir {run_dir}: another peghole is running in this folder; wait "
+                        "for it, or give another --run-dir") from None
+    return fh
+
+
+def _execute(inv: Invocation, backend_factory, on_event) -> RunResult:
     from backends import create_backend
     from peghole_cli.recording.recorder import RecordingBackend
 
-    inv.run_dir.mkdir(parents=True, exist_ok=True)
     (inv.run_dir / "config.yaml").write_text(dump_config(inv.config))
     factory = backend_factory or create_backend
     writer: RecordingWriter | None = None
