@@ -221,7 +221,7 @@ def test_compiled_approach_period_equals_the_clik_functions(model):
     """`ApproachController` against eq. (6)-(8) + the finger task written with `clik`, on a
     kinematic simulation that turns the peg by 30 deg and moves it 10 cm, period by period."""
     from peghole_cli.control.approach import ApproachController
-    from peghole_cli.control.limits import panda_limits
+    from peghole_cli.limits import panda_limits
 
     q = np.array(CFG.robot.q_home_rad)
     T0 = model.fk(q, T_FP)

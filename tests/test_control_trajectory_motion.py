@@ -8,7 +8,6 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from peghole_cli.config import Config
-from peghole_cli.control.limits import panda_limits
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.modelsim import ModelRobot
 from peghole_cli.control.motion import (
@@ -19,6 +18,7 @@ from peghole_cli.control.motion import (
     move_joints,
 )
 from peghole_cli.control.trajectory import Quintic, quintic_min_duration
+from peghole_cli.limits import panda_limits
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from peghole_cli.control.limits import JointLimitChecker, RateLimiter, panda_limits
+from peghole_cli.control.limits import RateLimiter
 from peghole_cli.interfaces import ControlException
+from peghole_cli.limits import JointLimitChecker, panda_limits
 
 LIM = panda_limits()
 

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from peghole_cli.control.limits import JointLimitChecker
 from peghole_cli.interfaces import (
     BackendBase,
     CameraIntrinsics,
@@ -14,6 +13,7 @@ from peghole_cli.interfaces import (
     StereoCalibration,
     StereoFrame,
 )
+from peghole_cli.limits import JointLimitChecker
 from peghole_cli.recording import codec
 from peghole_cli.recording.mcap_io import RecordingWriter, iter_messages
 from peghole_cli.recording.recorder import RecordingBackend

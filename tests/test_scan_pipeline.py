@@ -16,8 +16,8 @@ import pytest
 pytest.importorskip("backends.mujoco.backend")  # sets MUJOCO_GL before mujoco loads
 
 from peghole_cli.config import Config  # noqa: E402
-from peghole_cli.control.limits import JointLimitChecker  # noqa: E402
 from peghole_cli.interfaces import ControlException  # noqa: E402
+from peghole_cli.limits import JointLimitChecker  # noqa: E402
 from peghole_cli.recording import codec  # noqa: E402
 from peghole_cli.recording.mcap_io import iter_messages  # noqa: E402
 from peghole_cli.scene.tool import nominal_T_flange_camera  # noqa: E402

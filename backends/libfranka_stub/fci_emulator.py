@@ -98,7 +98,7 @@ class FciEmulator:
                  command_port: int = P.COMMAND_PORT, state_port: int = P.STATE_PORT):
         from backends.mujoco.backend import MujocoBackend
         from peghole_cli.config import Config
-        from peghole_cli.control.limits import panda_limits
+        from peghole_cli.limits import panda_limits
 
         data = config.model_dump(mode="json")
         data["backend"] = {"kind": "mujoco"}

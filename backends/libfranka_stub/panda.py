@@ -119,7 +119,7 @@ class PandaRobot:
     """`interfaces.Robot` over ``panda_py.libfranka.Robot`` (libfranka 0.9.2)."""
 
     def __init__(self, address: str, bc, limits=None, prompt=None):
-        from peghole_cli.control.limits import panda_limits
+        from peghole_cli.limits import panda_limits
 
         self.lf = lf = import_libfranka()
         self.bc = bc

@@ -26,12 +26,12 @@ import numpy as np
 
 from backends.simloop import SimulatedPandaLoop
 from peghole_cli.config import Config
-from peghole_cli.control.limits import JointLimitChecker
 from peghole_cli.interfaces import (
     CONTROL_PERIOD_NS,
     CONTROL_PERIOD_S,
     RobotState,
 )
+from peghole_cli.limits import JointLimitChecker
 from peghole_cli.scene.robot_description import FLANGE_LINK, PandaDynamics
 
 from . import kernels

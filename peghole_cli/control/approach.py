@@ -18,9 +18,9 @@ from peghole_cli.control import _period as P
 from peghole_cli.control.chain import SerialChain
 from peghole_cli.control.clik import ALIGN_DAMPING, POSITION_DAMPING, POSITION_THRESHOLD
 from peghole_cli.control.fastlimit import FastRateLimiter as RateLimiter
-from peghole_cli.control.limits import panda_limits
 from peghole_cli.control.model import PandaModel
 from peghole_cli.interfaces import JointVelocities, RobotState
+from peghole_cli.limits import panda_limits
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,6 @@ from collections.abc import Callable
 import numpy as np
 import pinocchio as pin
 
-from peghole_cli.control.limits import JointLimitChecker
 from peghole_cli.control.model import PandaModel
 from peghole_cli.interfaces import (
     CONTROL_PERIOD_NS,
@@ -24,6 +23,7 @@ from peghole_cli.interfaces import (
     RobotMode,
     RobotState,
 )
+from peghole_cli.limits import JointLimitChecker
 
 
 class ModelRobot:

@@ -20,10 +20,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from peghole_cli.control.limits import JointLimits, RateLimiter, panda_limits
+from peghole_cli.control.limits import RateLimiter
 from peghole_cli.control.realtime import no_gc_pauses
 from peghole_cli.control.trajectory import Quintic, quintic_min_duration
 from peghole_cli.interfaces import JointVelocities, Robot, RobotState
+from peghole_cli.limits import JointLimits, panda_limits
 
 
 class MotionError(RuntimeError):

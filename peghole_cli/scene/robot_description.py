@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from peghole_cli.config import Perturbation, RobotConfig
-from peghole_cli.control.limits import reference_data
+from peghole_cli.limits import reference_data
 
 ARM_LINKS = tuple(f"panda_link{i}" for i in range(1, 8))
 FLANGE_LINK = "panda_link8"
