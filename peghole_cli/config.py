@@ -750,10 +750,8 @@ class LocalizeConfig(Section):
         0.5, ge=0.0, le=1.0,
         description=(
             "Weight of the multi-view rim fit in the hole centre, against the centroid rays' (1: "
-            "the rim fit alone, 0: the rays alone). 0.5: the two have errors of the same size "
-            "(0.045 / 0.050 mm mean over 160 simulated holes) and uncorrelated (correlation "
-            "-0.05), so their mean is the minimum-variance combination: 0.035 mm mean, max 0.12 "
-            "mm, where the rim fit alone gave 0.045 / 0.16."
+            "the rim fit alone, 0: the rays alone). 0.5: the two have errors of the same size and "
+            "uncorrelated, so their mean is the minimum-variance combination."
         ),
     )
     rim_fusion_gate_m: float = Field(
@@ -761,8 +759,8 @@ class LocalizeConfig(Section):
         description=(
             "Where the rim fit and the centroid rays disagree by more than this, the rays are "
             "taken to be off (a speckle cluster biasing a centroid by a pixel is ~0.5 mm at 300 "
-            "mm) and the rim fit is used alone [m]; their normal disagreement is 0.05 mm median, "
-            "0.19 mm at the 95th percentile."
+            "mm) and the rim fit is used alone [m]; this is above their normal disagreement "
+            "(0.19 mm at the 95th percentile in simulation)."
         ),
     )
     max_epipolar_px: float = Field(
@@ -861,12 +859,10 @@ class InsertConfig(Section):
     K_o: _KObserver7 = Field(
         (100, 100, 100, 100, 150, 150, 150),
         description=(
-            "Observer gains K_o of eq. (10) (diagonal) [1/s]. Beyond Table I (10, 10, 10, 10, 15, "
-            "15, 15), which stays selectable: its 1/K_o = 0.1 s lag is slow next to a stiff steel "
-            "rim (force builds at ~1-2 kN/s), so the admittance reacted after the peak and "
-            "contacts limit-cycled at 55-75 N with a 0.1-1 mm lateral error; 10x the gains (same "
-            "1:1.5 ratio, K_o dt = 0.15 at 1 kHz) keep the peak true force under 20 N at 0.1-0.2 "
-            "mm."
+            "Observer gains K_o of eq. (10) (diagonal) [1/s]. 10x Table I (10, 10, 10, 10, 15, "
+            "15, 15; still selectable), same 1:1.5 ratio, K_o dt = 0.15 at 1 kHz: Table I's "
+            "1/K_o = 0.1 s lag is slow next to a stiff steel rim (force builds at ~1-2 kN/s), so "
+            "the admittance would react after the force peak."
         ),
     )
     K_p: tuple[_Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5] = Field(
@@ -919,7 +915,7 @@ class InsertConfig(Section):
         0.001, ge=0.0, lt=0.05,
         description=(
             "Cap on the reference speed while the tip crosses the rim zone, where the chamfer "
-            "meets the hole edge (0: no cap) [m/s]. 1 mm/s (was 2): the force on a stiff rim grows "
+            "meets the hole edge (0: no cap) [m/s]. Slow, because the force on a stiff rim grows "
             "with the approach speed faster than the observer can follow."
         ),
     )
@@ -935,8 +931,8 @@ class InsertConfig(Section):
         description=(
             "The reference slows down linearly from the first to the second filtered estimated "
             "force and waits above it, so that it never runs away from a blocked peg (equal "
-            "values: off) [N]. Starts at the force dead zone (was 5-15 N) so the reference slows "
-            "as soon as a rim contact is seen."
+            "values: off) [N]. Starts at the force dead zone so the reference slows as soon as a "
+            "rim contact is seen."
         ),
     )
     rim_zone_m: tuple[_Upto0_05, _Upto0_05] = Field(
@@ -1004,7 +1000,7 @@ class InsertConfig(Section):
 
 
 class LimitsConfig(Section):
-    """Limits on what peghole reads from outside (no stage reads this section: no stage key changes)."""
+    """Limits on what peghole reads from outside (no stage reads it: no stage key changes)."""
 
     image_max_pixels: int = Field(
         50_000_000, ge=1024, le=178_000_000,
