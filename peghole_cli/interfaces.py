@@ -15,7 +15,7 @@ from __future__ import annotations
 import enum
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol, runtime_checkable
+from typing import Protocol, Self, runtime_checkable
 
 import numpy as np
 
@@ -240,6 +240,26 @@ class GroundTruth:
     extras: dict = field(default_factory=dict)
 
 
+@runtime_checkable
+class SimulatorTruth(Protocol):
+    """Simulation-only measurements for metrics and tests; never read by a controller.
+
+    A simulated backend returns one from `Backend.sim_truth`; the recorder records every value
+    it hands out and the replay backend serves them again in the same order.  Both wrenches are
+    ``[f (N); tau (N m)]`` at the peg tip in the base frame, from the contacts of the last
+    physics step.
+    """
+
+    def peg_contact_wrench(self) -> np.ndarray:
+        """(6,) the wrench the workpiece (the whole environment) exerts on the peg."""
+        ...
+
+    def tool_contact_wrench(self) -> np.ndarray:
+        """(6,) the wrench of ALL world contacts on the arm and tool (peg, fingers, camera):
+        what the joint torques, hence the momentum observer, see."""
+        ...
+
+
 # --------------------------------------------------------------------------- backend
 
 
@@ -260,6 +280,10 @@ class Backend(Protocol):
 
     def ground_truth(self) -> GroundTruth | None:
         """Simulator ground truth, ``None`` on hardware."""
+        ...
+
+    def sim_truth(self) -> SimulatorTruth | None:
+        """The simulator's contact measurements (metrics and tests only), ``None`` on hardware."""
         ...
 
     def place_calibration_target(self, present: bool) -> None:
@@ -285,13 +309,16 @@ class BackendBase:
     def ground_truth(self) -> GroundTruth | None:
         return None
 
+    def sim_truth(self) -> SimulatorTruth | None:
+        return None
+
     def place_calibration_target(self, present: bool) -> None:
         raise NotImplementedError(f"backend {self.name!r} cannot place a calibration target")
 
     def close(self) -> None:
         pass
 
-    def __enter__(self):
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -39,6 +39,7 @@ from peghole_cli.interfaces import (
     JointVelocities,
     Robot,
     RobotMode,
+    SimulatorTruth,
     StereoCamera,
 )
 
@@ -283,7 +284,8 @@ class GeometryContract:
         put_peg, _, _ = geometry
         for height in (0.5e-3, 3e-3):
             put_peg(hole, -height, (0.0, 0.030 if hole != 1 else -0.030))
-            assert workpiece_distance(geometry_backend, "peg") == pytest.approx(height, abs=GEOMETRY_TOLERANCE_M)
+            d = workpiece_distance(geometry_backend, "peg")
+            assert d == pytest.approx(height, abs=GEOMETRY_TOLERANCE_M)
 
     @pytest.mark.parametrize("hole", planar_holes())
     def test_fingers_above_the_sheet_with_the_peg_in_the_hole(self, geometry_backend, geometry,
@@ -293,10 +295,12 @@ class GeometryContract:
             q = put_peg(hole, depth)
             ref = fingers_ref(q, hole)
             assert 0.0 < ref < 5e-3
-            assert workpiece_distance(geometry_backend, "fingers") == pytest.approx(ref, abs=GEOMETRY_TOLERANCE_M)
+            d = workpiece_distance(geometry_backend, "fingers")
+            assert d == pytest.approx(ref, abs=GEOMETRY_TOLERANCE_M)
 
     @pytest.mark.parametrize("hole", planar_holes())
-    def test_peg_inside_the_hole_is_inside(self, geometry_backend, geometry, workpiece_distance, hole):
+    def test_peg_inside_the_hole_is_inside(self, geometry_backend, geometry, workpiece_distance,
+                                           hole):
         put_peg, _, clearance_ref = geometry
         for offset in ((0.0, 0.0), (0.05e-3, 0.0), (0.0, -0.07e-3)):
             q = put_peg(hole, 0.015, offset)
@@ -320,6 +324,27 @@ class SimulatedBackendContract(BackendContract, GeometryContract):
             assert h.diameter_m == pytest.approx(0.0124)
             assert R[2, 2] > 0.5  # hole axes point up, out of the sheet
         assert gt.T_flange_pegtip[2, 3] > 0.1
+
+    def test_sim_truth_is_zero_without_contact(self, backend):
+        truth = backend.sim_truth()
+        assert isinstance(truth, SimulatorTruth)
+        run_for(backend.robot, 3)
+        for h in (truth.peg_contact_wrench(), truth.tool_contact_wrench()):
+            assert h.shape == (6,) and h.dtype == np.float64
+            assert np.abs(h).max() == 0.0
+
+    def test_sim_truth_fingers_on_the_sheet_push_the_tool_not_the_peg(self, geometry_backend,
+                                                                      geometry):
+        """The tool wrench sees every arm/tool contact (what the observer sees), the peg wrench
+        the peg's only: with the peg in a hole and the fingers 0.2 mm into the sheet, the first
+        pushes back along the hole axis and the second is zero."""
+        put_peg, _, _ = geometry
+        truth = geometry_backend.sim_truth()
+        put_peg(0, 0.0302)
+        run_for(geometry_backend.robot, 3)
+        T_h = geometry_backend.ground_truth().holes[0].T_base_hole
+        assert truth.tool_contact_wrench()[:3] @ T_h[:3, 2] > 1.0
+        assert np.abs(truth.peg_contact_wrench()).max() < 1e-6
 
     def test_calibration_target_appears(self, backend):
         backend.place_calibration_target(True)

@@ -110,27 +110,3 @@ def test_every_workpiece_box_collides():
         n = sum(len(p.getCollisionShapeData(w, -1, physicsClientId=b.client))
                 for w in b.world.workpiece)
         assert n == len(b.scene.workpiece.boxes) > 16
-
-
-def test_fingers_on_the_sheet_push_the_tool_not_the_peg():
-    """tool_contact_wrench sees every arm/tool contact (what the observer sees), contact_wrench
-    the peg's only: with the peg in a hole and the fingers pressed on the sheet, the first
-    pushes back along the hole axis and the second is zero."""
-    import numpy as np
-
-    from backends.pybullet.backend import PybulletBackend
-    from peghole_cli.control.ik import ik
-    from peghole_cli.control.model import PandaModel
-    from tests.backend_contract import run_for
-
-    cfg = contract_config(0, kind="pybullet")
-    with PybulletBackend(cfg) as b:
-        gt = b.ground_truth()
-        T_h = gt.holes[0].T_base_hole
-        T = T_h @ np.diag([1.0, -1.0, -1.0, 1.0])
-        T[:3, 3] = T_h[:3, 3] - 0.0302 * T_h[:3, 2]  # fingers 0.2 mm into the sheet
-        b._set_joint_positions(ik(PandaModel.from_config(cfg), T, np.array(cfg.robot.q_home_rad),
-                                  gt.T_flange_pegtip).q)
-        run_for(b.robot, 3)
-        assert b.tool_contact_wrench()[:3] @ T_h[:3, 2] > 1.0
-        assert np.abs(b.contact_wrench()).max() < 1e-6

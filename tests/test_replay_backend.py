@@ -6,7 +6,7 @@ import pytest
 from backends.replay.backend import ReplayBackend, ReplayDivergence
 from peghole_cli.config import load_config
 from peghole_cli.interfaces import JointVelocities
-from peghole_cli.recording.mcap_io import RecordingWriter
+from peghole_cli.recording.mcap_io import RecordingWriter, iter_messages
 from peghole_cli.recording.recorder import RecordingBackend
 from tests.test_recorder import FakeBackend
 
@@ -198,3 +198,77 @@ def test_tolerance_is_relative_and_absolute():
     assert not tol.commands_match(rec, rec * (1 + 1e-4))[0]  # a 0.01 % change of a gain
     assert not tol.commands_match(rec, rec + 1e-5)[0]
     assert not Tolerance().commands_match(rec, rec * (1 + 1e-16) + 1e-300)[0]
+
+
+class TruthBackend(FakeBackend):
+    """`FakeBackend` with simulator truth: wrenches that change with robot time (no two alike,
+    last bits set, so a lossy encoding or a reordering is seen)."""
+
+    def sim_truth(self):
+        return self
+
+    def peg_contact_wrench(self):
+        t = self._robot.t * 1e-9
+        return np.array([np.sin(t), np.cos(t) / 3, t / 7, 0.0, -t / 11, 1e-300 * t])
+
+    def tool_contact_wrench(self):
+        return 2.0 * self.peg_contact_wrench() + np.pi
+
+
+def truth_session(backend, periods=1500):
+    """A motion whose controller reads the truth each period (as the insert stage's probe)."""
+    truth = backend.sim_truth()
+    seen = []
+
+    def cb(state, period):
+        seen.append((truth.peg_contact_wrench(), truth.tool_contact_wrench()))
+        return controller(1.0, periods)(state, period)
+
+    backend.robot.control_joint_velocities(cb)
+    seen.append((truth.peg_contact_wrench(), None))  # after the motion (a metric at the end)
+    return seen
+
+
+def test_simulator_truth_is_recorded_and_served_bit_exactly_in_order(tmp_path):
+    path = tmp_path / "truth.mcap"
+    with RecordingWriter(path) as w:
+        rb = RecordingBackend(TruthBackend(), w)
+        live = truth_session(rb)
+        rb.close()
+    msgs = [m for m in iter_messages(path) if m.topic == "/ground_truth/contact"]
+    assert len(msgs) == 3  # the marker, the motion's values, the value after it (at close)
+    b = replay_backend(path)
+    replayed = truth_session(b)
+    assert len(replayed) == len(live) == 1502
+    for (p0, t0), (p1, t1) in zip(live, replayed, strict=True):
+        assert np.array_equal(p0, p1) and (t0 is None or np.array_equal(t0, t1))
+    with pytest.raises(ReplayDivergence, match="more simulator truth than was recorded"):
+        b.sim_truth().tool_contact_wrench()  # the recording has one tool wrench less
+
+
+def test_a_backend_without_truth_records_none_and_replays_none(recording):
+    path, _ = recording
+    assert not [m for m in iter_messages(path) if m.topic == "/ground_truth/contact"]
+    assert replay_backend(path).sim_truth() is None
+
+
+def test_the_committed_recording_predates_the_channel_and_has_no_truth():
+    from pathlib import Path
+
+    path = Path(__file__).parent.parent / "recordings" / "small.mcap"
+    if not path.is_file():
+        pytest.skip("no committed recording")
+    if any(True for _ in iter_messages(path, topics=["/ground_truth/contact"])):
+        pytest.skip("regenerated with the simulator-truth channel")
+    assert replay_backend(path).sim_truth() is None
+
+
+def test_the_recorder_passes_only_the_contracts_through(tmp_path):
+    """Nothing of a backend's own reaches the pipeline unrecorded through the wrapper."""
+    with RecordingWriter(tmp_path / "r.mcap") as w:
+        rb = RecordingBackend(TruthBackend(), w)
+        for wrapper, extra in ((rb, "peg_contact_wrench"), (rb.robot, "check"),
+                               (rb.camera, "robot")):
+            with pytest.raises(AttributeError):
+                getattr(wrapper, extra)
+        assert rb.sim_truth() is rb.sim_truth() and rb.sim_truth() is not rb.inner

@@ -65,7 +65,8 @@ class LibfrankaStubBackend(BackendBase):
                                         fps=bc.camera_fps)
             elif bc.camera == "realsense_file":
                 if not bc.camera_file:
-                    raise BackendUnavailable("backend.camera realsense_file needs backend.camera_file")
+                    raise BackendUnavailable("backend.camera realsense_file needs "
+                                             "backend.camera_file")
                 source = FileSource(rs, bc.camera_file)
             else:
                 source = DeviceSource(rs, cam.width_px, cam.height_px, bc.camera_fps,
@@ -97,6 +98,11 @@ class LibfrankaStubBackend(BackendBase):
         gt = self._cell.ground_truth()
         gt.extras["fci_connection"] = self.connection_info()
         return gt
+
+    def sim_truth(self) -> None:
+        """None, with the emulator too: its MuJoCo world runs in the emulator's process, and a
+        contact query per 1 ms period over the cell port would load the loop it measures."""
+        return None
 
     def place_calibration_target(self, present: bool) -> None:
         if self._cell is not None:

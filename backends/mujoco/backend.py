@@ -2,27 +2,28 @@
 
 Construct with the whole `peghole_cli.config.Config`.  Time advances only inside
 ``robot.control_joint_velocities`` (exactly 1 ms per period).  Sim-only extras for metrics and
-tests: `ground_truth`, `contact_wrench` (the true wrench on the peg), `_set_joint_positions`
-(teleport, tests only).
+tests: `ground_truth`, `sim_truth` (the true contact wrenches on the peg and on the whole tool,
+`peghole_cli.interfaces.SimulatorTruth`), `_set_joint_positions` (teleport, tests only).
 """
 
 from __future__ import annotations
 
 import os
 import warnings
+from collections.abc import Callable
 
 import mujoco  # after backends/mujoco/__init__.py has chosen MUJOCO_GL
 import numpy as np
 
 from peghole_cli.config import Config
-from peghole_cli.interfaces import BackendBase, GroundTruth
+from peghole_cli.interfaces import BackendBase, GroundTruth, SimulatorTruth
 from peghole_cli.scene.robot_description import panda_urdf
 from peghole_cli.scene.tool import finger_half_opening_m
 from peghole_cli.scene.world import Scene, build_scene, stream
 
 from .camera import MujocoStereoCamera
 from .robot import MujocoRobot
-from .world import PEG, TARGET_AWAY_M, TARGET_BODY, build_model, quat
+from .world import ARM_TYPE, PEG, TARGET_AWAY_M, TARGET_BODY, build_model, quat
 
 
 def _warnings_to_stderr_only() -> None:
@@ -36,24 +37,40 @@ def _warnings_to_stderr_only() -> None:
 _warnings_to_stderr_only()  # before any model is loaded or stepped
 
 
-def peg_contact_wrench(m: mujoco.MjModel, d: mujoco.MjData, peg_geom: int,
-                       p_tip_base: np.ndarray) -> np.ndarray:
-    """Sum of the contact forces the environment exerts on the peg, as [f; mu] at the tip (base)."""
+def _contact_wrench(m: mujoco.MjModel, d: mujoco.MjData, on_body: Callable[[int], bool],
+                    p_tip_base: np.ndarray) -> np.ndarray:
+    """Sum of the contact forces the environment exerts on the geoms where ``on_body(geom)``
+    holds, as [f; mu] at the tip (base frame).  A contact between two such geoms is internal and
+    left out."""
     h = np.zeros(6)
     f6 = np.zeros(6)
     for i in range(d.ncon):
         c = d.contact[i]
-        if peg_geom not in (c.geom1, c.geom2):
+        on1, on2 = on_body(c.geom1), on_body(c.geom2)
+        if on1 == on2:
             continue
         mujoco.mj_contactForce(m, d, i, f6)
-        frame = c.frame.reshape(3, 3)  # rows: normal (geom1 → geom2), tangents
+        frame = c.frame.reshape(3, 3)  # rows: normal (geom1 -> geom2), tangents
         f = frame.T @ f6[:3]
         tau = frame.T @ f6[3:]
-        if c.geom1 == peg_geom:  # the force in the contact frame acts on geom2
+        if on1:  # the force in the contact frame acts on geom2
             f, tau = -f, -tau
         h[:3] += f
         h[3:] += tau + np.cross(c.pos - p_tip_base, f)
     return h
+
+
+def peg_contact_wrench(m: mujoco.MjModel, d: mujoco.MjData, peg_geom: int,
+                       p_tip_base: np.ndarray) -> np.ndarray:
+    """The contact wrench the environment exerts on the peg, as [f; mu] at the tip (base)."""
+    return _contact_wrench(m, d, lambda g: g == peg_geom, p_tip_base)
+
+
+def tool_contact_wrench(m: mujoco.MjModel, d: mujoco.MjData, p_tip_base: np.ndarray) -> np.ndarray:
+    """The contact wrench of the world on the arm and tool (their geoms have contype 2), as
+    [f; mu] at the tip (base)."""
+    arm = m.geom_contype == ARM_TYPE
+    return _contact_wrench(m, d, lambda g: bool(arm[g]), p_tip_base)
 
 
 class MujocoBackend(BackendBase):
@@ -104,12 +121,22 @@ class MujocoBackend(BackendBase):
         """True peg tip pose in the base frame (sim only)."""
         return self._robot.read_once().O_T_EE @ self.scene.T_flange_pegtip
 
-    def contact_wrench(self) -> np.ndarray:
+    def sim_truth(self) -> SimulatorTruth:
+        return self
+
+    def peg_contact_wrench(self) -> np.ndarray:
         """True wrench [f (N); mu (N m)] of the environment on the peg, at the tip, base frame.
 
         Sim only (metrics/tests). Contacts are those of the last physics step.
         """
         return peg_contact_wrench(self.model, self.data, self._peg, self.T_base_pegtip()[:3, 3])
+
+    contact_wrench = peg_contact_wrench  # the name the FCI emulator and older tests use
+
+    def tool_contact_wrench(self) -> np.ndarray:
+        """True wrench of ALL world contacts on the arm and tool (peg, fingers, camera) at the
+        peg tip, base frame: what the momentum observer sees (sim only, metrics)."""
+        return tool_contact_wrench(self.model, self.data, self.T_base_pegtip()[:3, 3])
 
     def _contact_force_norm(self) -> float:
         return float(np.linalg.norm(self.contact_wrench()[:3])) if self.data.ncon else 0.0

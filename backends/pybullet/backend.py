@@ -4,8 +4,9 @@ Construct with the whole `peghole_cli.config.Config`.  DIRECT mode (no GUI); the
 shared robot description (`peghole_cli.scene.robot_description.panda_urdf`) and the world the
 backend-neutral `Scene`, as in the MuJoCo backend.  Time advances only inside
 ``robot.control_joint_velocities`` (exactly 1 ms per period).  Sim-only extras for metrics and
-tests: `ground_truth`, `contact_wrench`, `tool_contact_wrench`, `distance_to_workpiece`,
-`_set_joint_positions` (teleport, tests only).
+tests: `ground_truth`, `sim_truth` (`peghole_cli.interfaces.SimulatorTruth`: the true contact
+wrenches on the peg and on the whole tool), `distance_to_workpiece`, `_set_joint_positions`
+(teleport, tests only).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import numpy as np
 import pybullet as p
 
 from peghole_cli.config import Config
-from peghole_cli.interfaces import BackendBase, GroundTruth
+from peghole_cli.interfaces import BackendBase, GroundTruth, SimulatorTruth
 from peghole_cli.scene.robot_description import panda_urdf
 from peghole_cli.scene.tool import finger_half_opening_m
 from peghole_cli.scene.world import Scene, build_scene, stream
@@ -52,7 +53,8 @@ class PybulletBackend(BackendBase):
 
     def __init__(self, config: Config):
         if config.backend.kind != "pybullet":
-            raise ValueError(f"PybulletBackend needs backend.kind=pybullet, got {config.backend.kind}")
+            raise ValueError("PybulletBackend needs backend.kind=pybullet, got "
+                             f"{config.backend.kind}")
         self.config = config
         self.scene: Scene = build_scene(config)
         self._tmp = Path(tempfile.mkdtemp(prefix="peghole_pybullet_"))
@@ -101,13 +103,18 @@ class PybulletBackend(BackendBase):
         """True peg tip pose in the base frame (sim only)."""
         return self._robot.read_once().O_T_EE @ self.scene.T_flange_pegtip
 
-    def contact_wrench(self) -> np.ndarray:
+    def sim_truth(self) -> SimulatorTruth:
+        return self
+
+    def peg_contact_wrench(self) -> np.ndarray:
         """True wrench [f (N); mu (N m)] of the environment on the peg, at the tip, base frame.
 
         Sim only (metrics/tests). Contacts are those of the last physics step.
         """
         return peg_contact_wrench(self.client, self.world.robot, self.world.peg_link,
                                   self.T_base_pegtip()[:3, 3])
+
+    contact_wrench = peg_contact_wrench  # the name older tests use
 
     def tool_contact_wrench(self) -> np.ndarray:
         """True wrench of ALL world contacts on the arm and tool (peg, fingers, camera) at the

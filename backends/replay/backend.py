@@ -5,7 +5,9 @@ recorded boundary event: ``read_once`` a recorded ``read_once`` state, ``capture
 frame pair, ``control_joint_velocities`` a recorded motion, period by period, where the command
 the controller produces now is compared with the recorded one (bit-exact by default, ``atol``
 across platforms).  The first mismatch raises `ReplayDivergence` naming the robot time, the stage,
-the topic and both values.
+the topic and both values.  The simulator truth (`sim_truth`) serves the recorded contact
+wrenches in the order they were asked for; a recording without them (hardware, or made before
+the channel existed) has none.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from peghole_cli.interfaces import (
     StereoCalibration,
     StereoFrame,
 )
-from peghole_cli.recording import codec
+from peghole_cli.recording import codec, truth
 from peghole_cli.recording.compare import Tolerance
 from peghole_cli.recording.mcap_io import RecordedMessage, iter_messages
 
@@ -261,6 +263,40 @@ class ReplayCamera:
         return StereoFrame(images[0][1], images[1][1], images[0][0])
 
 
+class ReplayTruth:
+    """The recorded `SimulatorTruth` values, served in the order they were recorded."""
+
+    def __init__(self, cursor: _Cursor, values: dict[str, np.ndarray]):
+        self._c = cursor
+        self._values = values
+        self._next = dict.fromkeys(values, 0)
+
+    def _serve(self, kind: str) -> np.ndarray:
+        self._c.check()
+        i = self._next[kind]
+        rows = self._values[kind]
+        if i >= len(rows):
+            raise self._c.fail(ReplayDivergence(
+                self._c.last_time(), self._c.stage, truth.TOPIC, f"{len(rows)} {kind} wrenches",
+                f"{kind}_contact_wrench() #{i + 1}", "the pipeline asked for more simulator truth "
+                "than was recorded"))
+        self._next[kind] = i + 1
+        return rows[i].copy()
+
+    def peg_contact_wrench(self) -> np.ndarray:
+        return self._serve("peg")
+
+    def tool_contact_wrench(self) -> np.ndarray:
+        return self._serve("tool")
+
+
+def _recorded_truth(cursor: _Cursor, messages: list[RecordedMessage]) -> ReplayTruth | None:
+    blocks = [truth.decode(m.json()) for m in messages if m.topic == truth.TOPIC]
+    if not blocks:
+        return None
+    return ReplayTruth(cursor, {k: np.concatenate([b[k] for b in blocks]) for k in truth.KINDS})
+
+
 class ReplayBackend(BackendBase):
     name = "replay"
 
@@ -283,6 +319,7 @@ class ReplayBackend(BackendBase):
         self.cursor = _Cursor(self.messages)
         self._robot = ReplayRobot(self.cursor, tolerance)
         self._camera = ReplayCamera(self.cursor, cal)
+        self._truth = _recorded_truth(self.cursor, self.messages)
 
     @property
     def robot(self) -> ReplayRobot:
@@ -301,6 +338,9 @@ class ReplayBackend(BackendBase):
         if gt is None:  # before the cursor reached it: the first one recorded
             gt = next((m.json() for m in self.messages if m.topic == "/ground_truth"), None)
         return None if gt is None else codec.decode_ground_truth(gt)
+
+    def sim_truth(self) -> ReplayTruth | None:
+        return self._truth
 
     def place_calibration_target(self, present: bool) -> None:
         e = self._robot._expect_event("calibration_target", f"place_calibration_target({present})")

@@ -5,23 +5,37 @@ binary blocks of up to 1000 periods on ``/robot/control``; at a motion's end, th
 get every 10th period (the Foxglove channels of `recording.foxglove`).  Per capture: both images
 (PNG in foxglove.CompressedImage).
 Once: the device calibration and, in simulation, the ground truth (again whenever the
-calibration target moves).  Time stamps are robot/sim time, never the wall clock.
+calibration target moves).  In simulation, every contact wrench the backend's `SimulatorTruth`
+hands out (``/ground_truth/contact``, `recording.truth`), written at each motion's end.  Time
+stamps are robot/sim time, never the wall clock.
+
+Only the calls of the contracts in `peghole_cli.interfaces` cross the wrapper: a backend's own
+extras are not reachable through it (whatever the pipeline reads must be recorded, so it has to
+be part of a contract).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import numpy as np
 
 from peghole_cli.interfaces import (
+    Backend,
     BackendBase,
     ControlCallback,
     ControlException,
+    GroundTruth,
     JointVelocities,
+    Robot,
     RobotState,
+    SimulatorTruth,
     StereoCalibration,
+    StereoCamera,
     StereoFrame,
 )
-from peghole_cli.recording import codec
+from peghole_cli.recording import codec, truth
 from peghole_cli.recording.foxglove import DECIMATION as SAMPLE_EVERY
 from peghole_cli.recording.mcap_io import RecordingWriter
 
@@ -33,14 +47,45 @@ class _Clock:
         self.time_ns = 0
 
 
-class RecordingRobot:
-    def __init__(self, inner, writer: RecordingWriter, clock: _Clock):
+class RecordingTruth:
+    """A `SimulatorTruth` that keeps every value it hands out until `flush` writes them."""
+
+    def __init__(self, inner: SimulatorTruth, writer: RecordingWriter, clock: _Clock):
         self._inner = inner
         self._w = writer
         self._clock = clock
-        self.state_hooks: list = []
+        self._values: dict[str, list[np.ndarray]] = {k: [] for k in truth.KINDS}
+        self.flush(force=True)  # marks the recording: this backend has simulator truth
+
+    def peg_contact_wrench(self) -> np.ndarray:
+        h = np.asarray(self._inner.peg_contact_wrench(), dtype=float)
+        self._values["peg"].append(h.copy())
+        return h
+
+    def tool_contact_wrench(self) -> np.ndarray:
+        h = np.asarray(self._inner.tool_contact_wrench(), dtype=float)
+        self._values["tool"].append(h.copy())
+        return h
+
+    def flush(self, force: bool = False) -> None:
+        """Write what was asked since the last flush (after a motion: not inside the 1 kHz loop)."""
+        if force or any(self._values.values()):
+            t = self._clock.time_ns
+            self._w.write(truth.TOPIC, truth.encode(self._values), t)
+            for rows in self._values.values():
+                rows.clear()
+
+
+class RecordingRobot:
+    def __init__(self, inner: Robot, writer: RecordingWriter, clock: _Clock):
+        self._inner = inner
+        self._w = writer
+        self._clock = clock
+        self.state_hooks: list[Callable[[RobotState], None]] = []
         """Callables ``hook(state)`` run on every state (e.g. the live viewer); must be cheap."""
-        self.motion_hooks: list = []
+        self.end_hooks: list[Callable[[], None]] = []
+        """Callables run when a motion's periods are written (e.g. the simulator truth's flush)."""
+        self.motion_hooks: list[Callable[[list, Any], None]] = []
         """Callables ``hook(samples, callback)`` run when a motion ends (also by an exception),
         with ``(k, state, command)`` of every `SAMPLE_EVERY`-th period k and of the last one
         (the Foxglove channels, `recording.foxglove`)."""
@@ -72,17 +117,19 @@ class RecordingRobot:
             t0 = int(block[0][0].time_ns)
             self._w.write_raw("/robot/control", codec.encode_control_block(block), t0)
         periods.clear()
+        for hook in self.end_hooks:
+            hook()
 
-    def _motion_end(self, samples: list, last: list, callback) -> None:
+    def _motion_end(self, samples: list, last: list, callback: ControlCallback) -> None:
         if last and (not samples or samples[-1][0] != last[0][0]):
             samples.append(last[0])
         for hook in self.motion_hooks:
             hook(samples, callback)
 
     def control_joint_velocities(self, callback: ControlCallback) -> RobotState:
-        block: list = []
-        samples: list = []
-        last: list = []
+        block: list[tuple[RobotState, JointVelocities | None]] = []
+        samples: list[tuple[int, RobotState, JointVelocities]] = []
+        last: list[tuple[int, RobotState, JointVelocities]] = []
 
         def recorded(state: RobotState, period_s: float) -> JointVelocities:
             self._clock.time_ns = int(state.time_ns)
@@ -122,16 +169,12 @@ class RecordingRobot:
         self._inner.automatic_error_recovery()
         self._event("error_recovery")
 
-    def __getattr__(self, name: str):  # backend-specific extras (sim helpers) pass through
-        return getattr(self._inner, name)
-
 
 class RecordingCamera:
-    def __init__(self, inner, writer: RecordingWriter, clock: _Clock, robot):
+    def __init__(self, inner: StereoCamera, writer: RecordingWriter, clock: _Clock):
         self._inner = inner
         self._w = writer
         self._clock = clock
-        self._robot = robot
         self._calibration_written = False
 
     def device_calibration(self) -> StereoCalibration:
@@ -156,29 +199,35 @@ class RecordingCamera:
             self._w.write(name, msg, t)
         return frame
 
-    def __getattr__(self, name: str):
-        return getattr(self._inner, name)
-
 
 class RecordingBackend(BackendBase):
     """Wraps ``inner`` so that its traffic is written to ``writer``."""
 
-    def __init__(self, inner, writer: RecordingWriter):
+    def __init__(self, inner: Backend, writer: RecordingWriter):
         self.inner = inner
         self.name = inner.name
         self.writer = writer
         self.clock = _Clock()
         self._robot = RecordingRobot(inner.robot, writer, self.clock)
-        self._camera = RecordingCamera(inner.camera, writer, self.clock, self._robot)
+        self._camera = RecordingCamera(inner.camera, writer, self.clock)
         self._write_ground_truth()
+        inner_truth = inner.sim_truth()
+        self._truth = (None if inner_truth is None
+                       else RecordingTruth(inner_truth, writer, self.clock))
+        if self._truth is not None:
+            self._robot.end_hooks.append(self._truth.flush)
 
     @property
-    def robot(self):
+    def robot(self) -> RecordingRobot:
         return self._robot
 
     @property
-    def camera(self):
+    def camera(self) -> RecordingCamera:
         return self._camera
+
+    def sim_truth(self) -> RecordingTruth | None:
+        """The inner backend's simulator truth, each value it gives recorded (None on hardware)."""
+        return self._truth
 
     def _write_ground_truth(self) -> None:
         gt = self.inner.ground_truth()
@@ -186,7 +235,7 @@ class RecordingBackend(BackendBase):
             t = self.clock.time_ns
             self.writer.write("/ground_truth", codec.encode_ground_truth(gt), t)
 
-    def ground_truth(self):
+    def ground_truth(self) -> GroundTruth | None:
         return self.inner.ground_truth()
 
     def place_calibration_target(self, present: bool) -> None:
@@ -198,7 +247,8 @@ class RecordingBackend(BackendBase):
         self._write_ground_truth()
 
     def close(self) -> None:
-        self.inner.close()
-
-    def __getattr__(self, name: str):
-        return getattr(self.inner, name)
+        try:
+            if self._truth is not None:
+                self._truth.flush()
+        finally:
+            self.inner.close()
