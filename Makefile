@@ -40,6 +40,8 @@ test: setup
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: that is a failure"; exit 1; fi; \
 	exit $$rc
 
+# ruff (line length 100 enforced) and mypy with pydantic's plugin over peghole_cli, backends,
+# tests and tools (the file list is [tool.mypy] files in pyproject.toml).
 lint: setup
 	$(VENV)/bin/ruff check peghole_cli backends tests tools
 	$(VENV)/bin/mypy
