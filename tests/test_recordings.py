@@ -20,7 +20,7 @@ import pytest
 from backends.replay.backend import ReplayDivergence
 from peghole_cli.recording import platform
 from peghole_cli.recording.mcap_io import read_verified_metadata
-from peghole_cli.recording.replay import replay
+from peghole_cli.pipeline.replay import replay
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORDINGS = sorted((ROOT / "recordings").glob("*.mcap"))

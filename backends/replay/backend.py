@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from peghole_cli.errors import RecordingError, TaskFailed
+from peghole_cli.errors import RecordingError
 from peghole_cli.interfaces import (
     BackendBase,
     ControlException,
@@ -30,6 +30,10 @@ from peghole_cli.interfaces import (
 from peghole_cli.recording import codec, truth
 from peghole_cli.recording.compare import Tolerance
 from peghole_cli.recording.mcap_io import RecordedMessage, iter_messages
+from peghole_cli.recording.replay import ReplayDivergence
+from peghole_cli.recording.replay import short as _short
+
+__all__ = ["ReplayBackend", "ReplayDivergence", "ReplayTruth"]
 
 # Topics that are calls across the backend boundary, in the order they happened.
 _BOUNDARY = {"/robot/state", "/robot/control", "/robot/event", "/camera/left/image",
@@ -47,25 +51,6 @@ class _Period:
     @property
     def log_time_ns(self) -> int:
         return int(self.state.time_ns)
-
-
-class ReplayDivergence(TaskFailed):
-    """The re-executed pipeline did something other than what was recorded."""
-
-    def __init__(self, time_ns: int, stage: str, topic: str, recorded: object, replayed: object,
-                 detail: str = ""):
-        self.time_ns, self.stage, self.topic = time_ns, stage, topic
-        self.recorded, self.replayed = recorded, replayed
-        msg = (f"replay diverged at t={time_ns / 1e9:.3f} s in stage {stage or '?'} on {topic}"
-               f"{': ' + detail if detail else ''}\n  recorded: {_short(recorded)}\n"
-               f"  replayed: {_short(replayed)}")
-        super().__init__(msg)
-
-
-def _short(v: object) -> str:
-    if isinstance(v, np.ndarray):
-        return np.array2string(v, precision=17, max_line_width=200)
-    return repr(v)
 
 
 @dataclass

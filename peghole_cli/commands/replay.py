@@ -16,7 +16,8 @@ import click
                    "recording's platform, the documented tolerances on any other).")
 @click.option("--strict", is_flag=True,
               help="Bit-exact on any platform (fails on another CPU's last-bit differences).")
-@click.option("--info", is_flag=True, help="Only list what the recording holds (works on a cut file).")
+@click.option("--info", is_flag=True,
+              help="Only list what the recording holds (works on a cut file).")
 @click.option("--set", "overrides", multiple=True, metavar="KEY.PATH=VALUE",
               help="Change the recorded config before re-executing (e.g. a gain): what-if replay.")
 def replay_cmd(recording, run_dir, atol, strict, info, overrides):
@@ -26,7 +27,7 @@ def replay_cmd(recording, run_dir, atol, strict, info, overrides):
     if info:
         click.echo(describe(recording))
         return 0
-    from peghole_cli.recording.replay import replay
+    from peghole_cli.pipeline.replay import replay
 
     if strict and atol:
         raise click.UsageError("--strict and --atol contradict each other: choose one")
