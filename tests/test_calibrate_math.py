@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from peghole_cli.config import Config
 from peghole_cli.scene.target import make_target, placed_T_base_target
 from peghole_cli.scene.tool import T_left_right, nominal_T_flange_camera
-from peghole_cli.stages.calibrate import board_outline
+from peghole_cli.planning.views import board_outline
 from peghole_cli.vision import calibration as cal
 from peghole_cli.vision.viewpoints import PinholeView, calibration_viewpoints, van_der_corput
 

@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from peghole_cli.camera import Camera
 from peghole_cli.dic import merge_views, reconstruct_pair, rigid_fit, synth
 from tests import dic_synth as S
 
@@ -84,7 +85,7 @@ def test_merge_seeded_by_the_predicted_motion_skips_sift_and_matches_it(views, m
     err = np.eye(4)
     err[:3, :3] = Rotation.from_rotvec(np.radians([0.2, -0.1, 0.1])).as_matrix()
     err[:3, 3] = [1e-3, -0.5e-3, 0.5e-3]
-    pred = M.predict_pixels(clouds[0], np.linalg.inv(T_true @ err), rig.left.K)
+    pred = M.predict_pixels(clouds[0], np.linalg.inv(T_true @ err), Camera(rig.left.K, np.zeros(5)))
     assert np.isnan(pred[~clouds[0].valid]).all()
 
     def no_sift(*_a, **_k):

@@ -5,6 +5,7 @@ import cv2
 import numpy as np
 import pytest
 
+from peghole_cli.camera import Camera
 from peghole_cli.dic import StereoRig, synth
 from peghole_cli.dic.stereo import project
 from peghole_cli.vision import localize as loc
@@ -40,7 +41,7 @@ def test_circle_centre_shift_matches_the_fitted_ellipse_of_a_projected_circle():
     K = np.array([[640.0, 0, 639.5], [0, 640.0, 359.5], [0, 0, 1]])
     c = np.array([0.05, -0.03, 0.30])
     n = cv2.Rodrigues(np.array([0.5, 0.2, 0.0]))[0] @ [0.0, 0.0, -1.0]  # tilted ~31°
-    shift = loc.circle_centre_shift_px(c, n, 0.0062, K)
+    shift = loc.circle_centre_shift_px(c, n, 0.0062, Camera(K, np.zeros(5)))
     u = np.cross(n, [1.0, 0, 0])
     u /= np.linalg.norm(u)
     v = np.cross(n, u)
@@ -52,7 +53,8 @@ def test_circle_centre_shift_matches_the_fitted_ellipse_of_a_projected_circle():
     np.testing.assert_allclose(shift, c_img - [ex, ey], atol=2e-3)
     assert 0.05 < np.linalg.norm(shift) < 0.5  # the effect is real at this size and tilt
     # facing the camera squarely on the optical axis there is no shift
-    s0 = loc.circle_centre_shift_px(np.array([0.0, 0.0, 0.3]), np.array([0, 0, -1.0]), 0.0062, K)
+    s0 = loc.circle_centre_shift_px(np.array([0.0, 0.0, 0.3]), np.array([0, 0, -1.0]), 0.0062,
+                                    Camera(K, np.zeros(5)))
     assert np.linalg.norm(s0) < 1e-9
 
 

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from peghole_cli.camera import Camera
 from peghole_cli.vision import localize as loc
 
 W, H, F_PX = 480, 360, 640.0
@@ -57,7 +58,7 @@ def scene():
                        centre_s[1] + (R_M + 0.0006) * np.sin(th), 0.0011))
     cams = [np.eye(4), np.eye(4)]
     cams[1][:3, 3] = [-0.05, 0.0, 0.0]  # the right imager, 50 mm baseline
-    images = [loc.RimImage(render(T, specks, centre_s, seed=i), T, K, np.zeros(5))
+    images = [loc.RimImage(render(T, specks, centre_s, seed=i), T, Camera(K, np.zeros(5)))
               for i, T in enumerate(cams)]
     g1, g2 = np.meshgrid(np.linspace(-0.018, 0.018, 37), np.linspace(-0.018, 0.018, 37))
     ring = o + g1.reshape(-1, 1) * e1 + g2.reshape(-1, 1) * e2
@@ -96,7 +97,7 @@ def test_rim_fit_is_deterministic_and_fails_loudly_without_a_hole(scene):
     a = loc.fit_hole_rim(images, surf, true, R_M)
     b = loc.fit_hole_rim(images, surf, true, R_M)
     assert a.centre.tobytes() == b.centre.tobytes()
-    blank = [loc.RimImage(np.full((H, W), PAPER), im.T_cam_frame, K, np.zeros(5)) for im in images]
+    blank = [loc.RimImage(np.full((H, W), PAPER), im.T_cam_frame, im.camera) for im in images]
     with pytest.raises(ValueError, match="rim edge samples"):
         loc.fit_hole_rim(blank, surf, true, R_M)
 

@@ -11,7 +11,8 @@ import pytest
 
 from peghole_cli.config import Config
 from peghole_cli.errors import UserError
-from peghole_cli.stages import localize as L
+from peghole_cli.vision import hole_metrics
+from peghole_cli.vision import holes as H
 from peghole_cli.vision.localize import angle_deg
 from tests import reconstruct_synth as RS
 
@@ -80,7 +81,7 @@ def test_target_selection(located):
     with pytest.raises(UserError, match="only holes"):
         RS.run_stage("localize", run.root, wider)
     with pytest.raises(UserError, match="no hole"):
-        L.select_target([], "best")
+        H.select_target([], "best")
 
 
 def test_ground_truth_metrics_match_estimates_to_the_nearest_true_hole():
@@ -100,7 +101,7 @@ def test_ground_truth_metrics_match_estimates_to_the_nearest_true_hole():
              "p_base_m_triangulated": [0.6, 0.0, 0.05], "p_cam0_m": [0.6001, 0.0, 0.0502]},
             {"index": 1, "p_base_m": [0.9, 0.0, 0.05], "a_base": [0, 0, 1.0],
              "p_base_m_triangulated": [0.9, 0, 0.05], "p_cam0_m": [0.9, 0, 0.05]}]
-    m = L.ground_truth_metrics(GT(), recs, np.eye(4))
+    m = hole_metrics.ground_truth_metrics(GT(), recs, np.eye(4))
     assert m["hole_true_index"] == [1, None]
     assert m["hole_position_error_mm"][0] == pytest.approx(np.hypot(0.1, 0.2))
     assert m["hole_lateral_error_mm"][0] == pytest.approx(0.1)
@@ -122,7 +123,7 @@ def test_a_hole_split_in_two_clusters_is_localized_again_as_one():
     of their views; distinct holes are left alone."""
     from types import SimpleNamespace as NS
 
-    from peghole_cli.stages.localize import merge_duplicates
+    from peghole_cli.vision.holes import merge_duplicates
 
     def hole(p, views):
         return NS(p0=np.array(p, float), groups=[NS(view=v) for v in views])
@@ -146,7 +147,7 @@ def test_a_hole_split_in_two_clusters_is_localized_again_as_one():
 def test_fused_centre_is_the_midpoint_unless_the_rays_are_off():
     from types import SimpleNamespace as NS
 
-    from peghole_cli.stages.localize import fuse_centres
+    from peghole_cli.vision.holes import fuse_centres
 
     flat = NS(project=lambda p: np.array([p[0], p[1], 0.0]))  # the surface z = 0
     rim, rays = np.array([0.0, 0.0, 0.0]), np.array([1e-4, 0.0, 2e-5])

@@ -11,7 +11,7 @@ from peghole_cli.control.model import PandaModel
 from peghole_cli.scene.tool import T_left_right, nominal_T_flange_camera
 from peghole_cli.scene.workpiece import hole_positions, make_profile
 from peghole_cli.scene.world import sample_T_base_workpiece
-from peghole_cli.stages.scan import ScanPlanError, plan_scan
+from peghole_cli.planning.views import ScanPlanError, plan_scan
 from peghole_cli.vision.viewpoints import PinholeView, footprint_overlap, visibility
 
 

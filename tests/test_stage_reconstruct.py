@@ -11,7 +11,8 @@ import pytest
 
 from peghole_cli.config import ReconstructConfig
 from peghole_cli.dic import read_cloud_ply, read_ply
-from peghole_cli.stages import reconstruct as rec
+from peghole_cli import artefacts
+from peghole_cli.dic import reconstruct as rec
 from tests import reconstruct_synth as RS
 
 
@@ -111,10 +112,10 @@ def test_masks():
 
 
 def test_merge_falls_back_to_the_kinematics_without_overlap(run):
-    views = rec.load_views(run.root / "scan")
-    rig, X = rec.load_rig(run.root / "calibrate")
+    views = artefacts.load_views(run.root / "scan")
+    rig, X = artefacts.load_rig(run.root / "calibrate")
     clouds = [read_cloud_ply(run.root / "reconstruct" / f"view_{k:02d}.ply") for k in (0, 1)]
-    left0 = rec.read_gray(views[0].left)
+    left0 = artefacts.read_gray(views[0].left)
     blank = np.full_like(left0, 128)
     logs = []
     T, pairs, d = rec.merge([left0, blank], clouds, views, X, ReconstructConfig(), logs.append)
@@ -128,10 +129,10 @@ def test_merge_redoes_a_pair_with_sift_when_the_kinematic_guess_is_wrong(run):
     predicted points match, and the pair is registered again from a SIFT homography."""
     from dataclasses import replace
 
-    views = rec.load_views(run.root / "scan")
-    rig, X = rec.load_rig(run.root / "calibrate")
+    views = artefacts.load_views(run.root / "scan")
+    rig, X = artefacts.load_rig(run.root / "calibrate")
     clouds = [read_cloud_ply(run.root / "reconstruct" / f"view_{k:02d}.ply") for k in (0, 1)]
-    lefts = [rec.read_gray(v.left) for v in views]
+    lefts = [artefacts.read_gray(v.left) for v in views]
     T_off = views[1].T_base_flange.copy()
     T_off[:3, 3] += [0.025, 0.0, 0.0]
     views = [views[0], replace(views[1], T_base_flange=T_off)]
@@ -151,10 +152,10 @@ def test_stage_loader_keeps_the_image_depth(tmp_path):
 
     a = (np.arange(64 * 48, dtype=np.uint32).reshape(48, 64) * 37 % 4096).astype(np.uint16)
     cv2.imwrite(str(tmp_path / "a.png"), a)
-    back = rec.read_gray(tmp_path / "a.png")
+    back = artefacts.read_gray(tmp_path / "a.png")
     assert back.dtype == np.uint16
     np.testing.assert_array_equal(back, a)
     cv2.imwrite(str(tmp_path / "c.png"), np.dstack([a.astype(np.uint8)] * 3))
-    assert rec.read_gray(tmp_path / "c.png").ndim == 2
+    assert artefacts.read_gray(tmp_path / "c.png").ndim == 2
     with pytest.raises(Exception, match="not an image"):
-        rec.read_gray(tmp_path / "missing.png")
+        artefacts.read_gray(tmp_path / "missing.png")

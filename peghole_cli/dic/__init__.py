@@ -10,6 +10,8 @@ Public API::
     build_mesh(cloud) -> Mesh ;  surface_normal_at(points, p, radius) -> (n, c, rms)
 """
 
+from peghole_cli.artefacts import PointCloud, read_cloud_ply, write_cloud_ply
+from peghole_cli.camera import StereoRig
 from peghole_cli.dic.bspline import SplineImage, spline_image
 from peghole_cli.dic.correlate import (
     AFFINE_PARAMS,
@@ -28,15 +30,8 @@ from peghole_cli.dic.merge import (
     rigid_fit,
 )
 from peghole_cli.dic.mesh import Mesh, build_mesh, surface_normal_at, write_mesh_ply
-from peghole_cli.dic.ply import read_ply, write_ply
-from peghole_cli.dic.stereo import (
-    PointCloud,
-    StereoRig,
-    read_cloud_ply,
-    reconstruct_pair,
-    triangulate,
-    write_cloud_ply,
-)
+from peghole_cli.dic.stereo import reconstruct_pair, triangulate
+from peghole_cli.ply import read_ply, write_ply
 
 __all__ = [
     "AFFINE_PARAMS", "QUADRATIC_PARAMS", "CorrelationResult", "Mesh", "MergeResult",

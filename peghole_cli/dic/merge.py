@@ -14,8 +14,9 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from peghole_cli.artefacts import PointCloud
+from peghole_cli.camera import Camera
 from peghole_cli.dic.correlate import correlate
-from peghole_cli.dic.stereo import PointCloud
 
 
 def kabsch(A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -112,8 +113,7 @@ def overlap_homography(img_a, img_b, *, max_features: int = 4000) -> np.ndarray 
     return H
 
 
-def predict_pixels(cloud_a: PointCloud, T_b_a: np.ndarray, K: np.ndarray,
-                   dist: np.ndarray | None = None) -> np.ndarray:
+def predict_pixels(cloud_a: PointCloud, T_b_a: np.ndarray, camera: Camera) -> np.ndarray:
     """(len(cloud_a), 2) pixels of view b's left image where ``cloud_a``'s points should fall
     when view b's camera is at ``T_b_a`` (``p_b = T_b_a p_a``, e.g. from the robot's flange
     poses and the hand-eye mount); NaN for invalid points and points behind the camera."""
@@ -121,10 +121,7 @@ def predict_pixels(cloud_a: PointCloud, T_b_a: np.ndarray, K: np.ndarray,
     out = np.full((len(P), 2), np.nan)
     ok = cloud_a.valid & np.isfinite(P).all(1) & (P[:, 2] > 1e-6)
     if ok.any():
-        uv, _ = cv2.projectPoints(P[ok].reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
-                                  np.asarray(K, float),
-                                  np.zeros(5) if dist is None else np.asarray(dist, float))
-        out[ok] = uv.reshape(-1, 2)
+        out[ok] = camera.project(P[ok])
     return out
 
 

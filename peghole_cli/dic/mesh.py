@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import Delaunay
 
-from peghole_cli.dic.ply import write_ply
-from peghole_cli.dic.stereo import PointCloud
+from peghole_cli.ply import write_ply
+from peghole_cli.artefacts import PointCloud
 
 
 @dataclass(frozen=True)

@@ -12,36 +12,11 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from peghole_cli.artefacts import PointCloud
+from peghole_cli.camera import StereoRig
 from peghole_cli.dic.bspline import normalise_image, spline_image
 from peghole_cli.dic.correlate import Epipolar, correlate, grid_points
-from peghole_cli.dic.ply import read_ply, write_ply
 from peghole_cli.interfaces import StereoCalibration
-
-
-@dataclass(frozen=True)
-class StereoRig:
-    """Plain-array stereo calibration: ``p_right = R @ p_left + t`` (metres)."""
-
-    K_left: np.ndarray
-    dist_left: np.ndarray
-    K_right: np.ndarray
-    dist_right: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-    size: tuple[int, int]  # (width, height)
-
-    @staticmethod
-    def from_calibration(calib: StereoCalibration) -> StereoRig:
-        return StereoRig(
-            calib.left.K, calib.left.dist, calib.right.K, calib.right.dist,
-            np.asarray(calib.right_from_left.R_to_from, float),
-            np.asarray(calib.right_from_left.t_to_from_m, float).reshape(3),
-            (calib.left.width, calib.left.height),
-        )  # fmt: skip
-
-    @property
-    def baseline_m(self) -> float:
-        return float(np.linalg.norm(self.t))
 
 
 def as_rig(calib) -> StereoRig:
@@ -50,71 +25,6 @@ def as_rig(calib) -> StereoRig:
     if isinstance(calib, StereoCalibration):
         return StereoRig.from_calibration(calib)
     raise TypeError(f"expected StereoCalibration or StereoRig, got {type(calib).__name__}")
-
-
-@dataclass(frozen=True)
-class PointCloud:
-    """One view's DIC points (all grid points; invalid ones have NaN xyz).
-
-    Attributes:
-      xyz: (N, 3) points in the left camera frame [m].
-      grid_ij: (N, 2) int (row, column) index of each point in the grid.
-      uv_left, uv_right: (N, 2) x/y pixel positions in the left and right images.
-      zncc: (N,) ZNCC of the left-right match.
-      valid: (N,) bool.
-      step: grid pitch in pixels.
-      reason: (N,) uint8 `correlate.Reason` of each point (None when read from a PLY).
-      stats: what the reconstruction measured (guess, timings), or None.
-    """
-
-    xyz: np.ndarray
-    grid_ij: np.ndarray
-    uv_left: np.ndarray
-    uv_right: np.ndarray
-    zncc: np.ndarray
-    valid: np.ndarray
-    step: int = 5
-    reason: np.ndarray | None = None
-    stats: dict | None = None
-
-    def __len__(self) -> int:
-        return len(self.valid)
-
-    def transformed(self, T: np.ndarray) -> PointCloud:
-        """The cloud with xyz mapped by the 4x4 ``T`` (e.g. into view 0's frame)."""
-        xyz = self.xyz @ T[:3, :3].T + T[:3, 3]
-        return PointCloud(xyz, self.grid_ij, self.uv_left, self.uv_right, self.zncc,
-                          self.valid, self.step, self.reason, self.stats)  # fmt: skip
-
-
-def write_cloud_ply(path, cloud: PointCloud, *, valid_only: bool = True, binary=True):
-    """PLY with x y z [m], grid i j, zncc and the left pixel u v of each point."""
-    k = cloud.valid if valid_only else np.ones(len(cloud), bool)
-    return write_ply(
-        path,
-        {
-            "x": cloud.xyz[k, 0].astype(np.float64),
-            "y": cloud.xyz[k, 1].astype(np.float64),
-            "z": cloud.xyz[k, 2].astype(np.float64),
-            "grid_i": cloud.grid_ij[k, 0].astype(np.int32),
-            "grid_j": cloud.grid_ij[k, 1].astype(np.int32),
-            "zncc": cloud.zncc[k].astype(np.float32),
-            "u": cloud.uv_left[k, 0].astype(np.float32),
-            "v": cloud.uv_left[k, 1].astype(np.float32),
-        },
-        binary=binary,
-    )
-
-
-def read_cloud_ply(path, step: int = 5) -> PointCloud:
-    v, _ = read_ply(path)
-    xyz = np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64)
-    n = len(xyz)
-    uv = np.column_stack([v["u"], v["v"]]).astype(np.float64)
-    return PointCloud(
-        xyz, np.column_stack([v["grid_i"], v["grid_j"]]).astype(np.int64), uv,
-        np.full((n, 2), np.nan), v["zncc"].astype(np.float64), np.isfinite(xyz).all(1), step,
-    )  # fmt: skip
 
 
 def triangulate(uv_left, uv_right, calib) -> np.ndarray:

@@ -17,65 +17,19 @@ import time
 import numpy as np
 
 from peghole_cli.control.model import PandaModel
-from peghole_cli.control.motion import move_joints
-from peghole_cli.control.realtime import no_gc_pauses
-from peghole_cli.interfaces import JointVelocities, Robot
 from peghole_cli.pipeline.cleanup import cleanup
-from peghole_cli.scene.target import make_target, placed_T_base_target
-from peghole_cli.scene.tool import nominal_T_flange_camera
+from peghole_cli.planning.capture import capture_at
+from peghole_cli.planning.views import plan_calibration_views
+from peghole_cli.scene.target import make_target
 from peghole_cli.vision import calibration as cal
-from peghole_cli.vision.viewpoints import (
-    PinholeView,
-    calibration_viewpoints,
-    order_greedy,
-    solve_views,
-)
+from peghole_cli.vision.viewpoints import PinholeView
 
 VERSION = "1"
 
 
-def hold(robot: Robot, duration_s: float) -> None:
-    """Stay still for ``duration_s`` (time passes only inside a control loop)."""
-    if duration_s <= 0.0:
-        return
-    t = {"s": 0.0}
-    zero = np.zeros(7)
-
-    def callback(state, period_s: float) -> JointVelocities:
-        t["s"] += period_s
-        if t["s"] >= duration_s - 1e-9:
-            return JointVelocities.finished(zero)
-        return JointVelocities(zero)
-
-    with no_gc_pauses():
-        robot.control_joint_velocities(callback)
-
-
-def board_outline(target) -> np.ndarray:
-    (x0, x1), (y0, y1) = target.x_range_m, target.y_range_m
-    return np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
-
-
-def plan_views(config, model: PandaModel, view: PinholeView, q_start: np.ndarray):
-    """Camera poses around the nominal target, their IK solutions and the visiting order."""
-    sec = config.calibrate
-    target = make_target(config.scene.target)
-    T_base_board = placed_T_base_target(target)
-    X = nominal_T_flange_camera(config.camera)
-    x_hint = model.fk(q_start, X)[:3, 0]
-    T_cams = calibration_viewpoints(T_base_board, board_outline(target), view, sec.n_views,
-                                    sec.stand_off_m, sec.max_tilt_deg, x_hint,
-                                    max_roll_deg=sec.max_roll_deg)
-    # One seed for all views (the most frontal one's solution), so they share one arm posture.
-    first = solve_views(model, T_cams[:1], X, q_start)
-    seed = first.q[0] if first.q else q_start
-    reach = solve_views(model, T_cams, X, seed)
-    order = order_greedy(q_start, reach.q, 1.0 / model.dq_max_rad_s)
-    return T_cams, reach, order
-
-
 def run(ctx) -> dict:
-    cfg, sec = ctx.config, ctx.section
+    cfg = ctx.config
+    sec = cfg.calibrate
     t_start = time.perf_counter()
     tcfg = cfg.scene.target
     if (tcfg.rows + tcfg.cols) % 2 == 0:
@@ -92,9 +46,10 @@ def run(ctx) -> dict:
     view = PinholeView(dev.left.K, dev.left.width, dev.left.height,
                        cal.inv(dev.right_from_left.T))
     q_start = robot.read_once().q
-    T_cams, reach, order = plan_views(cfg, model, view, q_start)
+    T_cams, reach, order = plan_calibration_views(cfg, model, view, q_start)
     if reach.skipped:
-        ctx.log(f"{len(reach.skipped)} of {len(T_cams)} calibration views are out of reach; skipped")
+        ctx.log(f"{len(reach.skipped)} of {len(T_cams)} calibration views are out of reach; "
+                f"skipped")
 
     records, pts_l, pts_r, flanges = [], [], [], []
     gt = None
@@ -103,10 +58,8 @@ def run(ctx) -> dict:
     with cleanup(lambda: backend.place_calibration_target(False)):
         for k in ctx.progress(order, "views"):
             t0 = time.perf_counter()
-            move_joints(robot, reach.q[k], speed_scale=sec.speed_scale)
-            hold(robot, sec.settle_s)
-            state = robot.read_once()
-            frame = camera.capture()
+            state, frame = capture_at(robot, camera, reach.q[k], speed_scale=sec.speed_scale,
+                                      settle_s=sec.settle_s)
             t1 = time.perf_counter()
             if gt is None:
                 gt = ctx.ground_truth()  # after a boundary call, so a replay has caught up

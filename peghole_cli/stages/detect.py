@@ -17,14 +17,17 @@ centroids here would be corrected twice.  (The calibration is also not an input 
 from __future__ import annotations
 
 import hashlib
-import json
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from peghole_cli.artefacts import scan_images
 from peghole_cli.errors import StageInputMissing
+from peghole_cli.viz.plots_vision import overlay
+
+__all__ = ["VERSION", "key_extra", "overlay", "run"]
 
 VERSION = "2"
 
@@ -35,48 +38,10 @@ def key_extra(config) -> str:
     return hashlib.sha256(resolve_model(config.detect.model).read_bytes()).hexdigest()
 
 
-def scan_images(scan_dir: Path) -> list[tuple[str, str, Path]]:
-    """(view name, 'left'|'right', path) of every scan image, in view order."""
-    out: list[tuple[str, str, Path]] = []
-    views_file = scan_dir / "views.json"
-    if views_file.is_file():
-        views = json.loads(views_file.read_text())
-        if isinstance(views, dict):
-            views = views.get("views", [])
-        for i, v in enumerate(views):
-            name = str(v.get("name", v.get("index", i))) if isinstance(v, dict) else str(i)
-            for side in ("left", "right"):
-                f = v.get(side) if isinstance(v, dict) else None
-                if f and (scan_dir / f).is_file():
-                    out.append((name, side, scan_dir / f))
-    if not out:
-        for side in ("left", "right"):
-            for p in sorted(scan_dir.glob(f"**/*_{side}.png")):
-                out.append((p.name[: -len(f"_{side}.png")], side, p))
-        out.sort(key=lambda t: (t[0], t[1]))
-    return out
-
-
-def overlay(gray: np.ndarray, dets) -> np.ndarray:
-    img = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
-    for k, d in enumerate(dets):
-        x0, y0, x1, y1 = (int(round(v)) for v in d.box_xyxy)
-        cv2.rectangle(img, (x0, y0), (x1, y1), (0, 200, 0), 1)
-        cv2.putText(img, f"{k} {d.score:.2f}", (x0, max(y0 - 3, 10)), cv2.FONT_HERSHEY_SIMPLEX,
-                    0.4, (0, 200, 0), 1, cv2.LINE_AA)
-        if d.centroid_xy is not None:
-            cx, cy = d.centroid_xy
-            s = 16  # 4 fractional bits: the marker sits on the sub-pixel centre
-            cv2.drawMarker(img, (int(round(cx)), int(round(cy))), (0, 0, 255), cv2.MARKER_CROSS, 9, 1)
-            cv2.circle(img, (int(round(cx * s)), int(round(cy * s))), 2 * s, (0, 0, 255), 1,
-                       cv2.LINE_AA, shift=4)
-    return img
-
-
 def run(ctx) -> dict:
     from peghole_cli.vision.detector import HoleDetector, read_image
 
-    cfg = ctx.section
+    cfg = ctx.config.detect
     scan_dir = ctx.input_dir("scan")
     images = scan_images(scan_dir)
     if not images:

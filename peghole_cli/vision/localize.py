@@ -16,41 +16,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
-from peghole_cli.dic.stereo import StereoRig, triangulate
-
-# ---------------------------------------------------------------------------------- cameras
-
-
-def camera_rays(uv: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """(N, 3) unit viewing directions (camera frame) of distorted pixels ``uv`` (N, 2)."""
-    uv = np.asarray(uv, float).reshape(-1, 2)
-    xn = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, dist).reshape(-1, 2)
-    d = np.column_stack([xn, np.ones(len(xn))])
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
-
-
-def rig_cameras(rig: StereoRig) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
-    """Per imager: (K, dist, R_left_cam, centre in the left frame)."""
-    R_l_r = rig.R.T
-    return {"left": (rig.K_left, rig.dist_left, np.eye(3), np.zeros(3)),
-            "right": (rig.K_right, rig.dist_right, R_l_r, -R_l_r @ rig.t)}
-
-
-def rays_left_frame(uv: np.ndarray, rig: StereoRig, side: str) -> tuple[np.ndarray, np.ndarray]:
-    """Origins (N, 3) and unit directions (N, 3) in the LEFT camera frame of ``side``'s pixels."""
-    K, dist, R, c = rig_cameras(rig)[side]
-    d = camera_rays(uv, K, dist) @ R.T
-    return np.broadcast_to(c, d.shape).copy(), d
-
+from peghole_cli.camera import Camera, StereoRig
+from peghole_cli.dic.stereo import triangulate
+from peghole_cli.geometry import perpendicular
 
 def epipolar_distance_px(uv_left: np.ndarray, uv_right: np.ndarray, rig: StereoRig) -> np.ndarray:
     """(Nl, Nr) distance [right px] of each right point from each left point's epipolar line
     (undistorted; ``x_r^T E x_l = 0`` with ``E = [t]x R``)."""
-    xl = camera_rays(uv_left, rig.K_left, rig.dist_left)
-    xr = camera_rays(uv_right, rig.K_right, rig.dist_right)
+    xl = rig.left.rays(uv_left)
+    xr = rig.right.rays(uv_right)
     xl = xl / xl[:, 2:3]
     xr = xr / xr[:, 2:3]
     t = rig.t
@@ -111,7 +87,7 @@ def conic_centre(pts: np.ndarray) -> np.ndarray:
 
 
 def circle_centre_shift_px(c_cam: np.ndarray, n_cam: np.ndarray, radius_m: float,
-                           K: np.ndarray, R_cam: np.ndarray | None = None,
+                           camera: Camera, R_cam: np.ndarray | None = None,
                            o_cam: np.ndarray | None = None) -> np.ndarray:
     """Image of the centre of a circle MINUS the centre of its image ellipse [px, undistorted].
 
@@ -129,20 +105,8 @@ def circle_centre_shift_px(c_cam: np.ndarray, n_cam: np.ndarray, radius_m: float
     th = np.linspace(0, 2 * np.pi, 72, endpoint=False)
     P = c_cam + radius_m * (np.cos(th)[:, None] * u + np.sin(th)[:, None] * v)
     P = np.vstack([P, c_cam]) - o_cam
-    Pc = P @ R_cam  # into the camera's own frame
-    uv = Pc[:, :2] / Pc[:, 2:3] @ K[:2, :2].T + K[:2, 2]
+    uv = camera.project_pinhole(P @ R_cam)  # in the camera's own frame, undistorted
     return uv[-1] - conic_centre(uv[:-1])
-
-
-def undistort_px(uv: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    xn = cv2.undistortPoints(np.asarray(uv, float).reshape(-1, 1, 2), K, dist).reshape(-1, 2)
-    return xn @ K[:2, :2].T + K[:2, 2]
-
-
-def ray_from_undistorted_px(uv_u: np.ndarray, K: np.ndarray) -> np.ndarray:
-    d = np.column_stack([(np.asarray(uv_u, float).reshape(-1, 2) - K[:2, 2]) @ np.linalg.inv(K[:2, :2]).T,
-                         np.ones(len(np.atleast_2d(uv_u)))])
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
 # ------------------------------------------------------------------------ the local surface
@@ -151,9 +115,7 @@ def ray_from_undistorted_px(uv_u: np.ndarray, K: np.ndarray) -> np.ndarray:
 def tangent_frame(n: np.ndarray) -> np.ndarray:
     """3x3 rotation with columns (e1, e2, n), e1 the most x-like direction across n."""
     n = np.asarray(n, float) / np.linalg.norm(n)
-    ref = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = ref - n * (ref @ n)
-    e1 /= np.linalg.norm(e1)
+    e1 = perpendicular(n)
     return np.column_stack([e1, np.cross(n, e1), n])
 
 
@@ -392,19 +354,17 @@ class RimImage:
 
     Attributes:
       gray: (H, W) float image; T_cam_frame: 4x4 from the fit's frame into this camera's optical
-      frame; K, dist: its intrinsics (OpenCV model).
+      frame; camera: its intrinsics.
     """
 
     gray: np.ndarray
     T_cam_frame: np.ndarray
-    K: np.ndarray
-    dist: np.ndarray
+    camera: Camera
 
     def project(self, p: np.ndarray) -> np.ndarray:
         """(N, 2) distorted pixels of (N, 3) points of the fit's frame."""
         q = np.asarray(p, float) @ self.T_cam_frame[:3, :3].T + self.T_cam_frame[:3, 3]
-        uv, _ = cv2.projectPoints(q.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)
-        return uv.reshape(-1, 2)
+        return self.camera.project(q)
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,8 @@
 Pure geometry on the NOMINAL world (nominal target place, nominal workpiece placement and its
 uncertainty); no randomness -- the views are low-discrepancy sequences, so the same config gives
 the same plan.  Poses are ``T_base_cam`` of the left (master) optical frame (OpenCV: x right,
-y down, z forward); a flange pose is ``T_base_cam @ inv(T_flange_cam)``.
+y down, z forward); a flange pose is ``T_base_cam @ inv(T_flange_cam)``.  Which of them the
+arm reaches, and in which order, is `peghole_cli.planning.views`.
 """
 
 from __future__ import annotations
@@ -12,32 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from peghole_cli.control.ik import ik
-from peghole_cli.control.model import PandaModel
+from peghole_cli.geometry import pose, rot_x, rot_y, rot_z
 
 GOLDEN_ANGLE_RAD = np.pi * (3.0 - np.sqrt(5.0))
-
-
-def _pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = p
-    return T
-
-
-def _rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rot_x(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _rot_y(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
 def van_der_corput(k: int, base: int) -> float:
@@ -59,7 +37,7 @@ def look_at(p_eye: np.ndarray, p_target: np.ndarray, x_hint: np.ndarray) -> np.n
     if np.linalg.norm(x) < 1e-6:
         raise ValueError("look_at: x_hint is parallel to the view direction")
     x /= np.linalg.norm(x)
-    return _pose(np.column_stack([x, np.cross(z, x), z]), p_eye)
+    return pose(np.column_stack([x, np.cross(z, x), z]), p_eye)
 
 
 # ============================================================================ visibility
@@ -156,7 +134,7 @@ def calibration_viewpoints(T_base_board: np.ndarray, board_outline_board: np.nda
         dist = stand_off_m * (1.0 + distance_spread * (2.0 * van_der_corput(k + 1, 5) - 1.0))
         roll = np.deg2rad(max_roll_deg) * (2.0 * van_der_corput(k + 1, 3) - 1.0)
         T = look_at(centre + dist * d, centre, x_hint - normal * (normal @ x_hint))
-        T[:3, :3] = T[:3, :3] @ _rot_z(roll)
+        T[:3, :3] = T[:3, :3] @ rot_z(roll)
         # Pan so that the board centre lands off the image centre.
         r_px = f * radius / dist
         free_u = max(0.0, 0.5 * view.width_px - r_px - margin_px)
@@ -167,7 +145,7 @@ def calibration_viewpoints(T_base_board: np.ndarray, board_outline_board: np.nda
             pan = np.arctan(scale * a * free_u / f)
             tlt = np.arctan(scale * b * free_v / f)
             Tp = T.copy()
-            Tp[:3, :3] = T[:3, :3] @ _rot_y(-pan) @ _rot_x(tlt)
+            Tp[:3, :3] = T[:3, :3] @ rot_y(-pan) @ rot_x(tlt)
             if view.stereo_inside(Tp, outline_base, margin_px).all():
                 break
         views.append(Tp)
@@ -207,46 +185,6 @@ def placement_extremes(dx_m: float, dy_m: float, dyaw_rad: float) -> list[tuple[
 def displaced(T_base_nominal: np.ndarray, dx: float, dy: float, dyaw: float) -> np.ndarray:
     """The nominal pose moved by (dx, dy) in the base frame and turned by dyaw about its z."""
     T = T_base_nominal.copy()
-    T[:3, :3] = _rot_z(dyaw) @ T[:3, :3]
+    T[:3, :3] = rot_z(dyaw) @ T[:3, :3]
     T[:3, 3] = T[:3, 3] + np.array([dx, dy, 0.0])
     return T
-
-
-# ============================================================================ robot side
-
-
-@dataclass(frozen=True)
-class ReachableViews:
-    """IK solutions of a list of camera poses; ``index`` maps back to the input list."""
-
-    index: list[int]
-    q: list[np.ndarray]
-    skipped: list[int]
-
-
-def solve_views(model: PandaModel, T_base_cams: list[np.ndarray], T_flange_cam: np.ndarray,
-                q_seed: np.ndarray, limit_margin_rad: float = 0.1) -> ReachableViews:
-    """IK for each camera pose from the same seed (so solutions share one arm posture)."""
-    idx, qs, skipped = [], [], []
-    for i, T in enumerate(T_base_cams):
-        sol = ik(model, T, q_seed, T_flange_cam, max_iterations=500,
-                 limit_margin_rad=limit_margin_rad)
-        if sol.converged:
-            idx.append(i)
-            qs.append(sol.q)
-        else:
-            skipped.append(i)
-    return ReachableViews(idx, qs, skipped)
-
-
-def order_greedy(q_start: np.ndarray, qs: list[np.ndarray], weights: np.ndarray | None = None) -> list[int]:
-    """Visit order: always the nearest remaining configuration (weighted max-norm, ~move time)."""
-    w = np.ones(len(q_start)) if weights is None else np.asarray(weights, float)
-    left = list(range(len(qs)))
-    order, q = [], np.asarray(q_start, float)
-    while left:
-        j = min(left, key=lambda i: float(np.max(np.abs(qs[i] - q) * w)))
-        order.append(j)
-        left.remove(j)
-        q = qs[j]
-    return order
