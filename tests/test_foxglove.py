@@ -62,10 +62,10 @@ def _surface_artefacts(root: Path, gt, cfg) -> None:
 
 def make_recording(root: Path) -> Path:
     from backends.mujoco.backend import MujocoBackend
-    from peghole_cli.pipeline.context import Progress, StageContext
     from peghole_cli.recording.mcap_io import RecordingWriter
     from peghole_cli.recording.recorder import RecordingBackend
     from peghole_cli.stages import approach, insert
+    from peghole_cli.stages.context import Progress, StageContext
     from peghole_cli.viz.foxglove_scene import FoxgloveScene
     from tests.backend_contract import contract_config
     from tests.test_stage_approach_insert import holes_doc

@@ -19,7 +19,6 @@ import pytest
 from peghole_cli.config import load_config
 from peghole_cli.errors import BackendUnavailable, UserError
 from peghole_cli.pipeline import preflight
-from peghole_cli.pipeline.context import Progress
 from peghole_cli.pipeline.graph import STAGES, StageSpec
 from peghole_cli.pipeline.runner import (
     MANIFEST,
@@ -29,6 +28,7 @@ from peghole_cli.pipeline.runner import (
     manifest_digest,
     read_manifest,
 )
+from peghole_cli.stages.context import Progress
 from tests.fake_stages import first, second
 
 REPO = Path(__file__).resolve().parents[1]

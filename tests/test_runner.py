@@ -6,9 +6,9 @@ import pytest
 
 from peghole_cli.config import load_config
 from peghole_cli.errors import StageInputMissing, StageNotImplemented
-from peghole_cli.pipeline.context import Progress
 from peghole_cli.pipeline.graph import StageSpec
 from peghole_cli.pipeline.runner import Runner, read_manifest
+from peghole_cli.stages.context import Progress
 from tests.fake_stages import first, second
 
 STAGES = (

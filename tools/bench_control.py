@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 import backends.mujoco  # noqa: E402,F401  (MUJOCO_GL before mujoco)
 from peghole_cli.config import Config  # noqa: E402
-from peghole_cli.pipeline.context import Progress, StageContext  # noqa: E402
+from peghole_cli.stages.context import Progress, StageContext  # noqa: E402
 
 SMALL_CAMERA = {"width_px": 128, "height_px": 96, "fx_px": 64.0, "fy_px": 64.0}
 

@@ -29,9 +29,9 @@ from typing import Any
 
 import peghole_cli
 from peghole_cli.errors import StageInputMissing, StageNotImplemented, TaskFailed, UserError
-from peghole_cli.pipeline.context import Progress, StageContext
 from peghole_cli.pipeline.graph import STAGES, StageSpec, upstream
 from peghole_cli.recording.codec import to_jsonable
+from peghole_cli.stages.context import Progress, StageContext
 
 MANIFEST = "manifest.json"
 

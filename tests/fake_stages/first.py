@@ -3,13 +3,15 @@
 import json
 import os
 
+from peghole_cli.stages.context import StageContext
+
 VERSION = "1"
 RUNS: list[str] = []
 
 
-def run(ctx):
+def run(ctx: StageContext) -> dict:
     RUNS.append("first")
-    value = ctx.section.score_threshold
+    value = ctx.config.detect.score_threshold
     (ctx.out_dir / "value.json").write_text(json.dumps({"value": value}))
     if os.environ.get("FAKE_STAGE_NONDETERMINISTIC"):  # like a re-scan on hardware
         (ctx.out_dir / "noise.txt").write_text(str(len(RUNS)))

@@ -2,11 +2,13 @@
 
 import json
 
+from peghole_cli.stages.context import StageContext
+
 VERSION = "1"
 RUNS: list[str] = []
 
 
-def run(ctx):
+def run(ctx: StageContext) -> dict:
     RUNS.append("second")
     v = json.loads((ctx.input_dir("detect") / "value.json").read_text())["value"]
     (ctx.out_dir / "double.json").write_text(json.dumps({"double": 2 * v}))
