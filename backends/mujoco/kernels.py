@@ -1,34 +1,35 @@
-"""Small per-step kernels of the plant (numba): a 1 kHz loop cannot afford a dozen numpy calls."""
+"""Small per-step kernels of the plant (numba): a 1 kHz loop cannot afford a dozen numpy calls.
+
+The joint friction is the controller model's own Gaz kernel (`peghole_cli.control._kernels`):
+the plant and the model share one implementation of the equation.
+"""
 
 from __future__ import annotations
-
-import math
 
 import numba
 import numpy as np
 
+from peghole_cli.control._kernels import gaz_friction as friction_torque
 
-@numba.njit(cache=True)
-def friction_torque(dq, phi1, phi2, phi3, out):
-    """Gaz friction tau_f(dq) into ``out`` (see `peghole_cli.control.model.gaz_friction`)."""
-    for i in range(dq.shape[0]):
-        out[i] = phi1[i] / (1.0 + math.exp(-phi2[i] * (dq[i] + phi3[i]))) \
-            - phi1[i] / (1.0 + math.exp(-phi2[i] * phi3[i]))
+__all__ = ["accumulate_link_torque", "friction_torque", "negate_into", "velocity_change",
+           "velocity_command", "warm_up"]
+
+jit = numba.njit(cache=True)
 
 
-@numba.njit(cache=True)
+@jit
 def negate_into(src, dst):
     for i in range(src.shape[0]):
         dst[i] = -src[i]
 
 
-@numba.njit(cache=True)
+@jit
 def velocity_change(qvel, qvel0, inv_dt, out):
     for i in range(out.shape[0]):
         out[i] = (qvel[i] - qvel0[i]) * inv_dt
 
 
-@numba.njit(cache=True)
+@jit
 def accumulate_link_torque(Mddq, armature, ddq, bias, constraint, tau_f, with_friction, acc):
     """acc += M_link ddq + bias - constraint (+ tau_f): the link-side sensor torque (eq. 3)."""
     for i in range(acc.shape[0]):
@@ -38,7 +39,7 @@ def accumulate_link_torque(Mddq, armature, ddq, bias, constraint, tau_f, with_fr
         acc[i] += t
 
 
-@numba.njit(cache=True)
+@jit
 def velocity_command(dq_d, kp_over_kv, q_d, q, out):
     """Velocity-actuator command dq_d + K_p/K_v (q_d - q): adds the integral of the error."""
     for i in range(out.shape[0]):

@@ -29,6 +29,7 @@ import pybullet as p
 
 from backends.simloop import SimulatedPandaLoop
 from peghole_cli.config import Config
+from peghole_cli.control._kernels import gaz_friction, gaz_friction_slope
 from peghole_cli.interfaces import (
     CONTROL_PERIOD_NS,
     CONTROL_PERIOD_S,
@@ -44,10 +45,12 @@ EFFORT_NM = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])
 
 
 def gaz_friction_and_slope(dq: np.ndarray, phi1, phi2, phi3) -> tuple[np.ndarray, np.ndarray]:
-    """Gaz friction tau_f(dq) (`peghole_cli.control.model.gaz_friction`) and its derivative."""
-    s = 1.0 / (1.0 + np.exp(-phi2 * (dq + phi3)))
-    tau_f = phi1 * s - phi1 / (1.0 + np.exp(-phi2 * phi3))
-    return tau_f, phi1 * phi2 * s * (1.0 - s)
+    """Gaz friction tau_f(dq) and its derivative: the controller model's one kernel of each."""
+    dq = np.asarray(dq, dtype=float)
+    tau_f, slope = np.empty_like(dq), np.empty_like(dq)
+    gaz_friction(dq, phi1, phi2, phi3, tau_f)
+    gaz_friction_slope(dq, phi1, phi2, phi3, slope)
+    return tau_f, slope
 
 
 class PybulletRobot(SimulatedPandaLoop):

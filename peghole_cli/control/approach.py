@@ -5,6 +5,10 @@ as the secondary task while the primary task aligns the peg axis with the insert
 Frames: Σp's z axis a_p points out of the peg and Σh's z axis a_h is the OUTWARD hole normal
 (DESIGN §3), so the peg is aligned when ``a_p = -a_h``: eq. (6) is evaluated with the insertion
 direction ``-a_h`` in the role of the paper's a_h.
+
+`approach_params` builds the controller's constants from the typed config (a pure function),
+`ApproachController` is the control callback over them (`_period.approach_period`), and
+`run_approach` runs it on a robot.
 """
 
 from __future__ import annotations
@@ -14,13 +18,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from peghole_cli.config import ApproachConfig
 from peghole_cli.control import _period as P
 from peghole_cli.control.chain import SerialChain
 from peghole_cli.control.clik import ALIGN_DAMPING, POSITION_DAMPING, POSITION_THRESHOLD
-from peghole_cli.control.fastlimit import FastRateLimiter as RateLimiter
+from peghole_cli.control.limits import rate_limits
 from peghole_cli.control.model import PandaModel
-from peghole_cli.interfaces import JointVelocities, RobotState
+from peghole_cli.control.realtime import no_gc_pauses
+from peghole_cli.interfaces import CONTROL_PERIOD_S, JointVelocities, Robot, RobotState
 from peghole_cli.limits import panda_limits
+
+LAST_JOINT_MARGIN_RAD = 0.1
+"""The finger task turns to the direction the last joint reaches with this much to spare: a
+motion that ends pressed against a joint stop leaves a constraint torque that the insertion's
+observer would read as a contact."""
+
+Waypoints = list[tuple[np.ndarray, float]]
 
 
 @dataclass(frozen=True)
@@ -32,74 +45,81 @@ class ApproachResult:
     log: dict
 
 
+def approach_waypoints(p_hole: np.ndarray, a_hole: np.ndarray, delta1_m: float,
+                       pre_approach_m: float, duration_s: float,
+                       final_duration_s: float) -> Waypoints:
+    """P0 = O_h + (Δ1 + pre) a_h, then P1 = O_h + Δ1 a_h along the axis (P0 skipped if pre = 0)."""
+    P1 = p_hole + delta1_m * a_hole
+    if pre_approach_m <= 0.0:
+        return [(P1, duration_s)]
+    return [(p_hole + (delta1_m + pre_approach_m) * a_hole, duration_s), (P1, final_duration_s)]
+
+
+def approach_params(cfg: ApproachConfig, model: PandaModel, T_flange_pegtip: np.ndarray,
+                    T_base_hole: np.ndarray) -> np.ndarray:
+    """The approach's constants (`_period.APPROACH_PARAMS`, shape (1,)) from the config.
+
+    The tip passes P0 and stops at P1 of `approach_waypoints`; the alignment target is the
+    insertion direction ``-a_h``; with ``k_finger_alignment`` > 0 the finger task turns the
+    gripper until its fingers are perpendicular to the hole frame's x axis.
+    """
+    T_h = np.asarray(T_base_hole, dtype=float)
+    p_h, a_h = T_h[:3, 3], T_h[:3, 2]
+    waypoints = approach_waypoints(p_h, a_h, cfg.delta1_m, cfg.pre_approach_m, cfg.duration_s,
+                                   cfg.final_duration_s)
+    return _params(model, T_flange_pegtip, -a_h, waypoints, k=cfg.k_alignment,
+                   K=np.asarray(cfg.K_position, dtype=float), tol_sigma1=cfg.alignment_tolerance,
+                   tol_position_m=cfg.position_tolerance_m,
+                   settle_timeout_s=cfg.settle_timeout_s, x_hole=T_h[:3, 0],
+                   k_finger=cfg.k_finger_alignment)
+
+
+def _params(model: PandaModel, T_flange_pegtip: np.ndarray, a_insert: np.ndarray,
+            waypoints: Waypoints, *, k: float, K: np.ndarray, tol_sigma1: float,
+            tol_position_m: float, settle_timeout_s: float, x_hole: np.ndarray | None,
+            k_finger: float) -> np.ndarray:
+    if not 1 <= len(waypoints) <= P.MAX_SEGMENTS:
+        raise ValueError(f"1 to {P.MAX_SEGMENTS} waypoints, got {len(waypoints)}")
+    lim = panda_limits()  # the robot's range (narrower than the URDF's)
+    chain = SerialChain.from_pinocchio(model.model, model.flange_id)
+    out = np.zeros(1, P.APPROACH_PARAMS)
+    p = out[0]
+    for name in ("R_pl", "p_pl", "axis", "T_last_flange"):
+        p[name] = getattr(chain, name)
+    p["T_ff"] = np.asarray(T_flange_pegtip, dtype=float)
+    p["a_insert"] = np.asarray(a_insert, dtype=float) / np.linalg.norm(a_insert)
+    p["n_seg"] = len(waypoints)
+    for i, (pt, T) in enumerate(waypoints):
+        p["seg_goal"][i], p["seg_T"][i] = pt, T
+    p["t_end"] = sum(float(T) for _, T in waypoints)
+    p["k"], p["K"] = float(k), K
+    p["tol_sigma1"], p["tol_position"] = tol_sigma1, tol_position_m
+    p["settle_timeout"] = settle_timeout_s
+    p["has_finger"] = x_hole is not None and k_finger > 0.0
+    p["x_hole"] = np.zeros(3) if x_hole is None else x_hole
+    p["k_finger"] = float(k_finger)
+    p["q7_lo"] = float(lim.position_min_rad[6]) + LAST_JOINT_MARGIN_RAD
+    p["q7_hi"] = float(lim.position_max_rad[6]) - LAST_JOINT_MARGIN_RAD
+    p["align_damping"] = ALIGN_DAMPING
+    p["position_damping"], p["position_threshold"] = POSITION_DAMPING, POSITION_THRESHOLD
+    p["lim_J"], p["lim_A"], p["lim_V"] = rate_limits()
+    p["lim_dt"] = CONTROL_PERIOD_S
+    return out
+
+
 class ApproachController:
-    """Control callback for ``robot.control_joint_velocities``.
+    """Control callback for ``robot.control_joint_velocities`` over `approach_params`.
 
-    Args:
-      model, T_flange_pegtip: the controller's model and the nominal Σp (eqs. 1-2).
-      a_insert: unit insertion direction in the base frame (-a_h), the alignment target.
-      waypoints: [(p_base (3,), duration_s)], the tip passes through them in order; the last is P1.
-      k, K: gains of eq. (8) (Table I: 1 and diag(150)).
-      tol_sigma1, tol_position_m: convergence tolerances at P1.
-      settle_timeout_s: how long after the last segment to wait for convergence.
-      x_hole, k_finger: optional tertiary task (`clik.tertiary_velocity`): turn the gripper about
-        the peg axis until its finger direction is perpendicular to ``x_hole``, to whichever of
-        the two such directions (half a turn apart) the last joint reaches with
-        ``last_joint_margin_rad`` to spare (`clik.choose_finger_direction`): the nearest one can
-        lie beyond joint 7's range, and a motion that ends pressed against a joint stop leaves a
-        constraint torque that the insertion's observer would read as a contact.
-
-    The period is one compiled call, `_period.approach_period`, made of the `clik` equations
-    (tested equal to them period by period in ``tests/test_control_chain.py``); its constants and
-    state are the structured scalars ``self.P`` and ``self.S``.
+    Its state is the structured scalar ``self.S`` (`_period.APPROACH_STATE`).
     """
 
-    def __init__(self, model: PandaModel, T_flange_pegtip: np.ndarray, a_insert: np.ndarray,
-                 waypoints: list[tuple[np.ndarray, float]], *, k: float = 1.0,
-                 K: np.ndarray = (150.0, 150.0, 150.0), tol_sigma1: float = 1e-6,
-                 tol_position_m: float = 1e-4, settle_timeout_s: float = 20.0,
-                 x_hole: np.ndarray | None = None, k_finger: float = 0.0,
-                 last_joint_margin_rad: float = 0.1):
-        self.a_insert = np.asarray(a_insert, dtype=float) / np.linalg.norm(a_insert)
-        self.waypoints = [(np.asarray(p, dtype=float), float(T)) for p, T in waypoints]
-        if not 1 <= len(self.waypoints) <= P.MAX_SEGMENTS:
-            raise ValueError(f"1 to {P.MAX_SEGMENTS} waypoints, got {len(self.waypoints)}")
-        self.k = float(k)
-        self.K = np.asarray(K, dtype=float)
-        self.tol_sigma1 = tol_sigma1
-        self.tol_position_m = tol_position_m
-        self.settle_timeout_s = settle_timeout_s
-        self.x_hole = None if x_hole is None else np.asarray(x_hole, dtype=float)
-        self.k_finger = float(k_finger)
-        lim = panda_limits()  # the robot's range (narrower than the URDF's)
-        limiter = RateLimiter()
-        chain = SerialChain.from_pinocchio(model.model, model.flange_id)
-        self.P = np.zeros(1, P.APPROACH_PARAMS)
-        p = self.P[0]
-        for name in ("R_pl", "p_pl", "axis", "T_last_flange"):
-            p[name] = getattr(chain, name)
-        p["T_ff"] = np.asarray(T_flange_pegtip, dtype=float)
-        p["a_insert"] = self.a_insert
-        p["n_seg"] = len(self.waypoints)
-        for i, (pt, T) in enumerate(self.waypoints):
-            p["seg_goal"][i], p["seg_T"][i] = pt, T
-        p["t_end"] = sum(T for _, T in self.waypoints)
-        p["k"], p["K"] = self.k, self.K
-        p["tol_sigma1"], p["tol_position"] = tol_sigma1, tol_position_m
-        p["settle_timeout"] = settle_timeout_s
-        p["has_finger"] = self.x_hole is not None and self.k_finger > 0.0
-        p["x_hole"] = np.zeros(3) if self.x_hole is None else self.x_hole
-        p["k_finger"] = self.k_finger
-        p["q7_lo"] = float(lim.position_min_rad[6]) + last_joint_margin_rad
-        p["q7_hi"] = float(lim.position_max_rad[6]) - last_joint_margin_rad
-        p["align_damping"] = ALIGN_DAMPING
-        p["position_damping"], p["position_threshold"] = POSITION_DAMPING, POSITION_THRESHOLD
-        p["lim_J"], p["lim_A"], p["lim_V"], p["lim_dt"] = (limiter._J, limiter._A, limiter._V,
-                                                           limiter.dt_s)
+    def __init__(self, params: np.ndarray):
+        self.P = params
+        p = params[0]
         self.S = np.zeros(1, P.APPROACH_STATE)
         self.S[0]["sigma1"] = np.inf
         self.S[0]["position_error"] = np.inf
-        T_total = sum(T for _, T in self.waypoints) + settle_timeout_s + 1.0
+        T_total = float(p["t_end"]) + float(p["settle_timeout"]) + 1.0
         self._log = np.zeros((int(T_total * 1000) + 10, P.APPROACH_LOG_WIDTH))
         # Load the compiled period now, not in the first 1 ms period (see `InsertionController`).
         z = np.zeros(7)
@@ -107,7 +127,8 @@ class ApproachController:
 
     @property
     def P1(self) -> np.ndarray:
-        return self.waypoints[-1][0]
+        p = self.P[0]
+        return p["seg_goal"][int(p["n_seg"]) - 1].copy()
 
     @property
     def t(self) -> float:
@@ -153,11 +174,11 @@ class ApproachController:
         return ApproachResult(self.converged, self.sigma1, self.position_error_m, self.t, log)
 
 
-def approach_waypoints(p_hole: np.ndarray, a_hole: np.ndarray, delta1_m: float,
-                       pre_approach_m: float, duration_s: float,
-                       final_duration_s: float) -> list[tuple[np.ndarray, float]]:
-    """P0 = O_h + (Δ1 + pre) a_h, then P1 = O_h + Δ1 a_h along the axis (P0 skipped if pre = 0)."""
-    P1 = p_hole + delta1_m * a_hole
-    if pre_approach_m <= 0.0:
-        return [(P1, duration_s)]
-    return [(p_hole + (delta1_m + pre_approach_m) * a_hole, duration_s), (P1, final_duration_s)]
+
+def run_approach(robot: Robot, model: PandaModel, T_flange_pegtip: np.ndarray,
+                 T_base_hole: np.ndarray, cfg: ApproachConfig) -> tuple[ApproachResult, RobotState]:
+    """Run the approach to P1 of ``T_base_hole``; (its result, the final robot state)."""
+    ctl = ApproachController(approach_params(cfg, model, T_flange_pegtip, T_base_hole))
+    with no_gc_pauses():
+        final = robot.control_joint_velocities(ctl)
+    return ctl.result(), final

@@ -1,9 +1,9 @@
 """The controller's model of the Panda (pinocchio), built from the plant's own description.
 
 Eq. (3) of the paper: ``M(q) ddq + C(q, dq) dq + F(dq) + g(q) = tau + J^T h``.  `PandaModel`
-gives M, C (so that ``C^T dq`` of the momentum observer, eq. (10), is available), g, the Gaz friction
-``tau_f(dq)``, forward kinematics of the flange and of frames rigidly attached to it (Σp of eqs.
-(1)-(2), the camera of eq. (4)) and their geometric Jacobians in the base frame.
+gives M, C (so that ``C^T dq`` of the momentum observer, eq. (10), is available), g, the Gaz
+friction ``tau_f(dq)``, forward kinematics of the flange and of frames rigidly attached to it
+(Σp of eqs. (1)-(2), the camera of eq. (4)) and their geometric Jacobians in the base frame.
 """
 
 from __future__ import annotations
@@ -12,6 +12,8 @@ import numpy as np
 import pinocchio as pin
 
 from peghole_cli.config import Config, RobotConfig, SceneConfig
+from peghole_cli.control import _kernels as K
+from peghole_cli.geometry import skew
 from peghole_cli.scene.robot_description import (
     FLANGE_LINK,
     PandaDynamics,
@@ -21,18 +23,13 @@ from peghole_cli.scene.robot_description import (
 from peghole_cli.scene.tool import finger_half_opening_m
 
 
-def gaz_friction(dq: np.ndarray, phi1: np.ndarray, phi2: np.ndarray, phi3: np.ndarray) -> np.ndarray:
-    """Gaz 2019 sigmoid friction ``phi1/(1+exp(-phi2(dq+phi3))) - phi1/(1+exp(-phi2 phi3))``.
-
-    The torque the joint needs to overcome friction (it adds to the left side of eq. (3)); zero at
-    rest by construction.
-    """
+def gaz_friction(dq: np.ndarray, phi1: np.ndarray, phi2: np.ndarray,
+                 phi3: np.ndarray) -> np.ndarray:
+    """Gaz 2019 sigmoid friction tau_f(dq) (`_kernels.gaz_friction`, the one implementation)."""
     dq = np.asarray(dq, dtype=float)
-    return phi1 / (1.0 + np.exp(-phi2 * (dq + phi3))) - phi1 / (1.0 + np.exp(-phi2 * phi3))
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    out = np.empty_like(dq)
+    K.gaz_friction(dq, *(np.asarray(v, dtype=float) for v in (phi1, phi2, phi3)), out)
+    return out
 
 
 class PandaModel:
@@ -101,7 +98,8 @@ class PandaModel:
 
     def gravity(self, q: np.ndarray) -> np.ndarray:
         """g(q), (7,)."""
-        return pin.computeGeneralizedGravity(self.model, self.data, np.asarray(q, dtype=float)).copy()
+        q = np.asarray(q, dtype=float)
+        return pin.computeGeneralizedGravity(self.model, self.data, q).copy()
 
     def coriolis_matrix(self, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """C(q, dq), 7x7, with ``dM/dt = C + C^T`` (the property the momentum observer uses)."""
@@ -109,7 +107,7 @@ class PandaModel:
                                          np.asarray(dq, dtype=float)).copy()
 
     def friction(self, dq: np.ndarray) -> np.ndarray:
-        """Gaz sigmoid friction torques tau_f(dq), (7,)."""
+        """Gaz sigmoid friction torques tau_f(dq), (7,), with this model's parameters."""
         d = self.dynamics
         return gaz_friction(dq, d.phi1_Nm, d.phi2_s_per_rad, d.phi3_rad_per_s)
 

@@ -1,4 +1,4 @@
-"""A model-only Panda plant (pinocchio) behind the `Robot` interface, for tests and benchmarks.
+"""A model-only Panda plant (pinocchio) behind the `Robot` interface: a test double.
 
 Not a backend: no camera, no contact geometry.  ``kinematic`` mode integrates the commanded joint
 velocities exactly; ``dynamic`` mode integrates ``M ddq + C dq + g = tau_J + J^T h`` (forward

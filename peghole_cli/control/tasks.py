@@ -1,0 +1,153 @@
+"""The approach and the insertion as tasks on a robot: what the approach and insert stages run.
+
+Each takes the robot, the controller's model, the `Target` and the typed config section, runs the
+controller through the 1 kHz loop and returns the outcome with its metrics.  Simulator truth
+(`SimulatorTruth`, ground truth) only feeds metrics.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from peghole_cli.config import ApproachConfig, InsertConfig
+from peghole_cli.control.approach import ApproachResult, run_approach
+from peghole_cli.control.clik import alignment_error
+from peghole_cli.control.evaluation import (
+    approach_true_errors,
+    eq11_reference,
+    insertion_sigma1,
+    matching_true_hole,
+    rms,
+)
+from peghole_cli.control.insertion import InsertionController, insertion_params
+from peghole_cli.control.model import PandaModel
+from peghole_cli.control.realtime import no_gc_pauses
+from peghole_cli.control.target import Target
+from peghole_cli.interfaces import ControlException, GroundTruth, Robot, RobotState, SimulatorTruth
+
+
+@dataclass(frozen=True)
+class ApproachOutcome:
+    result: ApproachResult
+    final: RobotState
+    metrics: dict
+
+
+def approach(robot: Robot, model: PandaModel, target: Target, cfg: ApproachConfig,
+             gt: GroundTruth | None) -> ApproachOutcome:
+    """§III-C: move the tip to P1, aligned with the insertion direction; its metrics."""
+    res, final = run_approach(robot, model, target.T_flange_pegtip, target.T_base_hole, cfg)
+    log = res.log
+    metrics = {
+        "alignment_error_sq": res.alignment_error_sq,
+        "position_error_mm": res.position_error_m * 1e3,
+        "converged": res.converged,
+        "duration_s": res.duration_s,
+        "control_step_us_p99": float(np.percentile(log["step_us"], 99)),
+    }
+    if gt is not None:
+        metrics.update(approach_true_errors(gt, target.T_base_hole, final.O_T_EE, cfg.delta1_m))
+    return ApproachOutcome(res, final, metrics)
+
+
+@dataclass
+class TruthLog:
+    """The simulator's true wrenches, one per control period (never seen by the controller)."""
+
+    truth: SimulatorTruth
+    peg: list[np.ndarray] = field(default_factory=list)
+    tool: list[np.ndarray] = field(default_factory=list)
+
+    def __call__(self) -> None:
+        self.peg.append(np.asarray(self.truth.peg_contact_wrench(), dtype=float))
+        self.tool.append(np.asarray(self.truth.tool_contact_wrench(), dtype=float))
+
+
+@dataclass(frozen=True)
+class InsertionOutcome:
+    log: dict
+    final: RobotState
+    reflex: str
+    moved_to_P1: bool
+    R0: np.ndarray
+    sigma1: np.ndarray
+    metrics: dict
+
+
+def _step_metrics(log: dict, n: int) -> dict:
+    def pct(col: str, q: int) -> float:
+        return float(np.percentile(log[col], q)) if n else 0.0
+
+    return {"control_step_us_p50": pct("step_us", 50), "control_step_us_p99": pct("step_us", 99),
+            "control_step_us_max": float(log["step_us"].max(initial=0.0)),
+            "control_step_cpu_us_p50": pct("step_cpu_us", 50),
+            "control_step_cpu_us_p99": pct("step_cpu_us", 99)}
+
+
+def insert(robot: Robot, model: PandaModel, target: Target, cfg: InsertConfig,
+           approach_cfg: ApproachConfig, peg_length_m: float, truth: SimulatorTruth | None,
+           gt: GroundTruth | None, log=print) -> InsertionOutcome:
+    """§III-D: the admittance insertion from P1 (approaching P1 again first if the tip is not
+    there, e.g. the run resumed in a new process); its metrics.  In simulation, success and the
+    forces are judged from the truth; on hardware from the estimates."""
+    T_h, T_fp = target.T_base_hole, target.T_flange_pegtip
+    T_tip = robot.read_once().O_T_EE @ T_fp
+    off_m = float(np.linalg.norm(T_tip[:3, 3] - target.P1(approach_cfg.delta1_m)))
+    sig = alignment_error(target.a_insert, T_tip[:3, 2])
+    moved = off_m > cfg.at_P1_tolerance_m or sig > 100 * approach_cfg.alignment_tolerance
+    if moved:
+        log(f"tip {off_m * 1e3:.1f} mm from P1 (sigma1 {sig:.1e}): moving to P1 first")
+        res, _ = run_approach(robot, model, T_fp, T_h, approach_cfg)
+        if not res.converged:
+            log("warning: the move to P1 did not fully converge")
+    probe = TruthLog(truth) if truth is not None else None
+    ctl = InsertionController(insertion_params(cfg, model, T_fp, T_h, peg_length_m), probe)
+    backend_reflex = ""
+    try:
+        with no_gc_pauses():
+            final = robot.control_joint_velocities(ctl)
+    except ControlException as exc:
+        backend_reflex = f"{exc.reason}: {exc.message}"
+        robot.automatic_error_recovery()
+        final = robot.read_once()
+    lg = ctl.log()
+    n = len(lg["t_s"])
+    reflex = ctl.reflex or backend_reflex
+    h_hat = lg["h_hat"]
+    m: dict = {
+        "max_force_N_estimated": float(np.linalg.norm(h_hat[:, :3], axis=1).max(initial=0.0)),
+        "max_moment_Nm_estimated": float(np.linalg.norm(h_hat[:, 3:], axis=1).max(initial=0.0)),
+        "duration_s": float(ctl.t),
+        **_step_metrics(lg, n),
+        "reflex": reflex,
+        "moved_to_P1_first": bool(moved),
+    }
+    depth_est_m = float(-lg["x"][-1, 2]) if n else 0.0
+    m["insertion_depth_mm_estimated"] = depth_est_m * 1e3
+    m["max_force_N"], m["max_moment_Nm"] = m["max_force_N_estimated"], m["max_moment_Nm_estimated"]
+    if probe is not None and probe.peg:
+        peg = np.array(probe.peg)[:n]
+        m["max_force_N"] = float(np.linalg.norm(peg[:, :3], axis=1).max())
+        m["max_moment_Nm"] = float(np.linalg.norm(peg[:, 3:], axis=1).max())
+        tool = np.array(probe.tool)[:n]
+        m["max_tool_force_N"] = float(np.linalg.norm(tool[:, :3], axis=1).max())
+        m["observer_rms_error_N"] = rms(h_hat[:, :3] - tool[:, :3])
+        m["observer_rms_error_Nm"] = rms(h_hat[:, 3:] - tool[:, 3:])
+        ref = eq11_reference(model, T_fp, lg["q_rad"], tool, np.asarray(cfg.K_o))
+        m["observer_rms_error_N_vs_eq11"] = rms(h_hat[:, :3] - ref[:, :3])
+        m["observer_rms_error_Nm_vs_eq11"] = rms(h_hat[:, 3:] - ref[:, 3:])
+    depth_m = depth_est_m
+    if gt is not None:
+        T_true = matching_true_hole(gt, T_h)
+        d = (final.O_T_EE @ gt.T_flange_pegtip)[:3, 3] - T_true[:3, 3]
+        depth_m = float(-d @ T_true[:3, 2])
+        m["insertion_depth_mm"] = depth_m * 1e3
+        m["lateral_error_mm"] = float(np.linalg.norm(d + depth_m * T_true[:3, 2])) * 1e3
+    else:
+        m["insertion_depth_mm"] = depth_m * 1e3
+    m["success"] = bool(not reflex and depth_m >= peg_length_m - cfg.seat_tolerance_m)
+    sigma1 = insertion_sigma1(lg["x"][:, 3:], ctl.R0, target.a_insert) if n else np.zeros(0)
+    m["alignment_error_sq_final"] = float(sigma1[-1]) if n else float("nan")
+    return InsertionOutcome(lg, final, reflex, moved, ctl.R0, sigma1, m)
