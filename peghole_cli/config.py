@@ -14,10 +14,18 @@ import re
 import reprlib
 import stat
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Self
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializeAsAny,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from peghole_cli.errors import ConfigError
 
@@ -105,286 +113,65 @@ class Perturbation(Section):
     )
 
 
-class MujocoBackendConfig(Section):
-    kind: Literal["mujoco"] = "mujoco"
-    timestep_s: float = Field(
-        0.001, gt=0.0, le=0.001,
-        description="Physics time step [s]; the 1 ms control period is an integer number of steps.",
-    )
-    velocity_gain_Nm_s_per_rad: _Upto1e5x7 = Field(
-        (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0),
-        description="Gains of the emulated internal joint-velocity loop of the Panda [N m s/rad].",
-    )
-    position_gain_Nm_per_rad: _Upto1e6x7 = Field(
-        (3000.0, 3000.0, 3000.0, 3000.0, 1250.0, 750.0, 250.0),
-        description=(
-            "Gains on the integral of the joint-velocity error (the commanded velocity integrated "
-            "from the motion start) of the emulated internal loop [N m/rad]; 0 gives a pure "
-            "velocity loop."
-        ),
-    )
-    armature_kgm2: tuple[_Upto10, _Upto10, _Upto10, _Upto10, _Upto10, _Upto10, _Upto10] = Field(
-        (0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05),
-        description=(
-            "Reflected rotor inertia of each joint in the plant (motor side of the torque sensor) "
-            "[kg m^2]."
-        ),
-    )
-    tau_J_includes_friction: bool = Field(
-        False,
-        description=(
-            "Report tau_J with the Gaz joint friction inside it (friction on the link side of the "
-            "torque sensor); default: friction is on the motor side, so tau_J = M ddq + C dq + g - "
-            "J^T h."
-        ),
-    )
-    reflex_contact_force_N: float = Field(
-        150.0, gt=0.0, le=1000.0,
-        description=(
-            "Cartesian reflex: abort a motion when the true contact force on the tool exceeds this "
-            "[N] (a safety limit: it cannot be switched off)."
-        ),
-    )
-    perturbation: Perturbation = Field(
-        default_factory=Perturbation,
-        description="Plant/model mismatch.",
-    )
-    render_gl: Literal["egl", "osmesa", "glfw"] = Field(
-        "egl",
-        description="MuJoCo OpenGL backend for offscreen rendering (MUJOCO_GL).",
+class BackendSection(Section):
+    """The base of every backend's config model, the ``backend:`` section.
+
+    Its ``kind`` names the backend in the registry (`peghole_cli.registry`), which gives the
+    model that validates the rest: each backend owns its model beside its code
+    (``backends/<name>/config.py``, a plugin's ``config_model``).
+    """
+
+    kind: str = Field(
+        min_length=1, max_length=100,
+        description="The backend: one of the names `peghole backends` lists.",
     )
 
-
-class PybulletBackendConfig(Section):
-    kind: Literal["pybullet"] = "pybullet"
-    timestep_s: float = Field(
-        0.001, gt=0.0, le=0.001,
-        description="Physics time step [s]; the 1 ms control period is an integer number of steps.",
-    )
-    velocity_gain_Nm_s_per_rad: _Upto1e5x7 = Field(
-        (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0),
-        description=(
-            "Gains of the emulated internal joint-velocity loop of the Panda [N m s/rad] "
-            "(evaluated implicitly: pybullet has no rotor inertia)."
-        ),
-    )
-    position_gain_Nm_per_rad: _Upto1e6x7 = Field(
-        (3000.0, 3000.0, 3000.0, 3000.0, 1250.0, 750.0, 250.0),
-        description=(
-            "Gains on the integral of the joint-velocity error of the emulated internal loop "
-            "[N m/rad]; 0 gives a pure velocity loop."
-        ),
-    )
-    reflex_contact_force_N: float = Field(
-        150.0, gt=0.0, le=1000.0,
-        description=(
-            "Cartesian reflex: abort a motion when the true contact force on the peg exceeds this "
-            "[N] (a safety limit: it cannot be switched off)."
-        ),
-    )
-    perturbation: Perturbation = Field(
-        default_factory=Perturbation,
-        description="Plant/model mismatch.",
-    )
-    renderer: Literal["auto", "egl", "tiny"] = Field(
-        "auto",
-        description=(
-            "Camera renderer: 'egl' pybullet's EGL renderer plugin (OpenGL offscreen; an error if "
-            "it does not load), 'tiny' TinyRenderer (CPU, ~10x slower), 'auto' EGL where it loads, "
-            "else TinyRenderer with a note."
-        ),
-    )
+    @classmethod
+    def of(cls, config: Config) -> Self:
+        """``config.backend`` as this model: how a backend reads its own section, typed."""
+        section = config.backend
+        if not isinstance(section, cls):
+            raise ConfigError(f"backend.kind {section.kind!r}: not a {cls.__name__} section")
+        return section
 
 
-class LibfrankaStubConfig(Section):
-    """A real Panda (libfranka 0.9.2 through panda-python) + D435, or the same cell emulated."""
+def backend_model(kind: str) -> type[BackendSection]:
+    """The config model of the backend ``kind`` (imported lazily through the registry)."""
+    from peghole_cli import registry
 
-    kind: Literal["libfranka_stub"] = "libfranka_stub"
-    driver: Literal["panda_py", "fci_emulator"] = Field(
-        "panda_py",
-        description=(
-            "'panda_py': a real Panda at robot_ip through panda-python's bundled libfranka 0.9.2 "
-            "(pip install 'peghole[panda]'); 'fci_emulator': the same libfranka client against the "
-            "FCI emulator on a loopback address, which peghole starts and stops itself (the MuJoCo "
-            "cell behind it)."
-        ),
-    )
-    camera: Literal["realsense", "realsense_file", "emulated"] = Field(
-        "realsense",
-        description=(
-            "'realsense': a D435 through pyrealsense2 (IR 1 = left, IR 2 = right, Y8, emitter "
-            "off); 'realsense_file': a RealSense recording (.bag/.db3) played back through the "
-            "same driver; 'emulated': the emulator's rendered frames fed through a librealsense "
-            "software_device (driver fci_emulator only)."
-        ),
-    )
-    robot_ip: str = Field(
-        "172.16.0.2", min_length=1, max_length=253,
-        description=(
-            "Address of the Panda's control box (FCI); with driver fci_emulator 'auto' picks a "
-            "free loopback address."
-        ),
-    )
-    camera_serial: str | None = Field(
-        None, max_length=64,
-        description="Serial number of the D435 to open; the first one found if unset.",
-    )
-    camera_file: str | None = Field(
-        None, max_length=4096,
-        description="RealSense recording to play back (camera: realsense_file).",
-    )
-    camera_fps: Literal[6, 15, 30, 60, 90] = Field(
-        30,
-        description="IR stream rate of the D435 [Hz].",
-    )
-    realtime: Literal["enforce", "ignore"] = Field(
-        "enforce",
-        description=(
-            "libfranka's RealtimeConfig: 'enforce' refuses to control without a real-time kernel "
-            "(use on the robot's PC); 'ignore' for the emulator."
-        ),
-    )
-    limit_rate: bool = Field(
-        True,
-        description=(
-            "libfranka's rate limiter on the commands (0.9.2's default). It keeps the command "
-            "consistent with the robot's dq_d/ddq_d when the client missed a period and the robot "
-            "extrapolated (a jerk-limited controller alone then trips "
-            "joint_motion_generator_acceleration_discontinuity). Off: every command is checked "
-            "against the robot's dq_d/ddq_d before it is sent."
-        ),
-    )
-    cutoff_frequency_Hz: float = Field(
-        1000.0, ge=10.0, le=1000.0,
-        description=(
-            "libfranka's low-pass cutoff on the commands; 1000 Hz (kMaxCutoffFrequency) switches "
-            "it off. 0.9.2's default of 100 Hz lags the commanded velocity by ~1.6 ms."
-        ),
-    )
-    joint_impedance_Nm_per_rad: Vec7 = Field(
-        (3000.0, 3000.0, 3000.0, 2500.0, 2500.0, 2000.0, 2000.0),
-        description=(
-            "Stiffness of the robot's internal joint impedance controller (setJointImpedance) [N "
-            "m/rad]."
-        ),
-    )
-    lower_torque_thresholds_Nm: Vec7 = Field(
-        (20.0,) * 7,
-        description="setCollisionBehavior: contact torque thresholds per joint [N m].",
-    )
-    upper_torque_thresholds_Nm: Vec7 = Field(
-        (40.0,) * 7,
-        description="setCollisionBehavior: collision (reflex) torque thresholds per joint [N m].",
-    )
-    lower_force_thresholds_N: Vec6 = Field(
-        (20.0,) * 6,
-        description=(
-            "setCollisionBehavior: contact force/moment thresholds (x y z [N], rx ry rz [N m])."
-        ),
-    )
-    upper_force_thresholds_N: Vec6 = Field(
-        (40.0,) * 6,
-        description="setCollisionBehavior: collision (cartesian_reflex) force/moment thresholds.",
-    )
-    load_mass_kg: float = Field(
-        0.9, ge=0.0, le=3.0,
-        description=(
-            "setLoad: what the hand carries beyond the hand itself (peg, camera and mount) [kg]."
-        ),
-    )
-    load_com_m: Vec3 = Field(
-        (0.0, 0.0, 0.06),
-        description="setLoad: its centre of mass in the flange frame [m].",
-    )
-    load_inertia_kgm2: tuple[float, float, float, float, float, float, float, float, float] = Field(
-        (0.002, 0.0, 0.0, 0.0, 0.002, 0.0, 0.0, 0.0, 0.001),
-        description="setLoad: its inertia about the centre of mass, row-major 3x3 [kg m^2].",
-    )
-    auto_recover: bool = Field(
-        False,
-        description=(
-            "After a reflex, run automatic_error_recovery without asking. Off: the operator "
-            "confirms on the terminal (a run without a terminal stops)."
-        ),
-    )
-    emulator_startup_s: float = Field(
-        180.0, gt=1.0, le=900.0,
-        description=(
-            "driver fci_emulator: how long to wait for the emulator to build its world and listen "
-            "[s]."
-        ),
-    )
-    emulator_latency_ms: float = Field(
-        0.0, ge=0.0, le=100.0,
-        description="Emulator fault: each command becomes usable this long after it arrived [ms].",
-    )
-    emulator_loss: float = Field(
-        0.0, ge=0.0, le=1.0,
-        description="Emulator fault: probability of dropping each command.",
-    )
-    emulator_stall_ms: float = Field(
-        0.0, ge=0.0, le=10000.0,
-        description=(
-            "Emulator fault: commands are lost for this long (25 ms -> "
-            "communication_constraints_violation) ..."
-        ),
-    )
-    emulator_stall_motion: int = Field(
-        0, ge=0, le=100000,
-        description="... in this motion (counted from 1; 0 = none) ...",
-    )
-    emulator_stall_at_s: float = Field(
-        0.0, ge=0.0, le=3600.0,
-        description="... from this time into it [s].",
-    )
-    emulator_reflex: str = Field(
-        "", max_length=80,
-        description="Emulator fault: a libfranka error name (e.g. cartesian_reflex) raised ...",
-    )
-    emulator_reflex_motion: int = Field(
-        0, ge=0, le=100000,
-        description="... in this motion (0 = none) ...",
-    )
-    emulator_reflex_at_s: float = Field(
-        0.0, ge=0.0, le=3600.0,
-        description="... at this time into it [s].",
-    )
-    emulator_kill_motion: int = Field(
-        0, ge=0, le=100000,
-        description=(
-            "Emulator fault: the emulator process dies (SIGKILL) in this motion (0 = never) ..."
-        ),
-    )
-    emulator_kill_at_s: float = Field(
-        0.0, ge=0.0, le=3600.0,
-        description="... at this time into it [s].",
-    )
-    emulator_grace_ms: float = Field(
-        0.0, ge=0.0, le=20.0,
-        description=(
-            "Emulator: how long a period may wait for a late answer before it counts as lost (the "
-            "emulated robot's clock slows instead). 0 = the Panda's behaviour; a machine without a "
-            "real-time kernel needs a few ms."
-        ),
-    )
+    model = registry.config_model(kind)
+    if not issubclass(model, BackendSection):
+        raise ConfigError(f"backend {kind!r}: its config model {model.__name__} is not a "
+                          "peghole_cli.config.BackendSection")
+    return model
 
 
-class ReplayBackendConfig(Section):
-    kind: Literal["replay"] = "replay"
-    recording: str = Field("", description="Path of the MCAP recording to serve.")
-    atol: float = Field(
-        0.0, ge=0.0, le=1e3,
-        description=(
-            "Absolute tolerance when comparing replayed commands with recorded ones (0 = "
-            "bit-exact)."
-        ),
-    )
+def _backend_section(value: Any) -> Any:
+    """A ``backend:`` mapping validated by the model its ``kind`` selects (two steps: the kind
+    is looked up in the registry, then the section is validated by that backend's model)."""
+    from pydantic_core import InitErrorDetails, PydanticCustomError
 
+    from peghole_cli import registry
+    from peghole_cli.errors import UserError
 
-BackendConfig = Annotated[
-    MujocoBackendConfig | PybulletBackendConfig | LibfrankaStubConfig | ReplayBackendConfig,
-    Field(discriminator="kind"),
-]
+    if not isinstance(value, dict):
+        return value  # an instance passes as it is; anything else fails as a BackendSection
+    kind = value.get("kind", "mujoco")
+
+    def bad(why: str) -> ValidationError:
+        err = InitErrorDetails(type=PydanticCustomError("backend_kind", why), loc=("kind",),
+                               input=kind)
+        return ValidationError.from_exception_data("BackendSection", [err])
+
+    if not isinstance(kind, str):
+        raise bad("must be a backend's name")
+    if kind not in registry.registry():
+        raise bad(f"not a registered backend; valid kinds: {', '.join(registry.names())}")
+    try:
+        model = backend_model(kind)
+    except UserError as exc:  # a plugin that cannot be imported, or has no model
+        raise bad(str(exc).replace("{", "(").replace("}", ")")) from None
+    return model.model_validate(value)
 
 
 # ============================================================================ world
@@ -1033,10 +820,16 @@ class RecordingConfig(Section):
 class Config(Section):
     """The whole configuration of a run."""
 
-    backend: BackendConfig = Field(
-        default_factory=MujocoBackendConfig,
-        description="Which backend runs the pipeline.",
+    backend: SerializeAsAny[BackendSection] = Field(
+        default_factory=lambda: _backend_section({}),
+        description=("Which backend runs the pipeline: ``kind`` (a name `peghole backends` "
+                     "lists) and that backend's own settings."),
     )
+
+    @field_validator("backend", mode="before")
+    @classmethod
+    def _backend_by_kind(cls, value: Any) -> Any:
+        return _backend_section(value)
     scene: SceneConfig = Field(
         default_factory=SceneConfig,
         description="The simulated world (ignored on hardware but for its nominal placement).",
@@ -1238,18 +1031,12 @@ def apply_overrides(data: dict, overrides: tuple[str, ...] | list[str] = ()) -> 
     return data
 
 
-_BACKEND_TAGS = {"mujoco", "pybullet", "libfranka_stub", "replay"}
-
-
 def _format_validation_error(exc: ValidationError, origin: str, limit: int = 3) -> str:
     """One line: the first few problems, each as ``key.path: problem (got <short repr>)``."""
     items = []
     errors = exc.errors()
     for err in errors[:limit]:
         loc = [_clip(p, 40) for p in err["loc"]]
-        # Drop the discriminated-union tag pydantic inserts ("backend.mujoco.x" -> "backend.x").
-        if len(loc) >= 2 and loc[0] == "backend" and loc[1] in _BACKEND_TAGS:
-            loc = [loc[0], *loc[2:]]
         msg = _clip(err["msg"], 160)
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
@@ -1324,4 +1111,30 @@ def dump_config(cfg: Config) -> str:
 
 
 def config_schema() -> dict:
-    return Config.model_json_schema()
+    """The JSON schema of a config file; ``backend`` is one of the registered backends' models
+    (those whose config model can be imported here)."""
+    from pydantic.json_schema import models_json_schema
+
+    from peghole_cli import registry
+    from peghole_cli.errors import UserError
+
+    schema = Config.model_json_schema()
+    models = {}
+    for kind in registry.names():
+        try:
+            models[kind] = backend_model(kind)
+        except UserError:  # a plugin that cannot be imported here
+            continue
+    _, extra = models_json_schema([(m, "validation") for m in models.values()],
+                                  ref_template="#/$defs/{model}")
+    defs = schema.setdefault("$defs", {})
+    defs.update(extra.get("$defs", {}))
+    defs.pop("BackendSection", None)
+    ref = {kind: f"#/$defs/{m.__name__}" for kind, m in models.items()}
+    schema["properties"]["backend"] = {
+        "description": Config.model_fields["backend"].description,
+        "discriminator": {"mapping": ref, "propertyName": "kind"},
+        "oneOf": [{"$ref": r} for r in ref.values()],
+        "title": "Backend",
+    }
+    return schema

@@ -13,8 +13,6 @@ import ast
 from functools import cache
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("peghole_cli", "backends")
 STAGES = ("calibrate", "scan", "detect", "reconstruct", "localize", "approach", "insert")
@@ -106,8 +104,6 @@ def test_control_imports_no_stage_pipeline_backend_or_simulator():
                        *SIMULATORS)) == []
 
 
-@pytest.mark.xfail(strict=True, reason="helper A thins the stages (issue 16); the lead removes "
-                                       "this mark")
 def test_no_stage_imports_a_simulator_a_backend_or_another_stage():
     def own(mod: str, imp: str) -> bool:
         return _under(imp, mod) or imp == "peghole_cli.stages"
@@ -122,7 +118,8 @@ def test_the_bottom_layer_imports_only_the_bottom_layer():
     assert {"peghole_cli.interfaces", "peghole_cli.config", "peghole_cli.limits"} <= set(bottom)
 
     def low(mod: str, imp: str) -> bool:
-        return _under(imp, *bottom) or _under(imp, "peghole_cli.assets")
+        # ``from peghole_cli import registry`` names the package too: its __init__ is empty.
+        return imp == "peghole_cli" or _under(imp, *bottom, "peghole_cli.assets")
 
     assert violations(bottom, ("peghole_cli", "backends"), low) == []
 

@@ -121,7 +121,7 @@ def test_the_first_divergence_stays_the_answer(recording):
 
 
 def test_cleanup_keeps_the_block_failure():
-    from peghole_cli.pipeline.cleanup import cleanup
+    from peghole_cli.errors import cleanup
 
     def undo():
         raise RuntimeError("second")

@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import sys
 
+from backends.libfranka_stub.config import LibfrankaStubConfig
 from peghole_cli.errors import BackendUnavailable
 from peghole_cli.interfaces import BackendBase
 
 
 class LibfrankaStubBackend(BackendBase):
     name = "libfranka_stub"
+    config_model = LibfrankaStubConfig
 
     def __init__(self, config):
         from backends.libfranka_stub.camera import (
@@ -34,7 +36,7 @@ class LibfrankaStubBackend(BackendBase):
         )
         from backends.libfranka_stub.panda import PandaRobot, import_libfranka
 
-        bc = config.backend
+        bc = LibfrankaStubConfig.of(config)
         self.config = config
         self._emulator = None
         self._cell = None

@@ -22,6 +22,7 @@ from peghole_cli.scene.tool import finger_half_opening_m
 from peghole_cli.scene.world import Scene, build_scene, stream
 
 from .camera import MujocoStereoCamera
+from .config import MujocoBackendConfig
 from .robot import MujocoRobot
 from .world import ARM_TYPE, PEG, TARGET_AWAY_M, TARGET_BODY, build_model, quat
 
@@ -75,13 +76,13 @@ def tool_contact_wrench(m: mujoco.MjModel, d: mujoco.MjData, p_tip_base: np.ndar
 
 class MujocoBackend(BackendBase):
     name = "mujoco"
+    config_model = MujocoBackendConfig
 
     def __init__(self, config: Config):
-        if config.backend.kind != "mujoco":
-            raise ValueError(f"MujocoBackend needs backend.kind=mujoco, got {config.backend.kind}")
-        if os.environ.get("MUJOCO_GL") != config.backend.render_gl:
+        bc = MujocoBackendConfig.of(config)
+        if os.environ.get("MUJOCO_GL") != bc.render_gl:
             warnings.warn(f"MUJOCO_GL={os.environ.get('MUJOCO_GL')} (set before mujoco was "
-                          f"imported) wins over backend.render_gl={config.backend.render_gl}",
+                          f"imported) wins over backend.render_gl={bc.render_gl}",
                           stacklevel=2)
         self.config = config
         self.scene: Scene = build_scene(config)

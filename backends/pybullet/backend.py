@@ -26,6 +26,7 @@ from peghole_cli.scene.tool import finger_half_opening_m
 from peghole_cli.scene.world import Scene, build_scene, stream
 
 from .camera import PybulletStereoCamera, load_renderer, quiet_plugin_output, unload_renderer
+from .config import PybulletBackendConfig
 from .robot import PybulletRobot
 from .world import TARGET_AWAY_M, build_world, xyzw
 
@@ -50,11 +51,10 @@ def peg_contact_wrench(client: int, body: int, link: int | None,
 
 class PybulletBackend(BackendBase):
     name = "pybullet"
+    config_model = PybulletBackendConfig
 
     def __init__(self, config: Config):
-        if config.backend.kind != "pybullet":
-            raise ValueError("PybulletBackend needs backend.kind=pybullet, got "
-                             f"{config.backend.kind}")
+        bc = PybulletBackendConfig.of(config)
         self.config = config
         self.scene: Scene = build_scene(config)
         self._tmp = Path(tempfile.mkdtemp(prefix="peghole_pybullet_"))
@@ -62,7 +62,7 @@ class PybulletBackend(BackendBase):
         self._render_plugin = None
         try:
             # Before any visual shape exists: the EGL plugin draws only shapes created after it.
-            renderer, self._render_plugin = load_renderer(self.client, config.backend.renderer)
+            renderer, self._render_plugin = load_renderer(self.client, bc.renderer)
             urdf = panda_urdf(self.scene.plant_dynamics, finger_half_opening_m(config.scene.peg))
             # The EGL plugin prints its GL strings when it converts the first visual shapes.
             with quiet_plugin_output() if self._render_plugin is not None else nullcontext():

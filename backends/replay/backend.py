@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from backends.replay.config import ReplayBackendConfig
 from peghole_cli.errors import RecordingError
 from peghole_cli.interfaces import (
     BackendBase,
@@ -284,9 +285,10 @@ def _recorded_truth(cursor: _Cursor, messages: list[RecordedMessage]) -> ReplayT
 
 class ReplayBackend(BackendBase):
     name = "replay"
+    config_model = ReplayBackendConfig
 
     def __init__(self, config, tolerance: Tolerance | None = None):
-        bc = config.backend
+        bc = ReplayBackendConfig.of(config)
         if not bc.recording:
             raise RecordingError("backend.recording: the replay backend needs a recording path")
         path = Path(bc.recording)

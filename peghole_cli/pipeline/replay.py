@@ -41,7 +41,7 @@ def recorded_stage_events(path: Path) -> dict[str, dict]:
 def replay(path: str | Path, run_dir: Path | None = None, atol: float = 0.0,
            overrides: tuple[str, ...] = (), strict: bool = False) -> ReplayReport:
     from backends.replay.backend import ReplayBackend
-    from peghole_cli.config import ReplayBackendConfig
+    from backends.replay.config import ReplayBackendConfig
     from peghole_cli.pipeline.preflight import check_run_dir, claim_run_dir
     from peghole_cli.pipeline.session import Invocation, execute
 
