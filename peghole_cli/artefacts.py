@@ -52,7 +52,7 @@ def load_rig(calibrate_dir: Path) -> tuple[StereoRig, np.ndarray]:
     c = calibration_arrays(json.loads(p.read_text()))
     T = c["T_right_left"]
     rig = StereoRig(c["K_left"], c["dist_left"].ravel(), c["K_right"], c["dist_right"].ravel(),
-                    T[:3, :3], T[:3, 3].copy(), tuple(int(v) for v in c["image_size"]))
+                    T[:3, :3], T[:3, 3].copy(), (int(c["image_size"][0]), int(c["image_size"][1])))
     return rig, c["T_flange_camera"]
 
 
@@ -200,7 +200,8 @@ def read_cloud_ply(path, step: int = 5) -> PointCloud:
     uv = np.column_stack([v["u"], v["v"]]).astype(np.float64)
     return PointCloud(
         xyz, np.column_stack([v["grid_i"], v["grid_j"]]).astype(np.int64), uv,
-        np.full((n, 2), np.nan), v["zncc"].astype(np.float64), np.isfinite(xyz).all(1), step,
+        np.full((n, 2), np.nan), v["zncc"].astype(np.float64), np.asarray(np.isfinite(xyz).all(1)),
+        step,
     )  # fmt: skip
 
 

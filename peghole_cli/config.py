@@ -461,6 +461,128 @@ class ScanConfig(Section):
     )
 
 
+class HoleCentreConfig(Section):
+    """The sub-pixel hole centre inside a detector box (`vision.hole_centre`)."""
+
+    grow: float = Field(
+        0.35, ge=0.05, le=2.0,
+        description=(
+            "The image region searched around a box: the box grown by this fraction of its "
+            "larger side on every side (the network's box is off by a few pixels)."
+        ),
+    )
+    n_rays: int = Field(
+        120, ge=16, le=1440,
+        description="Rays cast from the mask centre to find the rim's grey-level crossings.",
+    )
+    ray_step_px: float = Field(
+        0.25, gt=0.0, le=2.0,
+        description="Sampling step along each ray [px] (the crossing is interpolated between).",
+    )
+    shape_fraction: float = Field(
+        0.6, gt=0.0, lt=1.0,
+        description=(
+            "Size of the elliptical opening element relative to the hole's mask ellipse: "
+            "speckles clinging to the rim, narrower than it, are cut off the mask."
+        ),
+    )
+    sigma_floor_px: float = Field(
+        0.15, ge=0.0, le=5.0,
+        description=(
+            "Added in quadrature to a fitted centre's sigma: the fit's scatter misses the "
+            "systematic part (edge blur asymmetry, perspective) [px]."
+        ),
+    )
+    box_grow_px: float = Field(
+        2.0, ge=0.0, le=50.0,
+        description=(
+            "Dark pixels farther outside the box than this (or box_grow_fraction of its larger "
+            "side, whichever is larger) are speckle or background, not hole [px]."
+        ),
+    )
+    box_grow_fraction: float = Field(
+        0.15, ge=0.0, le=1.0, description="See box_grow_px (fraction of the box's larger side).",
+    )
+    box_centre_fraction: float = Field(
+        0.3, gt=0.0, le=1.0,
+        description=(
+            "A rim fit agrees with its box when its centre is within this fraction of the box's "
+            "smaller side (at least box_centre_px) of the box centre; else it is refitted from "
+            "the box."
+        ),
+    )
+    box_centre_px: float = Field(
+        1.5, ge=0.0, le=50.0, description="See box_centre_fraction (the least tolerance) [px].",
+    )
+    box_size_ratio: tuple[float, float] = Field(
+        (0.6, 1.5),
+        description=(
+            "A rim fit agrees with its box when its bounding box is between these multiples of "
+            "the box's width and height (plus 2 px)."
+        ),
+    )
+    rim_box_grow_px: float = Field(
+        1.0, ge=0.0, le=50.0,
+        description=(
+            "Rim crossings farther outside the box than this (or rim_box_grow_fraction of its "
+            "larger side) were pushed out by a speckle touching the rim: not used [px]."
+        ),
+    )
+    rim_box_grow_fraction: float = Field(
+        0.1, ge=0.0, le=1.0, description="See rim_box_grow_px (fraction of the box's larger side).",
+    )
+    grey_band_px: float = Field(
+        3.0, gt=0.0, le=20.0,
+        description="The grey-level rim model is fitted to the pixels this close to the rim [px].",
+    )
+    grey_noise_k: float = Field(
+        4.0, gt=0.0, le=100.0,
+        description="The robust scale of the grey-level fit is at least this many noise sigmas.",
+    )
+    grey_contrast_k: float = Field(
+        0.15, gt=0.0, le=1.0,
+        description=(
+            "Robust scale of the first grey-level passes, as a fraction of the hole/paper "
+            "contrast: wide enough to converge from the rays' ellipse."
+        ),
+    )
+    grey_fine_k: float = Field(
+        0.05, gt=0.0, le=1.0,
+        description=(
+            "Robust scale of the last grey-level passes, as a fraction of the contrast: narrower "
+            "than the ink/hole grey-level difference, so ink merged with the rim stops pulling."
+        ),
+    )
+    grey_passes: tuple[Annotated[int, Field(ge=0, le=20)], Annotated[int, Field(ge=0, le=20)]] = (
+        Field((2, 1), description="Most grey-level passes with the wide and the narrow scale.")
+    )
+    grey_moved_px: float = Field(
+        0.02, ge=0.0, le=5.0,
+        description="A grey-level pass that moves the centre less than this ends its stage [px].",
+    )
+    grey_iterations: int = Field(
+        20, ge=1, le=500, description="Most Levenberg-Marquardt iterations per grey-level pass.",
+    )
+    grey_tol_px: float = Field(
+        1e-3, gt=0.0, le=1.0,
+        description="A Levenberg-Marquardt step moving the centre less than this converged [px].",
+    )
+    grey_blur0_px: float = Field(
+        0.8, gt=0.0, le=20.0,
+        description="Initial edge blur (Gaussian sigma) of the rim model [px].",
+    )
+    grey_blur_range_px: tuple[float, float] = Field(
+        (0.3, 4.0), description="Bounds of the rim model's edge blur [px].",
+    )
+
+    @field_validator("box_size_ratio", "grey_blur_range_px")
+    @classmethod
+    def _ordered(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not 0.0 < v[0] < v[1] <= 100.0:
+            raise ValueError(f"needs 0 < low < high <= 100, got {list(v)}")
+        return v
+
+
 class DetectConfig(Section):
     model: str = Field(
         "builtin",
@@ -471,6 +593,10 @@ class DetectConfig(Section):
     threads: int = Field(
         2, ge=1, le=64,
         description="onnxruntime intra-op threads of the detector.",
+    )
+    centre: HoleCentreConfig = Field(
+        default_factory=HoleCentreConfig,
+        description="How the sub-pixel hole centre is measured inside each box.",
     )
 
 

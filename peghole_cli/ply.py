@@ -46,7 +46,8 @@ def write_ply(
             raise ValueError(f"vertex property {name!r} has {len(a)} rows, expected {n}")
         cols[name] = a
     fmt = "binary_little_endian" if binary else "ascii"
-    lines = ["ply", f"format {fmt} 1.0", "comment written by peghole_cli.dic", f"element vertex {n}"]
+    lines = ["ply", f"format {fmt} 1.0", "comment written by peghole_cli.dic",
+             f"element vertex {n}"]
     for name, a in cols.items():
         lines.append(f"property {_NP_TO_PLY[a.dtype.str[1:]]} {name}")
     if faces is not None:
@@ -59,6 +60,7 @@ def write_ply(
         fh.write(header)
         if binary:
             dt = np.dtype([(k, "<" + a.dtype.str[1:]) for k, a in cols.items()])
+            assert n is not None  # at least one column (checked above)
             rec = np.empty(n, dt)
             for k, a in cols.items():
                 rec[k] = a

@@ -10,9 +10,9 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from peghole_cli.config import Config
+from peghole_cli.planning.views import board_outline
 from peghole_cli.scene.target import make_target, placed_T_base_target
 from peghole_cli.scene.tool import T_left_right, nominal_T_flange_camera
-from peghole_cli.planning.views import board_outline
 from peghole_cli.vision import calibration as cal
 from peghole_cli.vision.viewpoints import PinholeView, calibration_viewpoints, van_der_corput
 
@@ -30,7 +30,8 @@ def synthetic_views(n=30, noise_px=0.02, seed=0):
                                                                      degrees=True).as_matrix(),
                                                [0.0003, -0.0002, 0.0001])
     X = nominal_T_flange_camera(cfg.camera) @ cal.pose(
-        Rotation.from_euler("xyz", [1.0, -0.5, 2.0], degrees=True).as_matrix(), [0.002, -0.001, 0.003])
+        Rotation.from_euler("xyz", [1.0, -0.5, 2.0], degrees=True).as_matrix(),
+        [0.002, -0.001, 0.003])
     view = PinholeView(K_TRUE, W, H, T_lr)
     T_cams = calibration_viewpoints(T_base_board, board_outline(target), view, n, 0.3, 30.0,
                                     np.array([0.0, -1.0, 0.0]))
@@ -39,9 +40,11 @@ def synthetic_views(n=30, noise_px=0.02, seed=0):
     flanges, pl, pr = [], [], []
     for T in T_cams:
         p_cam = cal.transform(cal.inv(T) @ T_base_board, obj)
-        pl.append(cal.project(p_cam, K_TRUE, DIST_TRUE) + noise_px * rng.standard_normal((len(obj), 2)))
+        pl.append(cal.project(p_cam, K_TRUE, DIST_TRUE)
+                  + noise_px * rng.standard_normal((len(obj), 2)))
         p_r = cal.transform(cal.inv(T_lr), p_cam)
-        pr.append(cal.project(p_r, K_TRUE, DIST_TRUE) + noise_px * rng.standard_normal((len(obj), 2)))
+        pr.append(cal.project(p_r, K_TRUE, DIST_TRUE)
+                  + noise_px * rng.standard_normal((len(obj), 2)))
         flanges.append(T @ cal.inv(X))
     return obj, flanges, pl, pr, X, T_lr, T_base_board
 
@@ -123,8 +126,9 @@ def render_board(T_cam_board: np.ndarray, K: np.ndarray, ss: int = 4, noise_gl: 
     Hm = Hm @ np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1.0]])
     big = cv2.warpPerspective(tg.texture.astype(np.float32), Hm, (W * ss, H * ss),
                               flags=cv2.INTER_LINEAR, borderValue=60.0)
-    img = cv2.resize(big, (W, H), interpolation=cv2.INTER_AREA)
-    img += noise_gl * np.random.default_rng(seed).standard_normal(img.shape).astype(np.float32)
+    img = np.asarray(cv2.resize(big, (W, H), interpolation=cv2.INTER_AREA), np.float32)
+    noise = np.asarray(np.random.default_rng(seed).standard_normal(img.shape), np.float32)
+    img += noise_gl * noise
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 

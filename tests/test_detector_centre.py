@@ -15,14 +15,8 @@ import cv2
 import numpy as np
 import pytest
 
-from peghole_cli.vision.hole_centre import (
-    circle_centre_candidates,
-    ellipse_conic,
-    fit_grey_rim,
-    grey_rim_model,
-    hole_centre,
-    perspective_centre,
-)
+from peghole_cli.config import HoleCentreConfig
+from peghole_cli.vision.hole_centre import fit_grey_rim, grey_rim_model, hole_centre
 
 SS = 8
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,12 +38,13 @@ def render(centre, axes, angle_deg, blobs=(), size=(64, 64), blur=0.6, noise=1.5
     t = np.deg2rad(angle_deg)
     ex = np.hypot(axes[0] * np.cos(t), axes[1] * np.sin(t))
     ey = np.hypot(axes[0] * np.sin(t), axes[1] * np.cos(t))
-    box = np.array([centre[0] - ex - 0.5, centre[1] - ey - 0.5, centre[0] + ex + 0.5, centre[1] + ey + 0.5])
+    box = np.array([centre[0] - ex - 0.5, centre[1] - ey - 0.5,
+                    centre[0] + ex + 0.5, centre[1] + ey + 0.5])
     return np.clip(img, 0, 255).astype(np.uint8), box
 
 
-def err(img, box, centre):
-    c = hole_centre(img, box)
+def err(img, box, centre, params=None):
+    c = hole_centre(img, box, HoleCentreConfig() if params is None else params)
     assert c is not None
     return float(np.hypot(*(c.centre_xy - np.asarray(centre))))
 
@@ -63,7 +58,8 @@ def test_clean_hole_centre_is_sub_tenth_pixel():
 def test_speckles_stuck_to_the_rim_do_not_pull_the_centre():
     centre = (31.3, 30.7)
     # three ink dots overlapping the rim (the ellipse's outer edge) on one side
-    blobs = [(31.3 + 8.6, 30.7, 2.2, 60), (31.3 + 6.5, 30.7 + 4.5, 2.0, 60), (31.3, 30.7 - 6.4, 2.4, 60)]
+    blobs = [(31.3 + 8.6, 30.7, 2.2, 60), (31.3 + 6.5, 30.7 + 4.5, 2.0, 60),
+             (31.3, 30.7 - 6.4, 2.4, 60)]
     img, box = render(centre, (8.0, 5.5), 0.0, blobs)
     assert err(img, box, centre) < 0.3
 
@@ -95,8 +91,8 @@ def thin_holes_with_ink(n, seed=5):
         for _ in range(4):
             phi = rng.uniform(0, 2 * np.pi)
             u, v = (ax[0] + 1.2) * np.cos(phi), (ax[1] + 1.2) * np.sin(phi)
-            blobs.append((c[0] + np.cos(t) * u - np.sin(t) * v, c[1] + np.sin(t) * u + np.cos(t) * v,
-                          rng.uniform(1.5, 2.5), 40))
+            blobs.append((c[0] + np.cos(t) * u - np.sin(t) * v,
+                          c[1] + np.sin(t) * u + np.cos(t) * v, rng.uniform(1.5, 2.5), 40))
         img, box = render(c, ax, ang, blobs, blur=rng.uniform(0.3, 1.0), noise=2.0, seed=k)
         yield img, box, c
 
@@ -119,18 +115,16 @@ def blurred_holes_with_ink(n, seed=3):
         for _ in range(5):
             phi = rng.uniform(0, 2 * np.pi)
             u, v = (ax[0] + 1.0) * np.cos(phi), (ax[1] + 1.0) * np.sin(phi)
-            blobs.append((c[0] + np.cos(t) * u - np.sin(t) * v, c[1] + np.sin(t) * u + np.cos(t) * v,
-                          rng.uniform(1.5, 2.5), 42))
+            blobs.append((c[0] + np.cos(t) * u - np.sin(t) * v,
+                          c[1] + np.sin(t) * u + np.cos(t) * v, rng.uniform(1.5, 2.5), 42))
         img, box = render(c, ax, ang, blobs, blur=rng.uniform(0.6, 1.2), noise=2.0, seed=k)
         yield img, box, c
 
 
-def test_narrow_passes_reject_ink_merged_with_a_blurred_rim(monkeypatch):
-    import peghole_cli.vision.hole_centre as hc
-
+def test_narrow_passes_reject_ink_merged_with_a_blurred_rim():
     e = np.array([err(img, box, c) for img, box, c in blurred_holes_with_ink(30)])
-    monkeypatch.setattr(hc, "GREY_PASSES", (hc.GREY_PASSES[0], 0))  # the wide passes only
-    e_wide = np.array([err(img, box, c) for img, box, c in blurred_holes_with_ink(30)])
+    wide_only = HoleCentreConfig(grey_passes=(HoleCentreConfig().grey_passes[0], 0))
+    e_wide = np.array([err(img, box, c, wide_only) for img, box, c in blurred_holes_with_ink(30)])
     # measured: wide only mean 0.16 / p90 0.30 px; with the narrow pass 0.07 / 0.13
     assert e.mean() < 0.1 and np.percentile(e, 90) < 0.2
     assert e.mean() < 0.6 * e_wide.mean()
@@ -151,7 +145,9 @@ def test_grey_rim_model_jacobian_matches_finite_differences():
     ex = 15.2 + 8 * np.cos(t) * np.cos(0.4) - 3 * np.sin(t) * np.sin(0.4)
     ey = 10.1 + 8 * np.cos(t) * np.sin(0.4) + 3 * np.sin(t) * np.cos(0.4)
     assert np.abs(grey_rim_model(p, ex, ey)[1]).max() < 1e-9
-    assert grey_rim_model(p, np.array([15.2 + 9 * np.cos(0.4)]), np.array([10.1 + 9 * np.sin(0.4)]))[1][0] \
+    on_rim = grey_rim_model(p, np.array([15.2 + 9 * np.cos(0.4)]),
+                            np.array([10.1 + 9 * np.sin(0.4)]))[1][0]
+    assert on_rim \
         == pytest.approx(1.0, abs=1e-9)
 
 
@@ -165,122 +161,6 @@ def test_grey_rim_fit_shrinks_a_seed_grown_over_paper():
     assert np.hypot(cx - centre[0], cy - centre[1]) < 0.05
     assert abs(w - 2 * axes[0]) < 0.15 and abs(h - 2 * axes[1]) < 0.15 and abs(a - ang) < 1.0
     assert 0 < fit[1] < 0.05
-
-
-# ------------------------------------------------------------ perspective of the rim circle
-
-F_PX = 640.0
-
-
-def tilted_circle(tilt_deg, az_deg, c_cam=(0.07, -0.05, 0.2), radius_m=0.0062, n_pts=720):
-    """A rim circle (centre ``c_cam`` [m], camera frame) whose normal is tilted by ``tilt_deg``
-    from the line of sight: (normal, image of the centre, image ellipse) with the principal point
-    at the origin and the focal length F_PX."""
-    c = np.asarray(c_cam, float)
-    v = -c / np.linalg.norm(c)
-    a = np.cross(v, [1.0, 0.0, 0.0])
-    a /= np.linalg.norm(a)
-    b = np.cross(v, a)
-    t, z = np.deg2rad(tilt_deg), np.deg2rad(az_deg)
-    n = np.cos(t) * v + np.sin(t) * (np.cos(z) * a + np.sin(z) * b)
-    u = np.cross(n, [0.0, 1.0, 0.0])
-    u /= np.linalg.norm(u)
-    w = np.cross(n, u)
-    th = np.linspace(0, 2 * np.pi, n_pts, endpoint=False)
-    P = c + radius_m * (np.cos(th)[:, None] * u + np.sin(th)[:, None] * w)
-    uv = F_PX * P[:, :2] / P[:, 2:]
-    # The image of a circle is exactly an ellipse: the least-squares fit through 720 of its
-    # points is it (float32 round-off: ~1e-4 px).
-    ell = cv2.fitEllipse(uv.astype(np.float32))
-    return n, F_PX * c[:2] / c[2], ell
-
-
-def tipped(n, deg):
-    """A unit vector ``deg`` away from ``n``."""
-    side = np.cross(n, [0.0, 1.0, 0.0])
-    side /= np.linalg.norm(side)
-    return np.cos(np.deg2rad(deg)) * n + np.sin(np.deg2rad(deg)) * side
-
-
-def test_one_of_the_two_candidates_is_the_circle_and_its_centre():
-    for tilt, az in ((30, 10), (55, 100), (70, 230), (80, 300)):
-        n, centre, ell = tilted_circle(tilt, az)
-        normals, centres = circle_centre_candidates(ell, (F_PX, F_PX, 0.0, 0.0))
-        k = int(np.argmax(normals @ n))
-        assert normals[k] @ n > 1 - 1e-6
-        assert np.hypot(*(centres[k] - centre)) < 2e-3
-        # the other is a different plane with a different centre: the ambiguity is real
-        assert normals[1 - k] @ n < np.cos(np.deg2rad(tilt))
-        assert np.hypot(*(centres[1 - k] - centre)) > 0.05
-        # both face the camera, and the conic is the ellipse's
-        for nk, ck in zip(normals, centres):
-            assert nk @ np.r_[ck / F_PX, 1.0] < 0
-        assert abs(np.r_[ell[0], 1.0] @ ellipse_conic(ell) @ np.r_[ell[0], 1.0] + 1.0) < 1e-9
-
-
-def test_up_resolves_the_ambiguity_and_without_it_the_ellipse_centre_stays():
-    intr = (F_PX, F_PX, 0.0, 0.0)
-    n, centre, ell = tilted_circle(65, 40)
-    shift = np.hypot(*(centre - np.array(ell[0])))
-    assert shift > 0.2  # the perspective offset is there to correct
-    # up: the hole's normal tipped by 25 deg (a hole on the sheet's tilted region)
-    up = tipped(n, 25.0)
-    c_up, normal = perspective_centre(ell, intr, up)
-    assert np.hypot(*(c_up - centre)) < 2e-3 and normal @ n > 1 - 1e-6
-    # the other candidate is picked if up says so: the choice follows up, not the data
-    other = circle_centre_candidates(ell, intr)[0]
-    mirrored = other[int(np.argmin(other @ n))]
-    c_wrong, normal = perspective_centre(ell, intr, mirrored)
-    assert normal @ mirrored > 1 - 1e-6 and np.hypot(*(c_wrong - centre)) > 0.2
-    c_none, normal = perspective_centre(ell, intr, None)
-    assert normal is None and np.allclose(c_none, ell[0])
-    # an up that neither candidate is within 60 deg of: unresolved, the ellipse centre
-    perp = np.cross(other[0], other[1])
-    c_perp, normal = perspective_centre(ell, intr, perp)
-    assert normal is None and np.allclose(c_perp, ell[0])
-
-
-def test_looking_down_along_up_at_a_tilted_hole_leaves_the_ambiguity():
-    # The camera looks along the table normal at a hole on the sheet's part bent by 30 deg: the
-    # mirrored plane is as near up as the hole's, so neither is taken (the ellipse centre stays).
-    c = np.array([0.05, -0.04, 0.3])
-    n, centre, ell = tilted_circle(30.0, 70.0, c_cam=c)
-    up = -c / np.linalg.norm(c)
-    normals, centres = circle_centre_candidates(ell, (F_PX, F_PX, 0.0, 0.0))
-    assert np.all(normals @ up > np.cos(np.deg2rad(35)))  # both within the bend of up
-    assert np.hypot(*(centres[0] - centres[1])) > 0.1  # and the choice would matter
-    got, normal = perspective_centre(ell, (F_PX, F_PX, 0.0, 0.0), up)
-    assert normal is None and np.allclose(got, ell[0])
-
-
-def test_frontal_circle_needs_no_choice():
-    # a circle facing the camera squarely: both candidates coincide, no up needed
-    c = np.array([0.05, 0.03, 0.25])
-    n, centre, ell = tilted_circle(0.0, 0.0, c_cam=c)
-    got, normal = perspective_centre(ell, (F_PX, F_PX, 0.0, 0.0), None)
-    assert normal is None and np.hypot(*(got - centre)) < 2e-3
-
-
-def test_rendered_tilted_hole_centre_is_corrected_towards_the_true_centre():
-    # A grazing 12.4 mm hole 0.2 m away, 70 deg from the line of sight, rendered in a 64 x 64
-    # crop whose pixel (0, 0) is image pixel (x0, y0) of a 640 x 480 camera.
-    n, centre, ell = tilted_circle(70.0, 20.0, c_cam=(0.06, 0.05, 0.2))
-    pp = np.array([319.5, 239.5])
-    x0y0 = np.floor(centre + pp) - 32
-    ell_c = np.array(ell[0]) + pp - x0y0
-    true_c = centre + pp - x0y0
-    img, box = render(ell_c, (ell[1][0] / 2, ell[1][1] / 2), ell[2], blur=0.6, noise=1.0)
-    intr = (F_PX, F_PX, pp[0] - x0y0[0], pp[1] - x0y0[1])
-    plain = hole_centre(img, box)
-    corr = hole_centre(img, box, intrinsics=intr, up_cam=tipped(n, 30.0))
-    assert plain.normal_cam is None and np.allclose(plain.centre_xy, plain.ellipse_centre_xy)
-    assert corr.normal_cam @ n > np.cos(np.deg2rad(5))
-    e_plain = np.hypot(*(plain.centre_xy - true_c))
-    e_corr = np.hypot(*(corr.centre_xy - true_c))
-    assert np.hypot(*(true_c - ell_c)) > 0.2 and e_plain > 0.2
-    assert e_corr < 0.5 * e_plain and e_corr < 0.1
-    # the correction moved the centre, not the ellipse (the detector's box comes from it)
-    assert np.allclose(corr.ellipse[0], plain.ellipse[0])
 
 
 def test_warm_start_from_onnx_reproduces_the_shipped_network(tmp_path):
@@ -300,7 +180,7 @@ def test_warm_start_from_onnx_reproduces_the_shipped_network(tmp_path):
     x = np.random.default_rng(0).random((1, 1, 128, 160)).astype(np.float32)
     a = load_session(BUILTIN_MODEL, 1).run(None, {"images": x})
     b = load_session(out, 1).run(None, {"images": x})
-    for p, q in zip(a, b):
+    for p, q in zip(a, b, strict=False):
         assert np.abs(p - q).max() < 1e-4
 
 

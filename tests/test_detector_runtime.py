@@ -54,13 +54,15 @@ def tiny_model(path, meta: ModelMeta):
         g = t.shape[2]
         inits += [numpy_helper.from_array(np.zeros((12, 1, 1, 1), np.float32), f"w{s}"),
                   numpy_helper.from_array(t, f"c{s}")]
-        nodes += [helper.make_node("MaxPool", ["images"], [f"p{s}"], kernel_shape=[s, s], strides=[s, s]),
+        nodes += [helper.make_node("MaxPool", ["images"], [f"p{s}"], kernel_shape=[s, s],
+                                   strides=[s, s]),
                   helper.make_node("Conv", [f"p{s}", f"w{s}"], [f"z{s}"]),
                   helper.make_node("Add", [f"z{s}", f"c{s}"], [f"out{s}"])]
         assert g == 64 // s
     graph = helper.make_graph(
         nodes, "tiny", [helper.make_tensor_value_info("images", TensorProto.FLOAT, [1, 1, 64, 64])],
-        [helper.make_tensor_value_info(f"out{s}", TensorProto.FLOAT, list(heads[s].shape)) for s in (16, 32)],
+        [helper.make_tensor_value_info(f"out{s}", TensorProto.FLOAT, list(heads[s].shape))
+         for s in (16, 32)],
         inits)
     m = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     m.ir_version = 8
@@ -131,7 +133,8 @@ def test_detector_decodes_letterboxes_and_suppresses(tiny):
     # A lower threshold lets C through: centre (16, 48) → image (32, 80), 30 x 30 → 60 x 60.
     boxes, scores, _ = det.raw_detect(img, min_score=0.01)
     assert len(boxes) == 3
-    np.testing.assert_allclose(boxes[2], np.clip([2, 50, 62, 110], 0, [128, 96, 128, 96]), atol=1e-4)
+    np.testing.assert_allclose(boxes[2], np.clip([2, 50, 62, 110], 0, [128, 96, 128, 96]),
+                               atol=1e-4)
 
 
 def test_model_without_detector_metadata_is_a_clear_error(tmp_path):

@@ -90,29 +90,10 @@ def test_finds_the_four_holes_of_an_unseen_scan_image(scan_view):
     assert found == {0, 1, 2, 3}
     # The same holes in the paper's 640 x 480 frame size: a crop around the image centre.
     crop = img[120:600, 320:960]
-    inside = [lab for lab in labels if 330 < lab.centre_xy[0] < 950 and 130 < lab.centre_xy[1] < 590]
+    inside = [lab for lab in labels
+              if 330 < lab.centre_xy[0] < 950 and 130 < lab.centre_xy[1] < 590]
     dets = HoleDetector("builtin").detect(crop)
     assert len(dets) >= len(inside)
-
-
-def test_camera_model_moves_each_centre_by_its_perspective_offset(scan_scene):
-    img, labels, T_base_cam, cam = scan_scene
-    det = HoleDetector("builtin")
-    plain = det.detect(img)
-    corr = det.detect(img, intrinsics=(cam.fx_px, cam.fy_px, cam.cx_px, cam.cy_px),
-                      up_cam=T_base_cam[2, :3])  # the base's +z in the camera frame
-    truth = np.array([lab.centre_xy for lab in labels])
-    assert len(plain) == len(corr) == 4
-    for p, c in zip(plain, corr):
-        np.testing.assert_allclose(p.box_xyxy, c.box_xyxy)  # the rim and its box are unchanged
-        lab = labels[int(np.argmin(np.linalg.norm(truth - p.centroid_xy, axis=1)))]
-        # the centre moves by the labels' own offset between the image of the hole centre and
-        # the centre of the imaged rim (computed from the true pose, not from the image)
-        offset = np.asarray(lab.centre_xy) - np.asarray(lab.ellipse_centre_xy)
-        moved = c.centroid_xy - p.centroid_xy
-        # or not at all, where the view cannot tell the hole's plane from its mirror image (a
-        # top-down view of the bent part: the candidate nearer up is the wrong one for hole 3)
-        assert np.linalg.norm(moved - offset) < 0.02 or not moved.any(), (moved, offset)
 
 
 def test_cli_prints_boxes_and_writes_overlays(scan_view, tmp_path, capsys):

@@ -82,7 +82,8 @@ def test_nan_pixels_are_bad_pixels_not_outside(shifted):
     assert np.all(r.reason[near_ref] == Reason.BAD_PIXELS)
     near_tgt = np.max(np.abs(pts - [140, 60]), axis=1) <= 8
     assert np.all(r.reason[near_tgt] == Reason.BAD_PIXELS)
-    far = ~(np.max(np.abs(pts - [60, 100]), axis=1) <= 13) & ~(np.max(np.abs(pts - [140, 60]), axis=1) <= 15)
+    far = (~(np.max(np.abs(pts - [60, 100]), axis=1) <= 13)
+           & ~(np.max(np.abs(pts - [140, 60]), axis=1) <= 15))
     assert r.valid[far].all()
     assert "OUTSIDE" not in r.reason_counts()
 

@@ -138,7 +138,8 @@ def test_nan_and_saturated_pixels_get_their_own_reason(converging):
     L16 = left.astype(np.uint16) * 257
     L16[150:160, 300:310] = 65535
     pc = reconstruct_pair(L16, right.astype(np.uint16) * 257, rig, mask=mask, roi=roi)
-    hit = np.all((pc.uv_left >= [300 - M - 1, 150 - M - 1]) & (pc.uv_left <= [309 + M + 1, 159 + M + 1]), axis=1)
+    hit = np.all((pc.uv_left >= [300 - M - 1, 150 - M - 1])
+                 & (pc.uv_left <= [309 + M + 1, 159 + M + 1]), axis=1)
     assert hit.any() and np.all(pc.reason[hit] == Reason.SATURATED)
 
 

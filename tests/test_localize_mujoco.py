@@ -55,14 +55,16 @@ def oracle_detections(run_dir: Path, config, gt) -> None:
         T_left = np.asarray(v["T_base_flange"]) @ gt.T_flange_camera
         for side, off in (("left", 0.0), ("right", cam.baseline_m)):
             Tc = T_left @ RS.pose(np.eye(3), [off, 0.0, 0.0])
-            img = cv2.imread(str(run_dir / "scan" / v[side]), cv2.IMREAD_GRAYSCALE)
+            img = np.asarray(cv2.imread(str(run_dir / "scan" / v[side]), cv2.IMREAD_GRAYSCALE))
             dets = []
             for h in gt.holes:
                 T = h.T_base_hole
-                rim = T[:3, 3] + r * (np.cos(th)[:, None] * T[:3, 0] + np.sin(th)[:, None] * T[:3, 1])
+                rim = T[:3, 3] + r * (np.cos(th)[:, None] * T[:3, 0]
+                                      + np.sin(th)[:, None] * T[:3, 1])
                 uv = RS.project(Tc, K, rim)
                 box = np.concatenate([uv.min(0) - 2.5, uv.max(0) + 2.5])
-                if box[0] < 0 or box[1] < 0 or box[2] > cam.width_px - 1 or box[3] > cam.height_px - 1:
+                if (box[0] < 0 or box[1] < 0 or box[2] > cam.width_px - 1
+                        or box[3] > cam.height_px - 1):
                     continue
                 hc = hole_centre(img, box)
                 dets.append({"box_xyxy": box, "score": 0.99, "class": "hole",
@@ -99,7 +101,8 @@ def run(tmp_path_factory):
                    for s in ("reconstruct", "localize")}
     else:
         oracle_detections(d, config, gt)
-        metrics = {s: RS.run_stage(s, d, config, TruthOnly(gt)) for s in ("reconstruct", "localize")}
+        metrics = {s: RS.run_stage(s, d, config, TruthOnly(gt))
+                   for s in ("reconstruct", "localize")}
     return d, config, gt, metrics
 
 
@@ -130,7 +133,8 @@ def test_reconstruction_and_merge_errors(run):
     assert [p["initial_guess"] for p in tr["pairs"]] == ["prediction"] * 3  # no SIFT
     assert rec["merge_error_mm_mean"] < 0.08
     assert rec["reconstruction_error_mm_rms"] < 0.06
-    assert abs(rec["reconstruction_error_mm_mean"]) < 0.05  # calibration: 1e-4 of baseline = 0.03 mm
+    # calibration: 1e-4 of baseline = 0.03 mm
+    assert abs(rec["reconstruction_error_mm_mean"]) < 0.05
     assert rec["reconstruction_outlier_fraction"] < 0.01
     assert rec["n_points"] > 15000
 
@@ -175,5 +179,5 @@ def test_centre_is_the_mean_of_the_rim_fit_and_the_rays(run):
         assert np.linalg.norm(e - (e @ a) * a) < 1e-6  # across the axis: the midpoint
         assert abs(e @ a) < 3e-5  # along it: onto the fitted surface (the rays' sit on each view's)
     for e, e_rim, e_ray in zip(loc["hole_position_error_mm"], loc["hole_position_error_mm_rim_fit"],
-                               loc["hole_position_error_mm_centroid_rays"]):
+                               loc["hole_position_error_mm_centroid_rays"], strict=False):
         assert e <= 0.5 * (e_rim + e_ray) + 0.005

@@ -55,7 +55,8 @@ def test_true_hole_centres_project_into_dark_holes(view):
             r_px = 0.5 * hole.diameter_m * intr.fx / p[2]
             assert 0 < uv[0] < intr.width and 0 < uv[1] < intr.height
             assert _disc_mean(img, uv, 0.6 * r_px) < 20.0  # hole: dark everywhere inside
-            ring = _disc_mean(img, uv, 2.5 * r_px) * 2.5**2 - _disc_mean(img, uv, 1.3 * r_px) * 1.3**2
+            ring = (_disc_mean(img, uv, 2.5 * r_px) * 2.5**2
+                    - _disc_mean(img, uv, 1.3 * r_px) * 1.3**2)
             assert ring / (2.5**2 - 1.3**2) > 60.0  # speckled sheet around it
 
 
@@ -89,7 +90,8 @@ def test_calibration_target_renders_with_detectable_exact_corners(view):
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
     found = cv2.cornerSubPix(left, corners, (5, 5), (-1, -1), crit).reshape(-1, 2)
     K = b.camera.device_calibration().left.K
-    P = np.linalg.inv(model.fk(res.q, T_fc)) @ T_bt @ np.c_[tg.corners_target_m, np.ones(len(found))].T
+    P = (np.linalg.inv(model.fk(res.q, T_fc)) @ T_bt
+         @ np.c_[tg.corners_target_m, np.ones(len(found))].T)
     uv = (K @ (P[:3] / P[2]))[:2].T
     err = np.linalg.norm(found[:, None] - uv[None], axis=2).min(axis=1)
     assert err.max() < 0.3

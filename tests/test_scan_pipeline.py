@@ -177,4 +177,5 @@ def test_nominal_mount_is_not_what_the_scan_uses(run_dir):
     c = json.loads((run_dir / "calibrate" / "calibration.json").read_text())
     plan = json.loads((run_dir / "scan" / "plan.json").read_text())
     assert plan["T_flange_camera"] == c["T_flange_camera"]
-    assert not np.array_equal(np.array(plan["T_flange_camera"]), nominal_T_flange_camera(Config().camera))
+    assert not np.array_equal(np.array(plan["T_flange_camera"]),
+                              nominal_T_flange_camera(Config().camera))

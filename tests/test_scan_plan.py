@@ -8,10 +8,10 @@ import pytest
 
 from peghole_cli.config import Config
 from peghole_cli.control.model import PandaModel
+from peghole_cli.planning.views import ScanPlanError, plan_scan
 from peghole_cli.scene.tool import T_left_right, nominal_T_flange_camera
 from peghole_cli.scene.workpiece import hole_positions, make_profile
 from peghole_cli.scene.world import sample_T_base_workpiece
-from peghole_cli.planning.views import ScanPlanError, plan_scan
 from peghole_cli.vision.viewpoints import PinholeView, footprint_overlap, visibility
 
 
@@ -57,7 +57,8 @@ def test_the_placement_extremes_too(planned):
         for dy in (-u, u):
             for dyaw in (-a, a):
                 p = cfg.model_copy(deep=True)
-                p.scene.placement.nominal_xyz_m = (pl.nominal_xyz_m[0] + dx, pl.nominal_xyz_m[1] + dy, 0.0)
+                p.scene.placement.nominal_xyz_m = (pl.nominal_xyz_m[0] + dx,
+                                                   pl.nominal_xyz_m[1] + dy, 0.0)
                 p.scene.placement.nominal_yaw_deg = pl.nominal_yaw_deg + dyaw
                 p.scene.placement.uncertainty_xy_m = 0.0
                 p.scene.placement.uncertainty_yaw_deg = 0.0
@@ -70,13 +71,13 @@ def test_the_placement_extremes_too(planned):
 def test_plan_is_reachable_contiguous_and_overlapping(planned):
     cfg, model, X, plan = planned
     assert len(plan.q) == cfg.scan.n_views == 4
-    for T, q in zip(plan.T_base_cams, plan.q):
+    for T, q in zip(plan.T_base_cams, plan.q, strict=False):
         assert np.allclose(model.fk(q, X), T, atol=1e-4)
         assert np.all(q > model.q_min_rad) and np.all(q < model.q_max_rad)
         d = np.linalg.norm(T[:3, 3] - plan.aim_base_m)
         assert d == pytest.approx(cfg.scan.stand_off_m, abs=1e-6)
     view = _view(cfg)
-    for a, b in zip(plan.T_base_cams, plan.T_base_cams[1:]):
+    for a, b in zip(plan.T_base_cams, plan.T_base_cams[1:], strict=False):
         assert footprint_overlap(view, a, b, float(plan.aim_base_m[2])) >= cfg.scan.min_overlap
     assert plan.worst_case_min_views >= 1
 
@@ -84,7 +85,7 @@ def test_plan_is_reachable_contiguous_and_overlapping(planned):
 def test_plan_is_deterministic(planned):
     cfg, model, X, plan = planned
     again = plan_scan(cfg, model, _view(cfg), X, np.array(cfg.robot.q_home_rad))
-    assert all(np.array_equal(a, b) for a, b in zip(plan.q, again.q))
+    assert all(np.array_equal(a, b) for a, b in zip(plan.q, again.q, strict=False))
 
 
 def test_a_plan_that_cannot_cover_the_part_is_an_error():

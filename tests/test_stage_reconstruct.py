@@ -9,9 +9,9 @@ import json
 import numpy as np
 import pytest
 
+from peghole_cli import artefacts
 from peghole_cli.config import ReconstructConfig
 from peghole_cli.dic import read_cloud_ply, read_ply
-from peghole_cli import artefacts
 from peghole_cli.dic import reconstruct as rec
 from tests import reconstruct_synth as RS
 

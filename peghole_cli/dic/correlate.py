@@ -88,7 +88,7 @@ class CorrelationResult:
     def reason_counts(self) -> dict[str, int]:
         """Number of points per `Reason` name (only the reasons that occur)."""
         codes, counts = np.unique(self.reason, return_counts=True)
-        return {Reason(int(c)).name: int(k) for c, k in zip(codes, counts)}
+        return {Reason(int(c)).name: int(k) for c, k in zip(codes, counts, strict=False)}
 
 
 @dataclass(frozen=True)
@@ -191,7 +191,7 @@ def _chains(pts: np.ndarray, n_threads: int) -> tuple[np.ndarray, np.ndarray]:
     if len(starts) - 1 < want and len(order) >= 2 * want:
         piece = max(8, math.ceil(len(order) / want))
         new = [0]
-        for a, b in zip(starts[:-1], starts[1:]):
+        for a, b in zip(starts[:-1], starts[1:], strict=False):
             new.extend(range(a + piece, b, piece))
             new.append(b)
         starts = np.asarray(new)

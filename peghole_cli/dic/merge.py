@@ -94,7 +94,7 @@ def interpolate_cloud(cloud: PointCloud, uv: np.ndarray) -> np.ndarray:
 
 def overlap_homography(img_a, img_b, *, max_features: int = 4000) -> np.ndarray | None:
     """Coarse image-to-image homography b <- a (SIFT + RANSAC) for the DIC initial guess."""
-    sift = cv2.SIFT_create(nfeatures=max_features)
+    sift = cv2.SIFT_create(nfeatures=max_features)  # type: ignore[attr-defined]
     ua = np.clip(img_a, 0, 255).astype(np.uint8)
     ub = np.clip(img_b, 0, 255).astype(np.uint8)
     ka, da = sift.detectAndCompute(ua, None)
@@ -105,8 +105,8 @@ def overlap_homography(img_a, img_b, *, max_features: int = 4000) -> np.ndarray 
     good = [m for m, n in (p for p in matches if len(p) == 2) if m.distance < 0.8 * n.distance]
     if len(good) < 8:
         return None
-    pa = np.float32([ka[m.queryIdx].pt for m in good])
-    pb = np.float32([kb[m.trainIdx].pt for m in good])
+    pa = np.array([ka[m.queryIdx].pt for m in good], np.float32)
+    pb = np.array([kb[m.trainIdx].pt for m in good], np.float32)
     H, inl = cv2.findHomography(pa, pb, cv2.RANSAC, 3.0)
     if H is None or inl.sum() < 8:
         return None
@@ -201,6 +201,7 @@ def register_views(
     if len(pts) < 3:
         raise ValueError("view a has fewer than 3 valid points"
                          + (" predicted inside view b" if predicted_uv is not None else ""))
+    init: np.ndarray | None
     if predicted_uv is not None:
         init, guess = _affine_from_prediction(pts, pred[sel]), "prediction"
     else:
@@ -268,5 +269,5 @@ def merge_views(lefts, clouds, predicted_uv=None, **kw) -> MergeResult:
                              predicted_uv=pred, **kw)
         pairs.append(reg)
         T.append(T[-1] @ reg.T_a_b)
-    moved = [c.transformed(t) for c, t in zip(clouds, T)]
+    moved = [c.transformed(t) for c, t in zip(clouds, T, strict=False)]
     return MergeResult(T, pairs, moved)

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import Delaunay
 
-from peghole_cli.ply import write_ply
 from peghole_cli.artefacts import PointCloud
+from peghole_cli.ply import write_ply
 
 
 @dataclass(frozen=True)

@@ -50,7 +50,7 @@ def ground_truth_metrics(config, gt, views, clouds, xyz0) -> dict:
         return distance_to_profile(p_w[on], poly)
 
     per_view = [errors(c.xyz[c.valid], v.T_base_flange @ gt.T_flange_camera)
-                for c, v in zip(clouds, views)]
+                for c, v in zip(clouds, views, strict=False)]
     d = errors(xyz0, views[0].T_base_flange @ gt.T_flange_camera)
     ok = np.abs(d) < 2e-3  # beyond 2 mm it is a mismatch, counted apart
     return {

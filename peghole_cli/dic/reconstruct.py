@@ -18,6 +18,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -128,7 +129,8 @@ def register_pair(lefts, clouds, views, X, rig, k, sec, log):
     return register_views(lefts[k], clouds[k], lefts[k + 1], clouds[k + 1], **kw)
 
 
-def merge(lefts, clouds, views, X, sec, log, rig=None) -> tuple[list[np.ndarray], list[dict], np.ndarray]:
+def merge(lefts, clouds, views, X, sec, log, rig=None
+          ) -> tuple[list[np.ndarray], list[dict], np.ndarray]:
     """Chain the pairwise registrations into view 0's frame.
 
     ``rig``: the calibrated rig, to seed each pair's DIC with the robot's motion (None: SIFT).
@@ -136,7 +138,7 @@ def merge(lefts, clouds, views, X, sec, log, rig=None) -> tuple[list[np.ndarray]
     T = [np.eye(4)]
     pairs, dists = [], []
     for k in range(len(clouds) - 1):
-        rec = {"pair": [k, k + 1]}
+        rec: dict[str, Any] = {"pair": [k, k + 1]}
         try:
             reg = register_pair(lefts, clouds, views, X, rig, k, sec, log)
             T_ab = reg.T_a_b
@@ -163,7 +165,7 @@ def merge(lefts, clouds, views, X, sec, log, rig=None) -> tuple[list[np.ndarray]
 def merged_points(clouds, T_0k) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(xyz in view 0's frame, zncc, view index) of every valid point of every view."""
     xyz, zn, vid = [], [], []
-    for k, (c, T) in enumerate(zip(clouds, T_0k)):
+    for k, (c, T) in enumerate(zip(clouds, T_0k, strict=False)):
         p = c.xyz[c.valid]
         xyz.append(p @ T[:3, :3].T + T[:3, 3])
         zn.append(c.zncc[c.valid])

@@ -212,7 +212,8 @@ def fit_guess(a, b, pts, k: int = 8, cell_px: float = 20.0):
 
 
 def feature_guess(left, right, uv_left, calib=None, *, mask=None, detector: str = "orb",
-                  n_features: int = 3000, epipolar_tol_px: float = 2.0) -> FeatureGuess:  # fmt: skip
+                  n_features: int = 3000, epipolar_tol_px: float = 2.0,
+                  ) -> FeatureGuess:  # fmt: skip
     """Initial guesses for DIC on any rig, parallel or converging, from OpenCV feature
     matches (`feature_matches`); with a calibration only the matches within
     ``epipolar_tol_px`` of their epipolar line and in front of both cameras are kept; then
@@ -467,7 +468,8 @@ def reconstruct_pair(
     x0, y0 = pts[:, 0].min(), pts[:, 1].min()
     grid_ij = np.column_stack([np.rint((pts[:, 1] - y0) / step), np.rint((pts[:, 0] - x0) / step)])
     stats.update(time_guess_s=t_guess, time_total_s=time.perf_counter() - t0,
-                 reasons=res.reason_counts(), seeds=int(np.sum(res.valid & (np.asarray(res.grown_from) < 0))))  # fmt: skip
+                 reasons=res.reason_counts(),
+                 seeds=int(np.sum(res.valid & (np.asarray(res.grown_from) < 0))))  # fmt: skip
     return PointCloud(
         xyz, grid_ij.astype(np.int64), pts, res.points, res.zncc, valid, step, res.reason, stats
     )

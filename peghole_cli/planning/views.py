@@ -56,7 +56,8 @@ def solve_views(model: PandaModel, T_base_cams: list[np.ndarray], T_flange_cam: 
     return ReachableViews(idx, qs, skipped)
 
 
-def order_greedy(q_start: np.ndarray, qs: list[np.ndarray], weights: np.ndarray | None = None) -> list[int]:
+def order_greedy(q_start: np.ndarray, qs: list[np.ndarray],
+                 weights: np.ndarray | None = None) -> list[int]:
     """Visit order: always the nearest remaining configuration (weighted max-norm, ~move time)."""
     w = np.ones(len(q_start)) if weights is None else np.asarray(weights, float)
     left = list(range(len(qs)))

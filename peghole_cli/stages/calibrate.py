@@ -51,7 +51,10 @@ def run(ctx) -> dict:
         ctx.log(f"{len(reach.skipped)} of {len(T_cams)} calibration views are out of reach; "
                 f"skipped")
 
-    records, pts_l, pts_r, flanges = [], [], [], []
+    records: list[dict] = []
+    pts_l: list[np.ndarray] = []
+    pts_r: list[np.ndarray] = []
+    flanges: list[np.ndarray] = []
     gt = None
     t_motion = t_detect = 0.0
     backend.place_calibration_target(True)
@@ -67,11 +70,10 @@ def run(ctx) -> dict:
             cr = cal.detect_corners(frame.right, tcfg.cols, tcfg.rows)
             t_motion += t1 - t0
             t_detect += time.perf_counter() - t1
-            found = cl is not None and cr is not None
             records.append({"plan_index": reach.index[k], "q": state.q, "O_T_EE": state.O_T_EE,
                             "time_ns": int(frame.time_ns), "found_left": cl is not None,
                             "found_right": cr is not None})
-            if found:
+            if cl is not None and cr is not None:
                 pts_l.append(cl)
                 pts_r.append(cr)
                 flanges.append(state.O_T_EE.copy())
@@ -87,7 +89,7 @@ def run(ctx) -> dict:
     fit = cal.calibrate_stereo(obj, pts_l, pts_r, image_size, sec.distortion_model)
     he = cal.calibrate_hand_eye(flanges, fit, obj, pts_l, pts_r, refine=sec.refine_hand_eye)
     # The target reconstructed by stereo triangulation in every view (paper: 0.24 ± 0.17 mm).
-    tri = [cal.triangulate(fit, ul, ur) for ul, ur in zip(pts_l, pts_r)]
+    tri = [cal.triangulate(fit, ul, ur) for ul, ur in zip(pts_l, pts_r, strict=False)]
     shape_err = np.concatenate([
         np.linalg.norm(cal.transform(cal.rigid_fit(obj, p), obj) - p, axis=1) for p in tri]) * 1e3
     t_solve = time.perf_counter() - t0
@@ -138,7 +140,7 @@ def ground_truth_metrics(gt, fit, he, flanges, tri, obj) -> dict:
     }
     if gt.T_base_target is not None:
         err = []
-        for F, p in zip(flanges, tri):
+        for F, p in zip(flanges, tri, strict=False):
             T_cam_board = cal.inv(F @ X_true) @ gt.T_base_target
             err.append(np.linalg.norm(p - cal.transform(T_cam_board, obj), axis=1))
         e = np.concatenate(err) * 1e3

@@ -7,11 +7,9 @@ Reads ``scan/views.json`` when the scan stage wrote one (any list of views whose
 detection (``masks/<image>_<k>.png``, the ROI the centroid came from, with its origin) and an
 overlay PNG per image (``overlays/<image>``).
 
-The centroids are the centres of the fitted rim ellipses: the stage does not give the detector
-the camera intrinsics (``HoleDetector.detect(intrinsics=...)``), on purpose.  The localize stage
-removes the perspective offset itself (``localize.hole_diameter_m``, `circle_centre_shift_px`)
-with the hole normal of the reconstructed surface, which has no two-fold ambiguity; corrected
-centroids here would be corrected twice.  (The calibration is also not an input of this stage.)
+The centroids are the centres of the fitted rim ellipses (`vision.hole_centre`, tuned by
+``detect.centre``); the localize stage removes their perspective offset with the hole normal of
+the reconstructed surface (``localize.hole_diameter_m``), so this stage needs no calibration.
 """
 
 from __future__ import annotations
@@ -47,7 +45,7 @@ def run(ctx) -> dict:
     if not images:
         raise StageInputMissing(f"detect: no scan images in {scan_dir} (views.json or *_left.png)")
     det = HoleDetector(cfg.model, score_threshold=cfg.score_threshold, nms_iou=cfg.nms_iou,
-                       threads=cfg.threads)
+                       threads=cfg.threads, centre=cfg.centre)
     (ctx.out_dir / "masks").mkdir(exist_ok=True)
     (ctx.out_dir / "overlays").mkdir(exist_ok=True)
     records, n_det, ms = [], 0, []

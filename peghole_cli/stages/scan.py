@@ -43,7 +43,7 @@ def run(ctx) -> dict:
         "aim_base_m": plan.aim_base_m, "T_flange_camera": X,
         "contiguous_overlap": plan.overlaps, "worst_case_min_views": plan.worst_case_min_views,
         "views": [{"T_base_camera": T, "T_base_flange": T @ cal.inv(X), "q": q}
-                  for T, q in zip(plan.T_base_cams, plan.q)],
+                  for T, q in zip(plan.T_base_cams, plan.q, strict=False)],
         "q_start": q_start,
     })
 
@@ -52,7 +52,7 @@ def run(ctx) -> dict:
         state, frame = capture_at(robot, camera, plan.q[i], speed_scale=sec.speed_scale,
                                   settle_s=sec.settle_s)
         names = (f"view_{i:02d}_left.png", f"view_{i:02d}_right.png")
-        for name, img in zip(names, (frame.left, frame.right)):
+        for name, img in zip(names, (frame.left, frame.right), strict=False):
             if not cv2.imwrite(str(ctx.out_dir / name), img):
                 raise OSError(f"cannot write {ctx.out_dir / name}")
         views.append({"index": i, "left": names[0], "right": names[1], "q": state.q,

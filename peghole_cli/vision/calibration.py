@@ -157,7 +157,8 @@ def canonical_order(grid: np.ndarray, img: np.ndarray) -> np.ndarray | None:
     return np.ascontiguousarray(best.reshape(-1, 2))
 
 
-def detect_corners(img: np.ndarray, cols: int, rows: int, subpix_half_px: int = 11) -> np.ndarray | None:
+def detect_corners(img: np.ndarray, cols: int, rows: int, subpix_half_px: int = 11
+                   ) -> np.ndarray | None:
     """Inner corners of a ``cols`` x ``rows`` checkerboard, (rows*cols, 2) float64, board order.
 
     ``cv2.findChessboardCorners`` (fast; ``findChessboardCornersSB`` if it fails), then
@@ -170,7 +171,7 @@ def detect_corners(img: np.ndarray, cols: int, rows: int, subpix_half_px: int = 
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     ok, c = cv2.findChessboardCorners(img, (cols, rows), flags=flags)
     if not ok:
-        ok, c = cv2.findChessboardCornersSB(img, (cols, rows), cv2.CALIB_CB_NORMALIZE_IMAGE)
+        ok, c = cv2.findChessboardCornersSB(img, (cols, rows), flags=cv2.CALIB_CB_NORMALIZE_IMAGE)
         if not ok:
             return None
     # The window and the blur must stay well inside the neighbouring squares.
@@ -209,7 +210,7 @@ class StereoFit:
 
 def _errors(obj: np.ndarray, img_pts: list[np.ndarray], K, dist, T_cam_board) -> np.ndarray:
     return np.concatenate([np.linalg.norm(project(transform(T, obj), K, dist) - uv, axis=1)
-                           for uv, T in zip(img_pts, T_cam_board)])
+                           for uv, T in zip(img_pts, T_cam_board, strict=False)])
 
 
 def calibrate_camera(obj: np.ndarray, img_pts: list[np.ndarray], image_size: tuple[int, int],
@@ -220,7 +221,7 @@ def calibrate_camera(obj: np.ndarray, img_pts: list[np.ndarray], image_size: tup
     rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(
         objs, imgs, image_size, None, None, flags=DISTORTION_FLAGS[distortion],
         criteria=_CALIB_CRITERIA)
-    T = tuple(pose(cv2.Rodrigues(r)[0], t) for r, t in zip(rvecs, tvecs))
+    T = tuple(pose(cv2.Rodrigues(r)[0], t) for r, t in zip(rvecs, tvecs, strict=False))
     dist = np.ravel(dist)[:5].astype(float)
     err = _errors(obj, img_pts, K, dist, T)
     n = obj.shape[0]
@@ -239,7 +240,7 @@ def calibrate_stereo(obj: np.ndarray, pts_left: list[np.ndarray], pts_right: lis
         [p.astype(np.float32).reshape(-1, 1, 2) for p in pts_right],
         left.K, left.dist, right.K, right.dist, image_size,
         flags=cv2.CALIB_FIX_INTRINSIC, criteria=_CALIB_CRITERIA)
-    return StereoFit(left, right, pose(R, T), float(rms), tuple(image_size))
+    return StereoFit(left, right, pose(R, T), float(rms), (image_size[0], image_size[1]))
 
 
 def triangulate(fit: StereoFit, uv_left: np.ndarray, uv_right: np.ndarray) -> np.ndarray:
@@ -280,7 +281,8 @@ class HandEyeFit:
 def board_in_base(T_base_flange: list[np.ndarray], T_cam_board: list[np.ndarray],
                   T_flange_cam: np.ndarray, obj: np.ndarray) -> np.ndarray:
     """(views, N, 3) board corners in the base frame through each view's chain."""
-    return np.stack([transform(F @ T_flange_cam @ C, obj) for F, C in zip(T_base_flange, T_cam_board)])
+    return np.stack([transform(F @ T_flange_cam @ C, obj)
+                     for F, C in zip(T_base_flange, T_cam_board, strict=False)])
 
 
 def consistency_mm(T_base_flange, T_cam_board, T_flange_cam, obj) -> tuple[float, np.ndarray]:
@@ -295,7 +297,7 @@ def chain_residuals(T_base_flange, T_flange_cam, T_base_board, obj, fit: StereoF
                     pts_left, pts_right) -> np.ndarray:
     """Reprojection residuals [px] of both imagers through ``inv(O_T_EE · X) · T_base_board``."""
     out = []
-    for F, ul, ur in zip(T_base_flange, pts_left, pts_right):
+    for F, ul, ur in zip(T_base_flange, pts_left, pts_right, strict=False):
         p_cam = transform(inv(F @ T_flange_cam) @ T_base_board, obj)
         out.append((project(p_cam, fit.left.K, fit.left.dist) - ul).ravel())
         p_right = transform(fit.T_right_left, p_cam)

@@ -27,9 +27,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from peghole_cli.config import HoleCentreConfig
 from peghole_cli.errors import InputError
 
-BUILTIN_MODEL = Path(__file__).resolve().parent.parent / "assets" / "detector" / "hole_detector.onnx"
+BUILTIN_MODEL = (Path(__file__).resolve().parent.parent / "assets" / "detector"
+                 / "hole_detector.onnx")
 REQUIRED_KEYS = ("input_size", "strides", "anchors", "names")
 
 
@@ -294,7 +296,7 @@ class HoleDetector:
 
     def __init__(self, model: str | Path = "builtin", score_threshold: float = 0.5,
                  nms_iou: float = 0.45, threads: int = 2, centroids: bool = True,
-                 min_box_px: float = 4.0):
+                 min_box_px: float = 4.0, centre: HoleCentreConfig | None = None):
         self.model_path = resolve_model(model)
         self.session = load_session(self.model_path, threads)
         props = self.session.get_modelmeta().custom_metadata_map
@@ -311,6 +313,7 @@ class HoleDetector:
         self.nms_iou = nms_iou
         self.centroids = centroids
         self.min_box_px = min_box_px
+        self.centre = HoleCentreConfig() if centre is None else centre
         self.last_ms: float = 0.0
 
     def raw_detect(self, gray: np.ndarray, min_score: float | None = None):
@@ -343,25 +346,17 @@ class HoleDetector:
         big = np.minimum(b[:, 2] - b[:, 0], b[:, 3] - b[:, 1]) >= self.min_box_px
         return b[big], s[keep][big], c[keep][big]
 
-    def detect(self, gray: np.ndarray, min_score: float | None = None,
-               intrinsics: tuple[float, float, float, float] | None = None,
-               up_cam: np.ndarray | None = None) -> list[Detection]:
-        """Boxes, scores and hole centres; a box whose rim was measured is the rim's box.
-
-        ``intrinsics`` (fx, fy, cx, cy) [px] of the (undistorted) image and ``up_cam`` (the
-        table normal in the camera frame) make each centre the image of the rim circle's centre
-        rather than the centre of its image ellipse (`hole_centre.perspective_centre`); None (a
-        user's image of an unknown camera) keeps the ellipse centre.
-        """
+    def detect(self, gray: np.ndarray, min_score: float | None = None) -> list[Detection]:
+        """Boxes, scores and hole centres (the centres of the rim ellipses,
+        `vision.hole_centre`); a box whose rim was measured is the rim's box."""
         from peghole_cli.vision.hole_centre import hole_centre
 
         t0 = time.perf_counter()
         gray = check_gray(gray, "image")
         boxes, scores, classes = self.raw_detect(gray, min_score)
         dets = []
-        for b, s, c in zip(boxes, scores, classes):
-            cen = hole_centre(gray, b, intrinsics=intrinsics, up_cam=up_cam) \
-                if self.centroids else None
+        for b, s, c in zip(boxes, scores, classes, strict=False):
+            cen = hole_centre(gray, b, self.centre) if self.centroids else None
             if cen is not None and cen.n_rim_points > 0:
                 # The measured rim ellipse bounds the hole better than the network's regression.
                 eb = ellipse_box(cen.ellipse)

@@ -40,8 +40,9 @@ def ground_truth_metrics(gt, records: list[dict], T_base_flange0: np.ndarray) ->
     p_est = np.array([r["p_base_m"] for r in records]).reshape(-1, 3)
     match = match_true(p_est, p_true, MATCH_RADIUS_M)
     T_b0_true = T_base_flange0 @ gt.T_flange_camera
-    pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0, pos_ray, pos_rim = ([] for _ in range(9))
-    for r, j in zip(records, match):
+    lists: list[list[float | None]] = [[] for _ in range(9)]
+    pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0, pos_ray, pos_rim = lists
+    for r, j in zip(records, match, strict=False):
         if j is None:
             for lst in (pos, lat, ax, pos_tri, lat_tri, pos_c0, lat_c0, pos_ray, pos_rim):
                 lst.append(None)
@@ -73,5 +74,6 @@ def ground_truth_metrics(gt, records: list[dict], T_base_flange0: np.ndarray) ->
         "hole_true_index": match,
         "n_holes_true": len(p_true),
         "unmatched_true_holes": [j for j in range(len(p_true)) if j not in found],
-        "unmatched_estimated_holes": [r["index"] for r, j in zip(records, match) if j is None],
+        "unmatched_estimated_holes": [r["index"] for r, j in zip(records, match, strict=False)
+                                      if j is None],
     }

@@ -157,7 +157,7 @@ def localize_holes(rig: StereoRig, T_flange_camera: np.ndarray, views: list[Scan
             return None
 
     n_clusters = labels.max() + 1 if len(labels) else 0
-    holes = [h for h in (locate([g for g, lb in zip(groups, labels) if lb == lab])
+    holes = [h for h in (locate([g for g, lb in zip(groups, labels, strict=False) if lb == lab])
                          for lab in range(n_clusters)) if h is not None]
     holes, n_merged = merge_duplicates(holes, duplicate_distance_m(sec), locate, log)
     T_b0 = loc.T_base_camera0(views[0].T_base_flange, T_flange_camera)
@@ -305,6 +305,7 @@ def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm, images=No
         centre = new
         if moved < 1e-7:
             break
+    assert surf0 is not None and rays is not None and sig is not None  # the loop ran
     p_rays = centre
     rim = None
     if images is not None and sec.hole_diameter_m > 0 and sec.centre_method == "ray_surface":
@@ -322,7 +323,8 @@ def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm, images=No
     a0 = surf0.normal_at(surf0.project(centre))
     if a0 @ hint < 0:
         a0 = -a0
-    tri_c = [corrected_triangulation(g, T_0k, rig, surf0, sec) for g in hole_groups if g.triangulated]
+    tri_c = [corrected_triangulation(g, T_0k, rig, surf0, sec) for g in hole_groups
+             if g.triangulated]
     p_tri = loc.robust_mean(np.array(tri_c))[0] if tri_c else np.full(3, np.nan)
     unc, unc_deg = uncertainty(rays, sig, surf0, sec, hole_groups, merge_mm, rim)
     return Hole(hole_groups, centre, a0, p_tri, unc, unc_deg, surf0.rms_m, rays,
@@ -451,7 +453,7 @@ def hole_records(holes: list[Hole], T_b0: np.ndarray) -> list[dict]:
             "uncertainty_mm": h.uncertainty_m * 1e3,
             "axis_uncertainty_deg": h.axis_uncertainty_deg,
             "n_views": h.n_views,
-            "tilt_deg": loc.angle_deg(a, [0.0, 0.0, 1.0]),
+            "tilt_deg": loc.angle_deg(a, np.array([0.0, 0.0, 1.0])),
             "surface_rms_mm": h.surface_rms_m * 1e3,
             "p_cam0_m": h.p0, "a_cam0": h.a0,
             "p_base_m_triangulated": cal.transform(T_b0, h.p0_triangulated[None])[0],

@@ -22,6 +22,7 @@ from peghole_cli.camera import Camera, StereoRig
 from peghole_cli.dic.stereo import triangulate
 from peghole_cli.geometry import perpendicular
 
+
 def epipolar_distance_px(uv_left: np.ndarray, uv_right: np.ndarray, rig: StereoRig) -> np.ndarray:
     """(Nl, Nr) distance [right px] of each right point from each left point's epipolar line
     (undistorted; ``x_r^T E x_l = 0`` with ``E = [t]x R``)."""
@@ -403,7 +404,8 @@ def hole_rim(surf: LocalSurface, p: np.ndarray, radius_m: float,
     for _ in range(6):  # Newton on h(x + t dx, y + t dy) = z + t dz, all generators at once
         x, y = q[:, 0] + t * d[0], q[:, 1] + t * d[1]
         r = surf.height(x, y) - (q[:, 2] + t * d[2])
-        dr = (c[1] + 2 * c[3] * x + c[4] * y) * d[0] + (c[2] + c[4] * x + 2 * c[5] * y) * d[1] - d[2]
+        dr = ((c[1] + 2 * c[3] * x + c[4] * y) * d[0] + (c[2] + c[4] * x + 2 * c[5] * y) * d[1]
+              - d[2])
         t = t - r / dr
     return P + t[:, None] * a
 
@@ -508,12 +510,13 @@ def fit_hole_rim(images: list[RimImage], surf: LocalSurface, p_init: np.ndarray,
         c = centre_of(xy)
         uv0 = predicted(xy)
         nrm = np.concatenate([_outward_normals(uv, im.project(c[None])[0]) for im, uv in
-                              zip(images, np.split(uv0, len(images)))])
+                              zip(images, np.split(uv0, len(images)), strict=False)])
         prof = [_profiles(im.gray, uv, n, s) for im, uv, n in
-                zip(images, np.split(uv0, len(images)), np.split(nrm, len(images)))]
+                zip(images, np.split(uv0, len(images)), np.split(nrm, len(images)), strict=False)]
         if levels is None:  # about the first rim only: the same levels for every pass
             levels = [_profile_levels(p, s) for p in prof]
-        off = np.concatenate([rim_edge_offsets(p, s, *lv) for p, lv in zip(prof, levels)])
+        off = np.concatenate([rim_edge_offsets(p, s, *lv)
+                              for p, lv in zip(prof, levels, strict=False)])
         ok = np.isfinite(off)
         if ok.sum() < min_edges:
             raise ValueError(f"only {int(ok.sum())} rim edge samples look like hole → paper")

@@ -62,7 +62,8 @@ class PinholeView:
             uv = (p @ self.K.T)[:, :2] / z[:, None]
         return uv, z
 
-    def inside(self, T_base_cam: np.ndarray, p_base: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
+    def inside(self, T_base_cam: np.ndarray, p_base: np.ndarray,
+               margin_px: float = 0.0) -> np.ndarray:
         uv, z = self.project(T_base_cam, p_base)
         m = margin_px
         return ((z > 1e-3) & (uv[:, 0] >= m - 0.5) & (uv[:, 0] <= self.width_px - 0.5 - m)
@@ -106,7 +107,8 @@ def footprint_overlap(view: PinholeView, T_a: np.ndarray, T_b: np.ndarray, plane
 def calibration_viewpoints(T_base_board: np.ndarray, board_outline_board: np.ndarray,
                            view: PinholeView, n: int, stand_off_m: float, max_tilt_deg: float,
                            x_hint: np.ndarray, *, max_roll_deg: float = 35.0,
-                           distance_spread: float = 0.15, margin_px: float = 20.0) -> list[np.ndarray]:
+                           distance_spread: float = 0.15,
+                           margin_px: float = 20.0) -> list[np.ndarray]:
     """``n`` views of a planar target from varied directions, distances, rolls and image places.
 
     Directions fill the cone of half-angle ``max_tilt_deg`` about the board normal (a Fibonacci
@@ -172,7 +174,8 @@ def scan_viewpoints(p_base_aim: np.ndarray, x_axis_base: np.ndarray, n: int, sta
     return views
 
 
-def placement_extremes(dx_m: float, dy_m: float, dyaw_rad: float) -> list[tuple[float, float, float]]:
+def placement_extremes(dx_m: float, dy_m: float, dyaw_rad: float
+                       ) -> list[tuple[float, float, float]]:
     """Corners of the placement-uncertainty box (and its centre): (dx, dy, dyaw)."""
     out = [(0.0, 0.0, 0.0)]
     for sx in (-1, 1):

@@ -16,7 +16,8 @@ def overlay(gray: np.ndarray, dets) -> np.ndarray:
         if d.centroid_xy is not None:
             cx, cy = d.centroid_xy
             s = 16  # 4 fractional bits: the marker sits on the sub-pixel centre
-            cv2.drawMarker(img, (int(round(cx)), int(round(cy))), (0, 0, 255), cv2.MARKER_CROSS, 9, 1)
+            cv2.drawMarker(img, (int(round(cx)), int(round(cy))), (0, 0, 255), cv2.MARKER_CROSS,
+                           9, 1)
             cv2.circle(img, (int(round(cx * s)), int(round(cy * s))), 2 * s, (0, 0, 255), 1,
                        cv2.LINE_AA, shift=4)
     return img
