@@ -87,6 +87,18 @@ def _origin(el) -> np.ndarray:
                 np.array([float(a) for a in o.get("xyz", "0 0 0").split()]))
 
 
+def _find(el: ET.Element, path: str) -> ET.Element:
+    found = el.find(path)
+    assert found is not None, f"the robot description has no {path}"
+    return found
+
+
+def _attr(el: ET.Element, name: str) -> str:
+    value = el.get(name)
+    assert value is not None, f"<{el.tag}> has no {name}"
+    return value
+
+
 def collision_vertices_flange(urdf: str, link: str) -> np.ndarray:
     """(n, 3) vertices of a link's collision meshes in the flange frame, read from the robot
     description itself (the engine-independent reference); the link hangs below the flange by
@@ -94,17 +106,17 @@ def collision_vertices_flange(urdf: str, link: str) -> np.ndarray:
     from peghole_cli.scene.robot_description import FLANGE_LINK
 
     root = ET.fromstring(urdf)
-    parent = {j.find("child").get("link"): j for j in root.findall("joint")}
+    parent = {_attr(_find(j, "child"), "link"): j for j in root.findall("joint")}
     T, name = np.eye(4), link
     while name != FLANGE_LINK:
         joint = parent[name]
         assert joint.get("type") == "fixed", f"{name} moves relative to the flange"
         T = _origin(joint) @ T
-        name = joint.find("parent").get("link")
+        name = _attr(_find(joint, "parent"), "link")
     out = []
-    for col in root.find(f"link[@name='{link}']").findall("collision"):
-        mesh = col.find("geometry/mesh")
-        rows = [ln.split()[1:4] for ln in Path(mesh.get("filename")).read_text().splitlines()
+    for col in _find(root, f"link[@name='{link}']").findall("collision"):
+        mesh = _find(col, "geometry/mesh")
+        rows = [ln.split()[1:4] for ln in Path(_attr(mesh, "filename")).read_text().splitlines()
                 if ln.startswith("v ")]
         v = np.array(rows, dtype=float) * [float(a) for a in mesh.get("scale", "1 1 1").split()]
         Tc = T @ _origin(col)

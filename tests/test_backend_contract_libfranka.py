@@ -99,14 +99,16 @@ class TestLibfrankaEmulated(BackendContract):
 
 # these two start emulators with faults of their own, before the module's shared one exists
 def test_recovery_needs_the_operator_or_the_flag():
-    b = LibfrankaStubBackend(emulated_config(0, auto_recover=False, emulator_reflex="cartesian_reflex",
+    b = LibfrankaStubBackend(emulated_config(0, auto_recover=False,
+                                             emulator_reflex="cartesian_reflex",
                                              emulator_reflex_motion=1, emulator_reflex_at_s=0.02))
     try:
         with pytest.raises(ControlException) as info:
             run_for(b.robot, 200)
         assert info.value.reason == "cartesian_reflex"
         assert "motion aborted by reflex" in info.value.message
-        assert info.value.log and info.value.log[-1].robot_mode in (RobotMode.MOVE, RobotMode.REFLEX)
+        assert info.value.log
+        assert info.value.log[-1].robot_mode in (RobotMode.MOVE, RobotMode.REFLEX)
         with pytest.raises(CommandException):
             run_for(b.robot, 1)
         with pytest.raises(CommandException, match="operator's confirmation"):
@@ -185,8 +187,10 @@ def test_finishing_while_moving_is_refused_by_the_robot(backend):
         cmd = lf.JointVelocities([0, 0, 0, 0, 0, 0, v])
         return lf.motion_finished(cmd) if n["k"] >= 60 else cmd
 
-    with pytest.raises(RuntimeError, match="Motion finished commanded, but the robot is still moving"):
-        backend.robot.robot.control_joint_velocity(cb, lf.ControllerMode.kJointImpedance, False, 1000.0)
+    with pytest.raises(RuntimeError,
+                       match="Motion finished commanded, but the robot is still moving"):
+        backend.robot.robot.control_joint_velocity(cb, lf.ControllerMode.kJointImpedance, False,
+                                                   1000.0)
     backend.robot.robot.automatic_error_recovery()
     # the adapter finishes the same motion by bringing the robot's dq_d to rest first
     k = {"n": 0}

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import pytest
 
 pytest.importorskip("pybullet")
@@ -52,16 +54,17 @@ def test_holes_image_where_the_ground_truth_projects():
         assert np.median(left) > 40  # the speckle around the holes is not all dark
 
 
-def _view_pair(renderer: str, **camera):
+def _view_pair(renderer: Literal["auto", "egl", "tiny"], **camera):
     """A noise-free left image of the same view, rendered by ``renderer``."""
     import numpy as np
 
     from backends.pybullet.backend import PybulletBackend
+    from backends.pybullet.config import PybulletBackendConfig
 
     cam = {**{"width_px": 320, "height_px": 180, "fx_px": 160.0, "fy_px": 160.0,
               "noise_sigma_gl": 0.0}, **camera}
     cfg = contract_config(0, kind="pybullet", camera=cam)
-    cfg.backend.renderer = renderer
+    PybulletBackendConfig.of(cfg).renderer = renderer
     with PybulletBackend(cfg) as b:
         b._set_joint_positions(np.array([0.0, 0.2, 0.0, -1.9, 0.0, 2.1, 0.785398]))
         return b, b.camera.capture().left.astype(np.float64)

@@ -32,14 +32,16 @@ def a_state(t):
 
 
 def a_calibration():
-    left = CameraIntrinsics(1280, 720, 640.123456789, 639.987, 640.5, 360.25, (0.1, -0.01, 0, 0, 1e-7))
+    left = CameraIntrinsics(1280, 720, 640.123456789, 639.987, 640.5, 360.25,
+                            (0.1, -0.01, 0, 0, 1e-7))
     right = CameraIntrinsics(1280, 720, 641.0, 640.0, 639.5, 359.75)
     return StereoCalibration(left, right, Extrinsics(np.eye(3), np.array([-0.05, 1e-5, 0])))
 
 
 def write_all(path):
     state = a_state(1_000_000)
-    block = [(a_state(k * 1_000_000), JointVelocities(rng.normal(size=7), k == 4)) for k in range(5)]
+    block = [(a_state(k * 1_000_000), JointVelocities(rng.normal(size=7), k == 4))
+             for k in range(5)]
     block.append((a_state(5_000_000), None))
     frame = StereoFrame(rng.integers(0, 256, (72, 128), dtype=np.uint8),
                         rng.integers(0, 256, (72, 128), dtype=np.uint8), 2_000_000)
@@ -70,7 +72,7 @@ def test_round_trip_is_bit_exact(tmp_path):
     assert s2.time_ns == state.time_ns and s2.robot_mode is RobotMode.MOVE
     block2 = msgs["/robot/control"].control_block()
     assert len(block2) == len(block)
-    for (s_a, c_a), (s_b, c_b) in zip(block, block2):
+    for (s_a, c_a), (s_b, c_b) in zip(block, block2, strict=True):
         assert s_a.time_ns == s_b.time_ns and s_a.robot_mode == s_b.robot_mode
         for f in ("q", "dq", "tau_J", "dq_d", "O_T_EE"):
             assert np.array_equal(getattr(s_a, f), getattr(s_b, f)), f

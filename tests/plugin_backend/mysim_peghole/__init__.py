@@ -1,0 +1,1 @@
+"""``mysim_peghole``: a backend from another distribution, for tests/test_registry_plugin.py."""
