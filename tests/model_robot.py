@@ -102,7 +102,8 @@ class ModelRobot:
                 return self.read_once()
             self._advance(dq_cmd)
             period = CONTROL_PERIOD_S
-        raise ControlException("timeout", f"motion did not finish within {self.max_periods} periods")
+        raise ControlException("timeout",
+                               f"motion did not finish within {self.max_periods} periods")
 
     def stop(self) -> None:
         self.dq_d = np.zeros(7)

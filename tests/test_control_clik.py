@@ -1,4 +1,5 @@
-"""Task-priority CLIK of the approach (eqs. 6-8) on a kinematic model simulation."""
+"""Task-priority CLIK of the approach (eqs. 6-8): the kernels against closed forms, finite
+differences and numpy's pseudo-inverse, and on a kinematic model simulation."""
 
 from __future__ import annotations
 
@@ -8,7 +9,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from peghole_cli.config import Config
-from peghole_cli.control.clik import alignment_error, alignment_jacobian, task_priority_velocity
+from peghole_cli.control import _kernels as K
+from peghole_cli.control.clik import (
+    ALIGN_DAMPING,
+    alignment_error,
+    alignment_jacobian,
+    task_priority_velocity,
+)
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.peg import approach_axis, peg_tip_pose
 from peghole_cli.control.trajectory import Quintic
@@ -55,6 +62,35 @@ def test_alignment_jacobian_is_the_derivative_of_sigma1(model):
         np.testing.assert_allclose(J1 @ dq, (s_plus - s_minus) / (2 * h), rtol=1e-5, atol=1e-9)
 
 
+def test_alignment_jacobian_is_eq7_written_out(model):
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        a_h, a_p = unit(rng.normal(size=3)), unit(rng.normal(size=3))
+        J_O = rng.normal(size=(3, 7))
+        S = np.array([[0, -a_p[2], a_p[1]], [a_p[2], 0, -a_p[0]], [-a_p[1], a_p[0], 0]])
+        np.testing.assert_allclose(alignment_jacobian(a_h, a_p, J_O)[0],
+                                   2.0 * (a_h - a_p) @ S @ J_O, atol=1e-14)
+
+
+def test_task_priority_velocity_is_the_null_space_projection_of_eq8():
+    """Eq. (8) with numpy's exact pseudo-inverses on random well-conditioned Jacobians (where the
+    variable damping is off)."""
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        J1 = rng.normal(size=(1, 7))
+        J_P = rng.normal(size=(3, 7))
+        assert np.linalg.svd(J_P, compute_uv=False).min() > 0.1
+        sigma1, k, Kp = rng.uniform(0.01, 1.0), rng.uniform(0.5, 2.0), rng.uniform(1, 200, 3)
+        p_d, dp_d, p_p = rng.normal(size=3), rng.normal(size=3), rng.normal(size=3)
+        J1p = np.linalg.pinv(J1)
+        ref = J1p[:, 0] * (-k * sigma1) + (np.eye(7) - J1p @ J1) @ np.linalg.pinv(J_P) @ (
+            dp_d + Kp * (p_d - p_p))
+        dq = task_priority_velocity(sigma1, J1, J_P, p_d, dp_d, p_p, k, Kp)
+        np.testing.assert_allclose(dq, ref, rtol=1e-9, atol=1e-12)
+        # the primary task gets exactly its velocity, whatever the secondary one asks
+        np.testing.assert_allclose(J1 @ dq, [-k * sigma1], rtol=1e-9)
+
+
 def test_clik_aligns_below_1e6_while_tracking_p1(model):
     """Kinematic simulation at 1 kHz of eq. (8) with Table I gains (k = 1, K = 150)."""
     dt, k, K = 1e-3, CFG.approach.k_alignment, np.array(CFG.approach.K_position)
@@ -88,14 +124,8 @@ def test_clik_aligns_below_1e6_while_tracking_p1(model):
 
 
 def _finger_run(model, q, x_h, n=6000, q7_range=(-2.7973, 2.7973)):
-    from peghole_cli.control.clik import (
-        choose_finger_direction,
-        finger_angle,
-        finger_angle_jacobian,
-        tertiary_velocity,
-    )
-
-    dt, k, K = 1e-3, 1.0, np.full(3, 150.0)
+    """Kinematic simulation of eq. (8) plus the finger task (`_kernels.finger_task_velocity`)."""
+    dt, k, Kp = 1e-3, 1.0, np.full(3, 150.0)
     T0 = peg_tip_pose(model.fk_flange(q), T_FP)
     a_target, p_d = T0[:3, 2], T0[:3, 3].copy()   # already aligned (sigma1 = 0) and at the goal
     s3, sign = [], 0.0
@@ -105,12 +135,13 @@ def _finger_run(model, q, x_h, n=6000, q7_range=(-2.7973, 2.7973)):
         a_p, y_p = Tp[:3, 2], Tp[:3, 1]
         s1 = alignment_error(a_target, a_p)
         J1 = alignment_jacobian(a_target, a_p, J[3:])
-        dq = task_priority_velocity(s1, J1, J[:3], p_d, np.zeros(3), Tp[:3, 3], k, K)
+        dq = task_priority_velocity(s1, J1, J[:3], p_d, np.zeros(3), Tp[:3, 3], k, Kp)
         axis_sign = 1.0 if a_p @ J[3:, 6] >= 0 else -1.0
-        d, sign = choose_finger_direction(y_p, a_p, x_h, q[6], axis_sign, *q7_range, prefer=sign)
-        s3.append(finger_angle(y_p, a_p, d))
-        dq += tertiary_velocity(J1, J[:3], s3[-1], finger_angle_jacobian(a_p, J[3:]), 1.0)
-        q = q + dt * dq
+        dq3, sigma3, chosen = K.finger_task_velocity(y_p, a_p, x_h, q[6], axis_sign, *q7_range,
+                                                     sign, J1[0], J, 1.0, ALIGN_DAMPING)
+        sign = chosen
+        s3.append(sigma3)
+        q = q + dt * (dq + dq3)
     Tp = peg_tip_pose(model.fk_flange(q), T_FP)
     return q, np.array(s3), Tp, a_target, p_d
 

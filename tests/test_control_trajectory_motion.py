@@ -9,7 +9,6 @@ from hypothesis import strategies as st
 
 from peghole_cli.config import Config
 from peghole_cli.control.model import PandaModel
-from peghole_cli.control.modelsim import ModelRobot
 from peghole_cli.control.motion import (
     JointTrajectoryFollower,
     MotionError,
@@ -19,6 +18,7 @@ from peghole_cli.control.motion import (
 )
 from peghole_cli.control.trajectory import Quintic, quintic_min_duration
 from peghole_cli.limits import panda_limits
+from tests.model_robot import ModelRobot
 
 
 @pytest.fixture(scope="module")
@@ -45,13 +45,18 @@ def test_quintic_boundaries_and_derivatives(delta, T):
                                rtol=1e-5, atol=1e-8)
     np.testing.assert_allclose((tr.evaluate(t + h)[1] - tr.evaluate(t - h)[1]) / (2 * h), a0,
                                rtol=1e-4, atol=1e-6)
+    # The closed form x0 + dx (10u^3 - 15u^4 + 6u^5) in between.
+    u = 0.37
+    np.testing.assert_allclose(x0, np.array(delta) * (10 * u**3 - 15 * u**4 + 6 * u**5),
+                               atol=1e-12)
     # Peak velocity is 15/8 |dx|/T at mid-time.
     np.testing.assert_allclose(np.abs(tr.evaluate(T / 2)[1]), 1.875 * np.abs(delta) / T, atol=1e-12)
 
 
 def test_min_duration_respects_peaks():
     d = np.array([1.0, -0.5, 0.0])
-    T = quintic_min_duration(d, v_max=np.full(3, 1.0), a_max=np.full(3, 2.0), j_max=np.full(3, 50.0))
+    T = quintic_min_duration(d, v_max=np.full(3, 1.0), a_max=np.full(3, 2.0),
+                             j_max=np.full(3, 50.0))
     ts = np.linspace(0, T, 2001)
     v = np.array([Quintic(np.zeros(3), d, T).evaluate(t)[1] for t in ts])
     a = np.array([Quintic(np.zeros(3), d, T).evaluate(t)[2] for t in ts])
@@ -62,7 +67,7 @@ def test_min_duration_respects_peaks():
 def test_move_joints_reaches_goal_within_limits(model):
     robot = ModelRobot(model, Q_HOME)
     q_goal = Q_HOME + np.array([0.4, -0.3, 0.2, 0.5, -0.6, 0.3, 1.0])
-    res = move_joints(robot, q_goal)          # JointLimitChecker inside ModelRobot checks each command
+    res = move_joints(robot, q_goal)  # JointLimitChecker inside ModelRobot checks each command
     assert res.position_error_rad < 1e-3
     T = joint_move_duration(Q_HOME, q_goal)
     assert T <= res.duration_s <= T + 0.2

@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from peghole_cli.control.limits import RateLimiter
+from peghole_cli.control.limits import MARGIN, RateLimiter, limit_rate
 from peghole_cli.interfaces import ControlException
 from peghole_cli.limits import JointLimitChecker, panda_limits
 
@@ -62,3 +62,32 @@ def test_rate_limiter_converges_to_a_feasible_target():
     for _ in range(2000):
         out = r(goal)
     assert np.allclose(out, goal, atol=1e-6)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from([1e-3, 0.1, 3.0, 30.0]))
+def test_rate_limiter_never_exceeds_its_limits(seed, scale):
+    """Over random command streams the output's velocity, acceleration and jerk (finite
+    differences of the output) stay within margin x the libfranka limits."""
+    rng = np.random.default_rng(seed)
+    r = RateLimiter()
+    J, A, V = (MARGIN * x for x in (LIM.jerk_rad_s3, LIM.acceleration_rad_s2, LIM.velocity_rad_s))
+    out = np.array([r(rng.normal(size=7) * scale) for _ in range(300)])
+    dt = 1e-3
+    vel = np.vstack([np.zeros(7), out])
+    acc = np.diff(vel, axis=0) / dt
+    jerk = np.diff(np.vstack([np.zeros(7), acc]), axis=0) / dt
+    assert np.all(np.abs(vel) <= V * (1 + 1e-12))
+    assert np.all(np.abs(acc) <= A * (1 + 1e-9))
+    assert np.all(np.abs(jerk) <= J * (1 + 1e-6))
+
+
+def test_rate_limiter_passes_a_command_within_its_limits_unchanged():
+    """A smooth command well inside every limit comes out exactly as given (up to rounding)."""
+    t = np.arange(2000) * 1e-3
+    cmd = 0.2 * np.sin(2.0 * t)[:, None] * np.linspace(0.5, 1.0, 7)[None, :]
+    r = RateLimiter()
+    out = np.array([r(c) for c in cmd])
+    np.testing.assert_allclose(out, cmd, rtol=0, atol=1e-12)
+    # and the stateless form gives the same step
+    np.testing.assert_allclose(limit_rate(cmd[1], cmd[0], np.zeros(7)), cmd[1], atol=1e-12)

@@ -98,6 +98,27 @@ def test_friction_zero_at_rest_and_dissipative(model):
     assert np.all(model.friction(np.full(7, -1.0)) < 0)
 
 
+def test_gaz_friction_is_the_formula(model):
+    """The one Gaz kernel against the sigmoid written out (Gaz et al. 2019), with the model's
+    parameters, and its slope against a central difference."""
+    from backends.mujoco.kernels import friction_torque
+    from peghole_cli.control._kernels import gaz_friction_slope
+
+    d = model.dynamics
+    p1, p2, p3 = d.phi1_Nm, d.phi2_s_per_rad, d.phi3_rad_per_s
+    rng = np.random.default_rng(1)
+    for dq in rng.normal(size=(20, 7)):
+        ref = p1 / (1 + np.exp(-p2 * (dq + p3))) - p1 / (1 + np.exp(-p2 * p3))
+        np.testing.assert_allclose(model.friction(dq), ref, rtol=1e-12, atol=1e-14)
+        out = np.empty(7)
+        friction_torque(dq, p1, p2, p3, out)  # the MuJoCo plant's: the same kernel
+        np.testing.assert_array_equal(out, model.friction(dq))
+        slope, h = np.empty(7), 1e-6
+        gaz_friction_slope(dq, p1, p2, p3, slope)
+        fd = (model.friction(dq + h) - model.friction(dq - h)) / (2 * h)
+        np.testing.assert_allclose(slope, fd, rtol=1e-5, atol=1e-8)
+
+
 def test_ik_reaches_scan_and_insertion_poses(model):
     """Camera 300 mm above the workpiece looking down; peg pointing down at table height."""
     from peghole_cli.control.ik import ik

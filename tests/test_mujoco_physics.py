@@ -108,7 +108,7 @@ def test_tau_J_is_the_model_inverse_dynamics_in_free_motion(world):
     seen, final = run_for(b.robot, 300, smooth_bump(A, 0.3))
     states = [s for s, _ in seen[1:]] + [final]
     prev = [s for s, _ in seen]
-    for s0, s1 in zip(prev[::10], states[::10]):
+    for s0, s1 in zip(prev[::10], states[::10], strict=True):
         ddq = (s1.dq - s0.dq) / 1e-3
         np.testing.assert_allclose(s1.tau_J, model.inverse_dynamics(s0.q, s0.dq, ddq), atol=1e-6)
 

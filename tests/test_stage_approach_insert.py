@@ -11,9 +11,10 @@ import shutil
 import numpy as np
 import pytest
 
+from peghole_cli.control.target import parse_holes
 from peghole_cli.errors import InputError
+from peghole_cli.geometry import frame_from_axis
 from peghole_cli.pipeline.context import Progress, StageContext
-from peghole_cli.stages.approach import frame_from_axis, parse_holes
 
 pytest.importorskip("mujoco")
 
@@ -39,7 +40,8 @@ def test_parse_holes_builds_a_frame_and_rejects_bad_input():
     np.testing.assert_allclose(T[:3, :3].T @ T[:3, :3], np.eye(3), atol=1e-12)
     np.testing.assert_allclose(np.linalg.det(T[:3, :3]), 1.0, atol=1e-12)
     np.testing.assert_allclose(T[:3, 3], [0.5, 0.1, 0.05])
-    np.testing.assert_allclose(frame_from_axis(np.zeros(3), np.array([1.0, 0, 0]))[:3, 2], [1, 0, 0])
+    np.testing.assert_allclose(frame_from_axis(np.zeros(3), np.array([1.0, 0, 0]))[:3, 2],
+                               [1, 0, 0])
     for bad in ({"holes": []}, {"target": 3, "holes": doc["holes"]},
                 {"holes": [{"index": 0, "p_base_m": [0, 0], "a_base": [0, 0, 1]}]}):
         with pytest.raises(InputError):
@@ -63,8 +65,8 @@ def world(tmp_path_factory):
 def make_ctx(name, cfg, backend, root):
     out = root / name
     out.mkdir(exist_ok=True)
-    return StageContext(name, cfg, out, {"localize": root / "localize", "approach": root / "approach"},
-                        lambda: backend, Progress(quiet=True))
+    inputs = {"localize": root / "localize", "approach": root / "approach"}
+    return StageContext(name, cfg, out, inputs, lambda: backend, Progress(quiet=True))
 
 
 @pytest.mark.slow
@@ -117,10 +119,10 @@ def test_rigid_insertion_with_1mm_error_fails_where_admittance_succeeds(world):
     """Same 1 mm lateral error of the hole frame: pure position control (x_r = x_d) jams or
     trips a reflex; the admittance lets the chamfer guide the peg in."""
     from backends.mujoco.backend import MujocoBackend
+    from peghole_cli.control.approach import run_approach
+    from peghole_cli.control.insertion import InsertionController, insertion_params
     from peghole_cli.control.model import PandaModel
     from peghole_cli.interfaces import ControlException
-    from peghole_cli.stages.approach import run_approach
-    from peghole_cli.stages.insert import make_controller
 
     cfg, _, _ = world
     model = PandaModel.from_config(cfg)
@@ -132,8 +134,9 @@ def test_rigid_insertion_with_1mm_error_fails_where_admittance_succeeds(world):
         T_h[:3, 3] += 0.001 * T_h[:3, 0]
         res, _ = run_approach(b.robot, model, gt.T_flange_pegtip, T_h, cfg.approach)
         assert res.converged
-        ctl = make_controller(model, gt.T_flange_pegtip, T_h, cfg.insert, cfg.scene.peg.length_m,
-                              admittance=(mode == "admittance"))
+        ctl = InsertionController(insertion_params(cfg.insert, model, gt.T_flange_pegtip, T_h,
+                                                   cfg.scene.peg.length_m,
+                                                   admittance=(mode == "admittance")))
         reflex = ""
         try:
             b.robot.control_joint_velocities(ctl)
@@ -176,7 +179,7 @@ def test_metrics_judge_against_the_true_hole_nearest_the_target_not_the_same_ind
     hole 1.  The ground-truth metrics take the true hole nearest the estimate."""
     from types import SimpleNamespace as NS
 
-    from peghole_cli.stages.approach import matching_true_hole
+    from peghole_cli.control.evaluation import matching_true_hole
 
     def frame(x):
         T = np.eye(4)
