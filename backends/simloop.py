@@ -78,7 +78,8 @@ class SimulatedPandaLoop:
         f = self._contact_force_N()
         if f > self.reflex_force_N:
             raise self._abort("cartesian_reflex",
-                              f"contact force {f:.1f} N above the reflex threshold {self.reflex_force_N:.1f} N")
+                              f"contact force {f:.1f} N above the reflex threshold "
+                              f"{self.reflex_force_N:.1f} N")
 
     def control_joint_velocities(self, callback: ControlCallback) -> RobotState:
         if self.mode == RobotMode.REFLEX:

@@ -15,18 +15,31 @@ import click
 
 # verb -> (module, attribute, one-line help shown by --help without importing the module)
 _COMMANDS: dict[str, tuple[str, str, str]] = {
-    "run": ("peghole_cli.commands.stages", "run_cmd", "Run the whole pipeline: calibrate → scan → detect → reconstruct → localize → approach → insert."),
-    "scan": ("peghole_cli.commands.stages", "scan_cmd", "Calibrate the stereo camera and hand-eye, then scan the workpiece."),
-    "reconstruct": ("peghole_cli.commands.stages", "reconstruct_cmd", "Detect the holes, reconstruct the surface by 3D-DIC and localize the holes."),
-    "insert": ("peghole_cli.commands.stages", "insert_cmd", "Approach the target hole and insert the peg under admittance control."),
-    "replay": ("peghole_cli.commands.replay", "replay_cmd", "Re-execute a recorded run against its recording and report any divergence."),
+    "run": ("peghole_cli.commands.stages", "run_cmd",
+            "Run the whole pipeline: calibrate → scan → detect → reconstruct → localize → approach "
+            "→ insert."),
+    "scan": ("peghole_cli.commands.stages", "scan_cmd",
+             "Calibrate the stereo camera and hand-eye, then scan the workpiece."),
+    "reconstruct": ("peghole_cli.commands.stages", "reconstruct_cmd",
+                    "Detect the holes, reconstruct the surface by 3D-DIC and localize the holes."),
+    "insert": ("peghole_cli.commands.stages", "insert_cmd",
+               "Approach the target hole and insert the peg under admittance control."),
+    "replay": ("peghole_cli.commands.replay", "replay_cmd",
+               "Re-execute a recorded run against its recording and report any divergence."),
     "viz": ("peghole_cli.commands.viz", "viz_cmd", "Show a run directory in meshcat."),
-    "detect": ("peghole_cli.commands.detect", "detect_cmd", "Run the hole detector on your own images."),
-    "dic": ("peghole_cli.commands.dic", "dic_cmd", "Stereo (or 2-D) DIC of your own image pair: 3-D points, ZNCC, failure reasons."),
-    "backends": ("peghole_cli.commands.info", "backends_cmd", "List the backends and whether their dependencies are installed."),
-    "check": ("peghole_cli.commands.check", "check_cmd", "Tell what a cell has connected (robot, libfranka, camera) and what is missing."),
-    "config": ("peghole_cli.commands.info", "config_group", "Show the resolved config or its JSON schema."),
-    "sweep": ("peghole_cli.commands.sweep", "sweep_cmd", "Monte-Carlo trials over placements and varied config keys (local processes or Ray)."),
+    "detect": ("peghole_cli.commands.detect", "detect_cmd",
+               "Run the hole detector on your own images."),
+    "dic": ("peghole_cli.commands.dic", "dic_cmd",
+            "Stereo (or 2-D) DIC of your own image pair: 3-D points, ZNCC, failure reasons."),
+    "backends": ("peghole_cli.commands.info", "backends_cmd",
+                 "List the backends and whether their dependencies are installed."),
+    "check": ("peghole_cli.commands.check", "check_cmd",
+              "Tell what a cell has connected (robot, libfranka, camera) and what is missing."),
+    "config": ("peghole_cli.commands.info", "config_group",
+               "Show the resolved config or its JSON schema."),
+    "sweep": ("peghole_cli.commands.sweep", "sweep_cmd",
+              "Monte-Carlo trials over placements and varied config keys (local processes or "
+              "Ray)."),
 }
 
 

@@ -66,8 +66,8 @@ def test_config_errors_exit_2_without_traceback(tmp_path, content, args, needle)
     p = tmp_path / "bad.yaml"
     p.write_text(content)
     for verb in (["config", "show"], ["run"]):
-        r = peghole(*verb, "-c", str(p), *args, "--run-dir", str(tmp_path / "r")) if verb == ["run"] \
-            else peghole(*verb, "-c", str(p), *args)
+        run_dir = ("--run-dir", str(tmp_path / "r")) if verb == ["run"] else ()
+        r = peghole(*verb, "-c", str(p), *args, *run_dir)
         assert r.returncode == 2, r.stderr
         assert needle in r.stderr
         assert "Traceback" not in r.stderr

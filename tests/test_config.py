@@ -94,7 +94,8 @@ _values = st.one_of(st.none(), st.booleans(), st.integers(), st.floats(allow_nan
        key=st.sampled_from(["seed", "fx_px", "K_p", "n_views", "kind", "q_home_rad", "xx"]),
        value=_values)
 def test_arbitrary_values_validate_or_fail_cleanly(section, key, value):
-    ov = f"{section}.{key}={yaml.safe_dump(value, default_flow_style=True).strip().removesuffix('...').strip()}"
+    flow = yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+    ov = f"{section}.{key}={flow}"
     try:
         load_config(None, [ov])
     except ConfigError as exc:

@@ -78,7 +78,8 @@ class Client:
 
 def move_request():
     return struct.pack("<II", P.MoveControllerMode.JOINT_IMPEDANCE,
-                       P.MoveGeneratorMode.JOINT_VELOCITY) + struct.pack("<6d", 10, 3.12, 2 * 3.12, 10, 3.12, 2 * 3.12)
+                       P.MoveGeneratorMode.JOINT_VELOCITY) + struct.pack("<6d", 10, 3.12, 2 * 3.12,
+                                                                         10, 3.12, 2 * 3.12)
 
 
 def test_protocol_5_session(emulator):

@@ -152,7 +152,8 @@ def test_robot_state_is_decodable_at_100_hz_while_moving(recording):
     m = json.loads(by_topic["/robot/signals"][5][1])
     for key in ("q", "dq", "tau_J", "dq_d"):
         assert len(m[key]) == 7 and all(np.isfinite(m[key])), key
-    assert m["timestamp"]["sec"] * 10**9 + m["timestamp"]["nsec"] == by_topic["/robot/signals"][5][0]
+    stamp_ns = m["timestamp"]["sec"] * 10**9 + m["timestamp"]["nsec"]
+    assert stamp_ns == by_topic["/robot/signals"][5][0]
 
 
 @pytest.mark.slow

@@ -21,7 +21,8 @@ from peghole_cli.recording.schemas import TOPICS  # noqa: E402
 
 
 def _kind(field) -> str:
-    if field.message_type is not None and field.message_type.full_name == "google.protobuf.Timestamp":
+    message = field.message_type
+    if message is not None and message.full_name == "google.protobuf.Timestamp":
         return "time"
     repeated = field.label == FD.LABEL_REPEATED if hasattr(field, "label") else field.is_repeated
     if repeated:

@@ -65,13 +65,15 @@ CONFIG_CASES = {
     "fx inf": ("camera: {fx_px: .inf}\n", "camera.fx_px: Input should be a finite number"),
     "yaw nan": ("scene: {placement: {nominal_yaw_deg: .nan}}\n", "scene.placement.nominal_yaw_deg"),
     "target xyz nan": ("scene: {target: {xyz_m: [0.5, .nan, 0.0]}}\n", "scene.target.xyz_m.1"),
-    "q_home nan": ("robot: {q_home_rad: [0, -0.78, 0, -2.36, 0, 1.57, .nan]}\n", "robot.q_home_rad.6"),
+    "q_home nan": ("robot: {q_home_rad: [0, -0.78, 0, -2.36, 0, 1.57, .nan]}\n",
+                   "robot.q_home_rad.6"),
     "q_home outside the joint range": ("robot: {q_home_rad: [0, 0, 0, 0, 0, 0, 0]}\n", "joint 4"),
     "azimuth nan": ("scan: {start_azimuth_deg: .nan}\n", "scan.start_azimuth_deg"),
     "even subset": ("reconstruct: {subset_px: 20}\n", "reconstruct.subset_px: must be odd"),
     "max force inf": ("insert: {max_force_N: .inf}\n", "insert.max_force_N"),
     "max force huge": ("insert: {max_force_N: 1.0e6}\n", "insert.max_force_N"),
-    "reflex off": ("backend: {kind: mujoco, reflex_contact_force_N: 0}\n", "backend.reflex_contact_force_N"),
+    "reflex off": ("backend: {kind: mujoco, reflex_contact_force_N: 0}\n",
+                   "backend.reflex_contact_force_N"),
     "pause reversed": ("insert: {pause_force_N: [10, 3]}\n", "insert.pause_force_N"),
     "annulus reversed": ("localize: {annulus_m: [0.018, 0.009]}\n", "localize.annulus_m"),
     "no such hole": ("localize: {target_hole: 5}\n", "localize.target_hole 5 does not exist"),
@@ -82,7 +84,8 @@ CONFIG_CASES = {
     "duplicate section": ("scene: {seed: 1}\nscene: {seed: 2}\n", "duplicate key 'scene'"),
     "duplicate key": ("insert: {max_force_N: 40, max_force_N: 1000}\n", "duplicate key"),
     "flow nested 3000": ("scene: " + "[" * 3000 + "]" * 3000 + "\n", "nested deeper than 32"),
-    "block nested 3000": ("scene:\n  seed:\n" + "    " + "- " * 3000 + "1\n", "nested deeper than 32"),
+    "block nested 3000": ("scene:\n  seed:\n" + "    " + "- " * 3000 + "1\n",
+                          "nested deeper than 32"),
     "300 KB": ("# " + "x" * 300_000 + "\n", "larger than 256 KiB"),
     "not utf-8": (b"scene: {seed: \xff\xfe}\n", "not UTF-8"),
     "unknown backend": ("backend: {kind: gazebo}\n", "backend"),
@@ -179,9 +182,12 @@ def _png(path: Path, w: int, h: int, bit_depth: int = 8) -> Path:
     body = b"".join(comp.compress(row) for _ in range(h)) + comp.flush()
 
     def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I",
+                                                                        zlib.crc32(kind + data))
 
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, bit_depth, 0, 0, 0, 0))
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR",
+                                                  struct.pack(">IIBBBBB", w, h, bit_depth, 0, 0, 0,
+                                                              0))
                      + chunk(b"IDAT", body) + chunk(b"IEND", b""))
     return path
 
@@ -189,7 +195,8 @@ def _png(path: Path, w: int, h: int, bit_depth: int = 8) -> Path:
 def _header_only_png(path: Path, w: int, h: int) -> Path:
     """A PNG whose header declares w x h and whose pixel data is cut off (under 100 bytes)."""
     def chunk(kind: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I",
+                                                                        zlib.crc32(kind + data))
 
     ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
     idat = zlib.compress(b"\x00" * 4096)[:20]

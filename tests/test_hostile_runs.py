@@ -34,7 +34,8 @@ from tests.fake_stages import first, second
 REPO = Path(__file__).resolve().parents[1]
 FAKE = (
     StageSpec("detect", (), ("detect",), False, module="tests.fake_stages.first"),
-    StageSpec("reconstruct", ("detect",), ("reconstruct",), False, module="tests.fake_stages.second"),
+    StageSpec("reconstruct", ("detect",), ("reconstruct",), False,
+              module="tests.fake_stages.second"),
 )
 BOTH = ("detect", "reconstruct")
 
@@ -60,7 +61,8 @@ def test_a_failed_task_is_reported_failed_when_its_stages_are_skipped(tmp_path):
     r2 = fake_runner(run, "detect.score_threshold=0.95").run(BOTH)
     assert [o.action for o in r2.outcomes] == ["skipped", "skipped"]
     assert r2.task_failed and r2.failure == r1.failure
-    assert json.loads((run / "summary.json").read_text())["stages"]["reconstruct"]["success"] is False
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["stages"]["reconstruct"]["success"] is False
 
 
 def test_a_forged_manifest_reruns_its_stage(tmp_path):
@@ -110,7 +112,8 @@ def test_cli_exit_code_is_the_tasks_state_every_time(tmp_path):
     with the same reason, twice; the summary says so too."""
     run = tmp_path / "run"
     cfg = load_config(REPO / "configs" / "default.yaml")
-    _forge_complete_run(run, cfg, {"success": False, "reflex": "workspace: tip 10.2 mm off the axis",
+    _forge_complete_run(run, cfg,
+                        {"success": False, "reflex": "workspace: tip 10.2 mm off the axis",
                                    "insertion_depth_mm": 3.0})
     outs = []
     for _ in range(2):
@@ -198,7 +201,8 @@ def test_run_folder_ownership(tmp_path):
     preflight.check_run_dir(legacy, names)
     crashed = tmp_path / "crashed"  # an older peghole killed in its first stage
     crashed.mkdir()
-    (crashed / "summary.json").write_text(json.dumps({"backend": "mujoco", "stages": {}, "success": False}))
+    (crashed / "summary.json").write_text(json.dumps({"backend": "mujoco", "stages": {},
+                                                      "success": False}))
     preflight.check_run_dir(crashed, names)
     foreign = tmp_path / "foreign"
     (foreign / "calibrate").mkdir(parents=True)
@@ -213,7 +217,8 @@ def test_a_missing_driver_is_found_before_anything_runs(monkeypatch):
     choice = cfg.backend.driver
     monkeypatch.setitem(preflight._DRIVER_MODULES, ("libfranka_stub", "driver", choice),
                         ("peghole_no_such_module_x", "panda"))
-    with pytest.raises(BackendUnavailable, match=r"peghole_no_such_module_x.*pip install 'peghole\[panda\]'"):
+    with pytest.raises(BackendUnavailable,
+                       match=r"peghole_no_such_module_x.*pip install 'peghole\[panda\]'"):
         preflight.check_backend(cfg)
 
 

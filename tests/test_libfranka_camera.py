@@ -44,10 +44,13 @@ def test_software_device_serves_the_pair_with_its_calibration_and_time_stamps():
     try:
         cal = cam.device_calibration()
         ref = calibration()
-        assert (cal.left.fx, cal.left.ppy, cal.right.fy) == (ref.left.fx, ref.left.ppy, ref.right.fy)
+        assert (cal.left.fx, cal.left.ppy, cal.right.fy) == (ref.left.fx, ref.left.ppy,
+                                                             ref.right.fy)
         np.testing.assert_allclose(cal.left.coeffs, ref.left.coeffs, atol=1e-7)
-        np.testing.assert_allclose(cal.right_from_left.R_to_from, ref.right_from_left.R_to_from, atol=1e-7)
-        np.testing.assert_allclose(cal.right_from_left.t_to_from_m, ref.right_from_left.t_to_from_m, atol=1e-7)
+        np.testing.assert_allclose(cal.right_from_left.R_to_from, ref.right_from_left.R_to_from,
+                                   atol=1e-7)
+        np.testing.assert_allclose(cal.right_from_left.t_to_from_m, ref.right_from_left.t_to_from_m,
+                                   atol=1e-7)
         for k in range(4):
             f = cam.capture()
             left, right, t_ms = frames.served[k]

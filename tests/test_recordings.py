@@ -18,9 +18,9 @@ from pathlib import Path
 import pytest
 
 from backends.replay.backend import ReplayDivergence
+from peghole_cli.pipeline.replay import replay
 from peghole_cli.recording import platform
 from peghole_cli.recording.mcap_io import read_verified_metadata
-from peghole_cli.pipeline.replay import replay
 
 ROOT = Path(__file__).resolve().parents[1]
 RECORDINGS = sorted((ROOT / "recordings").glob("*.mcap"))
@@ -156,7 +156,8 @@ def test_truncated_and_corrupt_recordings_are_clear_errors(tmp_path):
     r = peghole("replay", str(cut), "--run-dir", str(tmp_path / "r1"))
     assert r.returncode == 2 and "truncated" in r.stderr and "Traceback" not in r.stderr
     info = peghole("replay", "--info", str(cut))
-    assert info.returncode == 0 and "TRUNCATED" in info.stdout and "/camera/left/image" in info.stdout
+    assert info.returncode == 0
+    assert "TRUNCATED" in info.stdout and "/camera/left/image" in info.stdout
     bad = bytearray(data)
     bad[len(bad) // 2: len(bad) // 2 + 4096] = bytes(4096)
     corrupt = tmp_path / "corrupt.mcap"

@@ -1,4 +1,5 @@
-"""Stage-runner semantics on two test stages: keys, skip, rerun, --force/--from/--only, atomicity."""
+"""Stage-runner semantics on two test stages: keys, skip, rerun, --force/--from/--only, atomic
+writes."""
 
 import json
 
@@ -13,7 +14,8 @@ from tests.fake_stages import first, second
 
 STAGES = (
     StageSpec("detect", (), ("detect",), False, module="tests.fake_stages.first"),
-    StageSpec("reconstruct", ("detect",), ("reconstruct",), False, module="tests.fake_stages.second"),
+    StageSpec("reconstruct", ("detect",), ("reconstruct",), False,
+              module="tests.fake_stages.second"),
 )
 BOTH = ("detect", "reconstruct")
 

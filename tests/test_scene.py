@@ -133,7 +133,8 @@ def test_target_corners_follow_opencv_layout():
     cfg = TargetConfig()
     tg = make_target(cfg)
     assert tg.corners_target_m.shape == (cfg.rows * cfg.cols, 3)
-    np.testing.assert_allclose(tg.corners_target_m[1] - tg.corners_target_m[0], [cfg.square_m, 0, 0])
+    np.testing.assert_allclose(tg.corners_target_m[1] - tg.corners_target_m[0],
+                               [cfg.square_m, 0, 0])
     T = placed_T_base_target(tg)
     centre = T @ np.r_[tg.centre_target_m, 1.0]
     np.testing.assert_allclose(centre[:3], cfg.xyz_m, atol=1e-12)
@@ -154,5 +155,6 @@ def test_peg_mesh_is_never_thinner_than_the_peg():
     r = np.linalg.norm(v[:, :2], axis=1)
     assert r.max() < 0.5 * peg.diameter_m * 1.002
     # inradius of the polygon = nominal radius
-    assert r[v[:, 2] < -peg.chamfer_m].min() * np.cos(np.pi / 64) == pytest.approx(0.5 * peg.diameter_m)
-    assert v[:, 2].max() == 0.0 and r[v[:, 2] == 0.0].max() < 0.5 * peg.diameter_m - 0.9 * peg.chamfer_m
+    z = v[:, 2]
+    assert r[z < -peg.chamfer_m].min() * np.cos(np.pi / 64) == pytest.approx(0.5 * peg.diameter_m)
+    assert z.max() == 0.0 and r[z == 0.0].max() < 0.5 * peg.diameter_m - 0.9 * peg.chamfer_m

@@ -51,7 +51,8 @@ def tiny(tmp_path_factory) -> Path:
     ("insert.dead_zone_force_N=gauss(1,2)", ["insert.dead_zone_force_N", "unknown distribution"]),
     ("insert.dead_zone_force_N=uniform(3,1)", ["insert.dead_zone_force_N", "lo < hi"]),
     ("insert.dead_zone_force_N=normal(0,-1)", ["sigma > 0"]),
-    ("insert.dead_zone_force_N=normal(0,5)", ["insert.dead_zone_force_N", "greater than or equal to 0"]),
+    ("insert.dead_zone_force_N=normal(0,5)",
+     ["insert.dead_zone_force_N", "greater than or equal to 0"]),
     ("calibrate.n_views=uniform(5,9)", ["calibrate.n_views", "integer"]),
     ("detect.nms_iou=choice(0.4,abc)", ["detect.nms_iou", "'abc'"]),
     ("insert.dead_zone_force_N", ["expected KEY=DIST"]),
@@ -128,11 +129,14 @@ def test_failure_categories_from_the_stage_and_the_insert_metrics():
         return categorize(stages, all_, None, None, cfg)
 
     assert cat({"success": True}) == ""
-    assert cat({"success": False, "reflex": "timeout: the insertion took more than 120 s"}) == "insertion:timeout"
-    assert cat({"success": False, "reflex": "force reflex: |f_hat| = 41 N > 40 N"}) == "insertion:reflex"
+    timeout = "timeout: the insertion took more than 120 s"
+    assert cat({"success": False, "reflex": timeout}) == "insertion:timeout"
+    force = "force reflex: |f_hat| = 41 N > 40 N"
+    assert cat({"success": False, "reflex": force}) == "insertion:reflex"
     assert cat({"success": False, "reflex": "", "insertion_depth_mm_estimated": 29.8,
                 "insertion_depth_mm": 28.0}) == "insertion:false_seat"
-    assert cat({"success": False, "reflex": "", "insertion_depth_mm_estimated": 12.0}) == "insertion:jam"
+    jam = {"success": False, "reflex": "", "insertion_depth_mm_estimated": 12.0}
+    assert cat(jam) == "insertion:jam"
     assert cat({"success": False, "reflex": ""},
                loc={"target_hole": 0, "hole_lateral_error_mm": [0.4]}) == "localization"
     assert cat({"success": False, "reflex": ""}, app={"converged": False}) == "approach"

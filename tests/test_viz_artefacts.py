@@ -91,7 +91,8 @@ def make_run_dir(root: Path, *, n_states: int = 300, with_recording: bool = True
         gt = GroundTruth(T_bw, tuple(HoleTruth(T, wc.hole_diameter_m) for T in T_bh),
                          nominal_T_flange_camera(cfg.camera), T_fp)
         half = n_states // 2
-        qs = np.concatenate([np.linspace(q_home, q_above, half), np.linspace(q_above, q_in, n_states - half)])
+        qs = np.concatenate([np.linspace(q_home, q_above, half),
+                             np.linspace(q_above, q_in, n_states - half)])
         dt_ns = 10_000_000
         with RecordingWriter(run / "recording.mcap", chunk_size=8192) as w:  # cuttable
             w.write("/ground_truth", codec.encode_ground_truth(gt), 0)
@@ -116,7 +117,8 @@ def make_run_dir(root: Path, *, n_states: int = 300, with_recording: bool = True
     grid = sheet_points(cfg, T_bw, 12, 6, (-wc.width_m / 2, wc.width_m / 2))
     i, j = np.meshgrid(np.arange(11), np.arange(5), indexing="ij")
     a = (j * 12 + i).ravel()
-    faces = np.concatenate([np.column_stack([a, a + 1, a + 13]), np.column_stack([a, a + 13, a + 12])])
+    faces = np.concatenate([np.column_stack([a, a + 1, a + 13]),
+                            np.column_stack([a, a + 13, a + 12])])
     write_ply_ascii(run / "reconstruct" / "mesh.ply", grid, faces=faces)
     holes = []
     for k, T in enumerate(T_bh):
@@ -149,7 +151,8 @@ def _ply_bytes(fmt: str, xyz: np.ndarray, zncc: np.ndarray, polys: list[list[int
         rows += [" ".join(map(str, [len(p), *p])) for p in polys] + ["7"]
         return head + ("\n".join(rows) + "\n").encode()
     e = "<" if fmt == "binary_little_endian" else ">"
-    rec = np.empty(len(xyz), dtype=[("x", e + "f8"), ("y", e + "f8"), ("z", e + "f8"), ("zncc", e + "f4")])
+    rec = np.empty(len(xyz),
+                   dtype=[("x", e + "f8"), ("y", e + "f8"), ("z", e + "f8"), ("zncc", e + "f4")])
     rec["x"], rec["y"], rec["z"], rec["zncc"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], zncc
     body = rec.tobytes()
     for p in polys:
@@ -183,7 +186,8 @@ def test_ply_reader_reads_what_the_dic_writer_writes(tmp_path):
     for binary in (True, False):
         p = dic_ply.write_ply(tmp_path / f"m{binary}.ply",
                               {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
-                               "zncc": np.linspace(0, 1, 50, dtype=np.float32)}, faces, binary=binary)
+                               "zncc": np.linspace(0, 1, 50, dtype=np.float32)}, faces,
+                               binary=binary)
         d = read_ply(p)
         np.testing.assert_allclose(d.points, xyz, rtol=1e-6)
         np.testing.assert_array_equal(d.faces, faces)
@@ -289,7 +293,8 @@ def test_without_transforms_json_scan_poses_and_calibrated_mount_place_the_views
     for k in (0, 1):
         np.testing.assert_allclose(art.clouds[k].points_base,
                                    _moved(ref.clouds[k].points_base, flanges[k] @ X))
-    np.testing.assert_allclose(art.merged.points_base, _moved(ref.merged.points_base, flanges[0] @ X))
+    np.testing.assert_allclose(art.merged.points_base,
+                               _moved(ref.merged.points_base, flanges[0] @ X))
 
 
 def test_insert_joint_log_gives_the_tip_path_through_fk(run_dir, tmp_path):
@@ -299,7 +304,8 @@ def test_insert_joint_log_gives_the_tip_path_through_fk(run_dir, tmp_path):
 
     run = Path(shutil.copytree(run_dir, tmp_path / "run"))
     (run / "insert").mkdir()
-    q = np.linspace([0.0, -0.5, 0.0, -2.0, 0.0, 1.6, 0.8], [0.1, -0.4, 0.0, -2.1, 0.0, 1.7, 0.8], 5000)
+    q = np.linspace([0.0, -0.5, 0.0, -2.0, 0.0, 1.6, 0.8], [0.1, -0.4, 0.0, -2.1, 0.0, 1.7, 0.8],
+                    5000)
     np.savez(run / "insert" / "log.npz", t_s=np.arange(5000) * 1e-3, q_rad=q)
     art = load_run(run)
     path = art.tip_paths["insert"]

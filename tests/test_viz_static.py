@@ -46,7 +46,8 @@ def _classes(png: Path) -> dict[str, int]:
     a = np.asarray(Image.open(png).convert("RGB")).astype(int)
     r, g, b = a[..., 0], a[..., 1], a[..., 2]
     spread = a.max(axis=-1) - a.min(axis=-1)
-    assert np.allclose(VIEW_COLORS[0], [1.0, 0.5, 0.0]) and np.allclose(VIEW_COLORS[1], [0.0, 0.85, 1.0])
+    assert np.allclose(VIEW_COLORS[0], [1.0, 0.5, 0.0]) and np.allclose(VIEW_COLORS[1],
+                                                                        [0.0, 0.85, 1.0])
     return {
         # view_00 orange (255, 128, 0): g/r near 1/2 keeps out the red and yellow lines' edges
         "orange": int(((r > 180) & (g > 0.5 * r) & (g < 0.75 * r) & (b < 0.35 * r)).sum()),

@@ -167,8 +167,10 @@ def main() -> None:
     b.close()
     print(f"world build          {res['build_s'] * 1e3:8.1f} ms")
     print(f"physics / period     {res['physics_us_per_period']:8.1f} us")
-    print(f"backend / period     {res['backend_us']:8.1f} us  (physics + {res['overhead_us_per_period']:.1f} us overhead; target <= 50)")
-    print(f"stereo pair          {res['stereo_pair_s'] * 1e3:8.1f} ms  (first {res['first_pair_s'] * 1e3:.0f} ms; target <= 500)")
+    print(f"backend / period     {res['backend_us']:8.1f} us  (physics + "
+          f"{res['overhead_us_per_period']:.1f} us overhead; target <= 50)")
+    print(f"stereo pair          {res['stereo_pair_s'] * 1e3:8.1f} ms  (first "
+          f"{res['first_pair_s'] * 1e3:.0f} ms; target <= 500)")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=2))

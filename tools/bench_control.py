@@ -89,7 +89,8 @@ def summarise(runs: list[dict]) -> dict:
         "observer_rms_error_N_vs_eq11": stat("observer_rms_error_N_vs_eq11"),
         "observer_rms_error_Nm": stat("observer_rms_error_Nm"),
         "duration_s": stat("duration_s"),
-        "approach_alignment_error_sq": float(max(r["approach"]["alignment_error_sq"] for r in runs)),
+        "approach_alignment_error_sq": float(max(r["approach"]["alignment_error_sq"]
+                                                 for r in runs)),
         "approach_position_error_mm": float(max(r["approach"]["position_error_mm"] for r in runs)),
         # Per-run percentiles of the controller's compute per 1 ms period (wall and CPU time).
         "control_step_us_p50": stat("control_step_us_p50"),
@@ -110,7 +111,8 @@ def main() -> int:
     ap.add_argument("--lateral-mm", type=float, default=0.0)
     ap.add_argument("--out", default=str(ROOT / ".bench" / "control.json"))
     ap.add_argument("--set", action="append", default=[], metavar="KEY.PATH=VALUE",
-                    help="config override, e.g. --set insert.K_o=[10,10,10,10,15,15,15] (repeatable)")
+                    help="config override, e.g. --set insert.K_o=[10,10,10,10,15,15,15] "
+                         "(repeatable)")
     args = ap.parse_args()
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -118,7 +120,8 @@ def main() -> int:
             r = one(seed, args.lateral_mm * 1e-3, Path(tmp), tuple(args.set))
             m = r["insert"]
             print(f"seed {seed:3d} hole {r['hole']}: success={m['success']!s:5} "
-                  f"depth={m['insertion_depth_mm']:6.2f} mm  F_peg={m.get('max_force_N', 0):6.2f} N  "
+                  f"depth={m['insertion_depth_mm']:6.2f} mm  "
+                  f"F_peg={m.get('max_force_N', 0):6.2f} N  "
                   f"F_tool={m.get('max_tool_force_N', 0):6.2f} N  "
                   f"obs_rms={m.get('observer_rms_error_N', 0):.2f} N "
                   f"(vs eq.11 {m.get('observer_rms_error_N_vs_eq11', 0):.3f})  "
@@ -131,7 +134,8 @@ def main() -> int:
                 "approach": r["approach"]} for r in runs]
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"summary": summary, "runs": per_run}, indent=2, default=float) + "\n")
+    doc = {"summary": summary, "runs": per_run}
+    out.write_text(json.dumps(doc, indent=2, default=float) + "\n")
     print(json.dumps(summary, indent=2))
     return 0 if summary["successes"] == summary["n"] else 1
 

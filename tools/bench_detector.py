@@ -220,13 +220,15 @@ def main(argv=None) -> int:
         "centre_error_by_tilt_deg": {k: {"mean": round(float(np.mean(v)), 4), "median": pct(v, 50),
                                          "p95": pct(v, 95), "n": len(v)}
                                      for k, v in sorted(err_by_tilt.items())},
-        "centre_error_vs_rim_ellipse_px": {"mean": round(float(err_e.mean()), 4) if len(err_e) else None,
-                                           "p95": pct(err_e, 95)},
-        "centre_error_on_true_boxes_px": {"mean": round(float(np.mean(err_o)), 4) if err_o else None,
-                                          "p95": pct(err_o, 95), "n": len(err_o),
-                                          "rim_ellipse_centre_vs_ellipse_label_mean": round(
-                                              float(np.mean(err_oe)), 4) if err_oe else None,
-                                          "perspective_resolved": n_resolved},
+        "centre_error_vs_rim_ellipse_px": {
+            "mean": round(float(err_e.mean()), 4) if len(err_e) else None,
+            "p95": pct(err_e, 95)},
+        "centre_error_on_true_boxes_px": {
+            "mean": round(float(np.mean(err_o)), 4) if err_o else None,
+            "p95": pct(err_o, 95), "n": len(err_o),
+            "rim_ellipse_centre_vs_ellipse_label_mean": round(
+                float(np.mean(err_oe)), 4) if err_oe else None,
+            "perspective_resolved": n_resolved},
         "perspective_correction": not a.no_perspective,
         "centre_sigma_px_median": pct(sig, 50),
         "latency_ms": {k: {"detect_median": pct(v, 50), "detect_p95": pct(v, 95),

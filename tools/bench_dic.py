@@ -81,7 +81,8 @@ import pyvale.dic as dic
 from pyvale.calib.calibdataclass import Calib, CamIntrinsics
 d = pathlib.Path(sys.argv[1]); threads = int(sys.argv[2]); f = float(sys.argv[3])
 base_mm = float(sys.argv[4]); disp = int(sys.argv[5])
-L = cv2.imread(str(d / "L.bmp"), cv2.IMREAD_GRAYSCALE); R = cv2.imread(str(d / "R.bmp"), cv2.IMREAD_GRAYSCALE)
+L = cv2.imread(str(d / "L.bmp"), cv2.IMREAD_GRAYSCALE)
+R = cv2.imread(str(d / "R.bmp"), cv2.IMREAD_GRAYSCALE)
 h, w = L.shape
 cam = CamIntrinsics(fx=f, fy=f, fs=0.0, cx=(w - 1) / 2, cy=(h - 1) / 2, distortion=np.zeros(5))
 # a parallel rig: no rotation, so no Euler-angle convention to get wrong; camera 1 at +x
@@ -230,7 +231,8 @@ def bench_sweep(threads):
 def ensure_pyvale() -> tuple[Path | None, str]:
     py = PYVALE_VENV / "bin" / "python"
     if py.exists():
-        ok = subprocess.run([str(py), "-c", "import pyvale.dic"], capture_output=True).returncode == 0
+        probe = subprocess.run([str(py), "-c", "import pyvale.dic"], capture_output=True)
+        ok = probe.returncode == 0
         if ok:
             return py, "existing venv"
         return None, f"{PYVALE_VENV} exists but cannot import pyvale.dic (an unfinished install?)"
@@ -466,7 +468,8 @@ def main(argv=None):
     print(f"stereo converging rig 25 deg, {cv['image'][0]}x{cv['image'][1]}: "
           f"{cv['points_per_s']:,.0f} points/s end to end (guess {cv['guess_s']:.2f} s of "
           f"{cv['seconds_best']:.2f} s; {cv['seeds']} seeds, {cv['feature_matches']} feature "
-          f"matches), disparity {cv['disparity_range_px'][0]:.0f}..{cv['disparity_range_px'][1]:.0f}"
+          "matches), disparity "
+          f"{cv['disparity_range_px'][0]:.0f}..{cv['disparity_range_px'][1]:.0f}"
           f" px, valid {100 * cv['valid_fraction_of_matchable']:.2f} % of the matchable points, "
           f"false {100 * cv['false_match_fraction']:.3f} %, median error "
           f"{cv['median_error_px']:.4f} px, RMS {cv['rms_mm']:.4f} mm")  # fmt: skip

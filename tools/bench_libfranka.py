@@ -93,10 +93,12 @@ def insertion_variants(run_dir: Path | None) -> None:
                 print(f"  {str(limit_rate):<10} {cutoff:>7.0f}  failed: {line[:120]}")
                 continue
             m = json.loads((run_dir / "summary.json").read_text())["stages"]["insert"]
-            print(f"  {str(limit_rate):<10} {cutoff:>7.0f} {'yes' if m.get('success') else 'no':>3} "
+            print(f"  {str(limit_rate):<10} {cutoff:>7.0f} "
+                  f"{'yes' if m.get('success') else 'no':>3} "
                   f"{m.get('insertion_depth_mm', float('nan')):>9.2f} "
                   f"{m.get('lateral_error_mm', float('nan')):>10.3f} "
-                  f"{m.get('max_force_N', float('nan')):>8.2f} {m.get('duration_s', float('nan')):>10.3f} "
+                  f"{m.get('max_force_N', float('nan')):>8.2f} "
+                  f"{m.get('duration_s', float('nan')):>10.3f} "
                   f"{m.get('control_step_us_p99', float('nan')):>11.1f}")
 
 

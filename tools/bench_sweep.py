@@ -79,8 +79,9 @@ def main() -> int:
         cfg.write_text(TINY)
         for name, extra in cases.items():
             r = res[name] = sweep(cfg, Path(tmp) / name, args.trials, args.until, extra)
-            print(f"{name:<24} {r['trials_per_hour']:>8.1f} trials/h  ({r['n_success']}/{r['n']} ok, "
-                  f"{r['elapsed_s']:.0f} s; wall {r['wall_s']:.0f} s = {r['wall_trials_per_hour']:.1f}/h)",
+            print(f"{name:<24} {r['trials_per_hour']:>8.1f} trials/h  "
+                  f"({r['n_success']}/{r['n']} ok, {r['elapsed_s']:.0f} s; "
+                  f"wall {r['wall_s']:.0f} s = {r['wall_trials_per_hour']:.1f}/h)",
                   flush=True)
     fig = {}
     for ex in ("local", "ray"):
@@ -88,9 +89,11 @@ def main() -> int:
             fig[f"{ex}_scaling_efficiency_2w"] = round(
                 res[f"{ex}_2w"]["trials_per_hour"] / res[f"{ex}_1w"]["trials_per_hour"] / 2, 3)
     if have_ray:
-        fig["ray_vs_local_2w"] = round(res["ray_2w"]["trials_per_hour"] / res["local_2w"]["trials_per_hour"], 3)
+        fig["ray_vs_local_2w"] = round(
+            res["ray_2w"]["trials_per_hour"] / res["local_2w"]["trials_per_hour"], 3)
     fig["shared_vs_own_calibration_2w"] = round(
-        res["shared_calibration_2w"]["trials_per_hour"] / res["own_calibration_2w"]["trials_per_hour"], 3)
+        res["shared_calibration_2w"]["trials_per_hour"]
+        / res["own_calibration_2w"]["trials_per_hour"], 3)
     for k, v in fig.items():
         print(f"{k:<32} {v:.3f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -137,7 +137,8 @@ def markdown(rows: list[dict], backends: list[str]) -> str:
     lines += ["", "| | " + " | ".join(backends) + " |", "|---|" + "---|" * len(backends)]
     tot = {b: totals(rows, b) for b in backends}
     for key, name, spec in (
-            ("success", "seated", "d"), ("hole_position_error_mm_median", "target hole error, median mm", ".3f"),
+            ("success", "seated", "d"),
+            ("hole_position_error_mm_median", "target hole error, median mm", ".3f"),
             ("hole_position_error_mm_max", "target hole error, max mm", ".3f"),
             ("hole_axis_error_deg_max", "target axis error, max °", ".3f"),
             ("merge_error_mm_median", "merge error, median mm", ".3f"),

@@ -5,9 +5,10 @@
 Each recording is a full `peghole run --force` of a config under configs/ into a scratch run
 directory; its recording.mcap is copied to recordings/<name>.mcap and checked to replay
 bit-identically here and within tolerance on another instruction set (the environment of
-`tests/test_recordings.other_isa_env`), as it must on a machine of another CPU family.  Any change of behaviour (a controller, a DIC parameter, the detector model,
-a dependency version) makes the committed recordings diverge: that is their purpose.  After an
-intended change, run this script and commit the new files.
+`tests/test_recordings.other_isa_env`), as it must on a machine of another CPU family.  Any
+change of behaviour (a controller, a DIC parameter, the detector model, a dependency version)
+makes the committed recordings diverge: that is their purpose.  After an intended change, run
+this script and commit the new files.
 """
 
 from __future__ import annotations

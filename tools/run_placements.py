@@ -1,4 +1,5 @@
-"""The whole pipeline over seeded random workpiece placements: the success table, on `peghole sweep`.
+"""The whole pipeline over seeded random workpiece placements (on `peghole sweep`): the success
+table.
 
     python tools/run_placements.py [--seeds 20] [--first 0] [-c configs/default.yaml]
                                    [--set key=value ...] [--workers 1] [--executor local|ray]
@@ -47,7 +48,8 @@ def main() -> int:
     rc = peghole(argv)
     if rc not in (0, 1):
         return rc
-    rows = [json.loads(p.read_text()) for p in sorted(args.run_root.glob("trial-*/sweep_result.json"))]
+    results = sorted(args.run_root.glob("trial-*/sweep_result.json"))
+    rows = [json.loads(p.read_text()) for p in results]
     rows = [r for r in rows if args.first <= r["seed"] < args.first + args.seeds]
     print(f"{'seed':>4} {'hole':>4} {'pos mm':>7} {'lat mm':>7} {'axis °':>7} {'ok':>5} "
           f"{'depth mm':>8} {'Fmax N':>7} {'wall s':>7}  category")
@@ -56,7 +58,8 @@ def main() -> int:
               f"{fmt(r.get('hole_position_error_mm'), '7.3f')} "
               f"{fmt(r.get('target_lateral_error_mm'), '7.3f')} "
               f"{fmt(r.get('hole_axis_error_deg'), '7.3f')} {str(r['success']):>5} "
-              f"{fmt(r.get('insertion_depth_mm'), '8.2f')} {fmt(r.get('peak_peg_force_N'), '7.2f')} "
+              f"{fmt(r.get('insertion_depth_mm'), '8.2f')} "
+              f"{fmt(r.get('peak_peg_force_N'), '7.2f')} "
               f"{fmt(r.get('wall_trial_s'), '7.1f')}  {r['category'] or 'ok'}")
     ok = sum(1 for r in rows if r["success"])
     print(f"success: {ok}/{len(rows)}")

@@ -72,7 +72,8 @@ def kmeans_anchors(wh: np.ndarray, k: int = 6, iters: int = 100, seed: int = 0) 
     wh = np.asarray(wh, dtype=np.float64)
     cent = wh[rng.choice(len(wh), k, replace=False)]
     for _ in range(iters):
-        inter = np.minimum(wh[:, None, 0], cent[None, :, 0]) * np.minimum(wh[:, None, 1], cent[None, :, 1])
+        inter = (np.minimum(wh[:, None, 0], cent[None, :, 0])
+                 * np.minimum(wh[:, None, 1], cent[None, :, 1]))
         iou = inter / (wh.prod(1)[:, None] + cent.prod(1)[None, :] - inter)
         a = iou.argmax(1)
         new = np.array([np.median(wh[a == j], axis=0) if np.any(a == j) else cent[j]
@@ -219,7 +220,8 @@ def yolo_loss(outs, boxes, ignores, anchors: dict[int, np.ndarray], ignore_iou: 
         _, c, gh, gw = raw.shape
         p = raw.view(bsz, na, c // na, gh, gw).permute(0, 1, 3, 4, 2)  # b a y x (5+k)
         anc = torch.tensor(anchors[s], dtype=torch.float32, device=dev)
-        gy, gx = torch.meshgrid(torch.arange(gh, device=dev), torch.arange(gw, device=dev), indexing="ij")
+        gy, gx = torch.meshgrid(torch.arange(gh, device=dev), torch.arange(gw, device=dev),
+                                indexing="ij")
         with torch.no_grad():
             pcx = (torch.sigmoid(p[..., 0]) + gx) * s
             pcy = (torch.sigmoid(p[..., 1]) + gy) * s
@@ -233,13 +235,15 @@ def yolo_loss(outs, boxes, ignores, anchors: dict[int, np.ndarray], ignore_iou: 
             gt = boxes[b]
             for region, thr in ((gt, ignore_iou), (ignores[b], 0.3)):
                 if len(region):
-                    iou = box_iou_t(pred[b].reshape(-1, 4), torch.tensor(region, dtype=torch.float32, device=dev))
+                    iou = box_iou_t(pred[b].reshape(-1, 4),
+                                    torch.tensor(region, dtype=torch.float32, device=dev))
                     noobj[b] &= ~(iou.max(1).values > thr).view(na, gh, gw)
             if not len(gt):
                 continue
             wh = gt[:, 2:] - gt[:, :2]
             ctr = (gt[:, :2] + gt[:, 2:]) / 2
-            inter = np.minimum(wh[:, None, 0], all_anchors[None, :, 0]) * np.minimum(wh[:, None, 1], all_anchors[None, :, 1])
+            inter = (np.minimum(wh[:, None, 0], all_anchors[None, :, 0])
+                     * np.minimum(wh[:, None, 1], all_anchors[None, :, 1]))
             shape_iou = inter / (wh.prod(1)[:, None] + all_anchors.prod(1)[None, :] - inter)
             best = shape_iou.argmax(1)
             for g in range(len(gt)):
@@ -275,7 +279,8 @@ def yolo_loss(outs, boxes, ignores, anchors: dict[int, np.ndarray], ignore_iou: 
             p[..., 4][noobj], obj_t[noobj], reduction="sum")
     parts = {k: v / bsz for k, v in total.items()}
     loss = 2.0 * parts["xy"] + 2.0 * parts["wh"] + parts["obj"] + parts["noobj"] + parts["cls"]
-    return loss, {k: float(v.detach()) if hasattr(v, "detach") else float(v) for k, v in parts.items()}
+    return loss, {k: float(v.detach()) if hasattr(v, "detach") else float(v)
+                  for k, v in parts.items()}
 
 
 def box_iou_t(a, b):
@@ -312,7 +317,8 @@ def export_onnx(model, meta: ModelMeta, path: Path) -> None:
     nodes, inits = [], []
 
     def conv(x, name, w, b, act=True):
-        inits.extend([numpy_helper.from_array(w, f"{name}.w"), numpy_helper.from_array(b, f"{name}.b")])
+        inits.extend([numpy_helper.from_array(w, f"{name}.w"),
+                      numpy_helper.from_array(b, f"{name}.b")])
         k = w.shape[2]
         nodes.append(helper.make_node("Conv", [x, f"{name}.w", f"{name}.b"], [f"{name}.c"],
                                       kernel_shape=[k, k], pads=[k // 2] * 4, strides=[1, 1]))
@@ -340,15 +346,18 @@ def export_onnx(model, meta: ModelMeta, path: Path) -> None:
     f16 = cbl(x, "b4")
     x = cbl(pool(f16, "p4"), "b5")
     # darknet's size-2 stride-1 maxpool: pad one row/column at the end (edge values), then pool
-    inits.append(numpy_helper.from_array(np.array([0, 0, 0, 0, 0, 0, 1, 1], dtype=np.int64), "pad5"))
+    inits.append(numpy_helper.from_array(np.array([0, 0, 0, 0, 0, 0, 1, 1], dtype=np.int64),
+                                         "pad5"))
     nodes.append(helper.make_node("Pad", [x, "pad5"], ["p5pad"], mode="edge"))
-    nodes.append(helper.make_node("MaxPool", ["p5pad"], ["p5"], kernel_shape=[2, 2], strides=[1, 1]))
+    nodes.append(helper.make_node("MaxPool", ["p5pad"], ["p5"], kernel_shape=[2, 2],
+                                  strides=[1, 1]))
     x = cbl(cbl("p5", "b6"), "b7")
     out32 = head(cbl(x, "b8"), "h32")
     u = cbl(x, "b9")
     inits.append(numpy_helper.from_array(np.array([1, 1, 2, 2], dtype=np.float32), "up_scales"))
     nodes.append(helper.make_node("Resize", [u, "", "up_scales"], ["up"], mode="nearest",
-                                  coordinate_transformation_mode="asymmetric", nearest_mode="floor"))
+                                  coordinate_transformation_mode="asymmetric",
+                                  nearest_mode="floor"))
     nodes.append(helper.make_node("Concat", ["up", f16], ["cat"], axis=1))
     out16 = head(cbl("cat", "b10"), "h16")
     nodes.append(helper.make_node("Identity", [out16], ["out_stride16"]))
@@ -451,7 +460,8 @@ def load_init(model, init: Path, calib_x):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", type=Path, default=ROOT / "datasets" / "holes")
-    ap.add_argument("--out", type=Path, default=ROOT / "peghole_cli/assets/detector/hole_detector.onnx")
+    ap.add_argument("--out", type=Path,
+                    default=ROOT / "peghole_cli/assets/detector/hole_detector.onnx")
     ap.add_argument("--width", type=float, default=0.25, help="Channel multiplier of YOLOv3-tiny.")
     ap.add_argument("--image-scale", type=float, default=0.5, help="Network px per image px.")
     ap.add_argument("--minutes", type=float, default=35.0, help="Wall-clock training budget.")
@@ -460,8 +470,9 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--init", type=Path, default=None,
-                    help="Warm start: a .pt checkpoint (--save-pt) or an ONNX model written by this "
-                         "script (weights rebuilt from its initializers; its anchors are kept).")
+                    help="Warm start: a .pt checkpoint (--save-pt) or an ONNX model written by "
+                         "this script (weights rebuilt from its initializers; its anchors are "
+                         "kept).")
     ap.add_argument("--save-pt", type=Path, default=None,
                     help="Also write a torch checkpoint (state dict + anchors) here.")
     ap.add_argument("--warmup", type=int, default=50, help="Linear lr warm-up steps.")
@@ -488,7 +499,8 @@ def main(argv=None) -> int:
     if a.init is not None and a.init.suffix != ".pt":
         from peghole_cli.vision.detector import load_session, parse_meta
 
-        init_meta = parse_meta(load_session(a.init, 1).get_modelmeta().custom_metadata_map, str(a.init))
+        init_meta = parse_meta(load_session(a.init, 1).get_modelmeta().custom_metadata_map,
+                               str(a.init))
         # Anchors are in network px: a changed --image-scale scales them with the boxes.
         k = anchor_rescale(init_meta.image_scale, a.image_scale)
         anchors = {s: k * np.asarray(init_meta.anchors[s], dtype=np.float64) for s in STRIDES}
@@ -508,11 +520,13 @@ def main(argv=None) -> int:
     else:
         anchors_all = kmeans_anchors(wh, 6)
         anchors = {16: anchors_all[:3], 32: anchors_all[3:]}
-    tilt = np.array([max([h["tilt_deg"] for h in r["holes"] if h["status"] in ("full", "truncated")],
+    seen = ("full", "truncated")
+    tilt = np.array([max([h["tilt_deg"] for h in r["holes"] if h["status"] in seen],
                          default=0.0) for r in index["images"]])
     weights = np.where(tilt >= a.tilt_deg, a.tilt_weight, 1.0)
     weights = weights / weights.sum()
-    meta = ModelMeta(net_vga, STRIDES, anchors, ("hole",), ds["sha256"], "center", a.image_scale, 114,
+    meta = ModelMeta(net_vga, STRIDES, anchors, ("hole",), ds["sha256"], "center",
+                     a.image_scale, 114,
                      extra={"network": f"yolov3-tiny width {a.width}, 1 grey channel",
                             "train_images": str(len(imgs))})
     print(f"loaded {len(imgs)} images ({len(wh)} boxes) in {time.perf_counter() - t_load:.0f} s; "
@@ -522,7 +536,8 @@ def main(argv=None) -> int:
     init_note = ""
     if a.init is not None:
         calib_idx = rng.choice(len(imgs), 64, replace=False)
-        calib_x, _, _ = sample_batch(imgs, pos, ign, calib_idx, np.random.default_rng(a.seed + 1), meta)
+        calib_x, _, _ = sample_batch(imgs, pos, ign, calib_idx, np.random.default_rng(a.seed + 1),
+                                     meta)
         load_init(model, a.init, torch.from_numpy(calib_x))
         init_note = f"{a.init.name} sha256 {hashlib.sha256(a.init.read_bytes()).hexdigest()[:16]}"
         print(f"warm start from {a.init} (width {a.width}, anchors kept)", flush=True)
@@ -537,7 +552,8 @@ def main(argv=None) -> int:
         frac = (time.perf_counter() - t0) / budget
         if frac >= 1.0:
             break
-        lr = a.lr * min(1.0, (step + 1) / warm) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * frac)))
+        cosine = 0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * frac))
+        lr = a.lr * min(1.0, (step + 1) / warm) * cosine
         for g in opt.param_groups:
             g["lr"] = lr
         idx = rng.choice(len(imgs), a.batch, replace=False, p=weights)

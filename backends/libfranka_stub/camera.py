@@ -98,8 +98,9 @@ class FileSource(DeviceSource):
             raise BackendUnavailable(f"cannot play back {path}: {exc}") from None
         self.profile.get_device().as_playback().set_real_time(False)
         try:
-            self.profiles = [self.profile.get_stream(rs.stream.infrared, i).as_video_stream_profile()
-                             for i in (1, 2)]
+            self.profiles = [
+                self.profile.get_stream(rs.stream.infrared, i).as_video_stream_profile()
+                for i in (1, 2)]
         except RuntimeError:
             raise BackendUnavailable(f"{path} has no infrared 1 and 2 streams") from None
         self.serial = self.profile.get_device().get_info(rs.camera_info.serial_number)
@@ -132,7 +133,8 @@ class SoftwareSource:
         for idx, intr in ((1, calibration.left), (2, calibration.right)):
             vs = rs.video_stream()
             vs.type, vs.index, vs.uid = rs.stream.infrared, idx, idx
-            vs.width, vs.height, vs.fps, vs.bpp, vs.fmt = intr.width, intr.height, fps, 1, rs.format.y8
+            vs.width, vs.height, vs.fps = intr.width, intr.height, fps
+            vs.bpp, vs.fmt = 1, rs.format.y8
             vs.intrinsics = _to_rs_intrinsics(rs, intr)
             self.profiles.append(self.sensor.add_video_stream(vs).as_video_stream_profile())
         ext = rs.extrinsics()

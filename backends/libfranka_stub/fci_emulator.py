@@ -182,7 +182,8 @@ class FciEmulator:
                 self._tick(now)
             self.tick_us.append((time.perf_counter() - now) * 1e6)
             next_t += DT
-            if self.parent_pid and self.stats["ticks"] % 200 == 0 and os.getppid() != self.parent_pid:
+            if (self.parent_pid and self.stats["ticks"] % 200 == 0
+                    and os.getppid() != self.parent_pid):
                 os._exit(0)  # whoever started the emulator is gone: never outlive it
 
     def _wait_for_answer(self, now: float) -> float:
@@ -216,7 +217,8 @@ class FciEmulator:
             if self.faults.loss > 0 and self.rng.random() < self.faults.loss:
                 continue
             self.pending.append((now + self.faults.latency_ms * 1e-3, int(cmd["message_id"]),
-                                 np.array(cmd["dq_c"], float), bool(cmd["motion_generation_finished"])))
+                                 np.array(cmd["dq_c"], float),
+                                 bool(cmd["motion_generation_finished"])))
 
     def _fresh_command(self, now: float, m: Motion):
         """The command that answers the last state sent, if it is usable now.
@@ -482,7 +484,8 @@ class FciEmulator:
             command, cid, size = P.parse_header(self._read(conn, P.HEADER.itemsize))
             if not P.HEADER.itemsize <= size <= 4096:
                 raise ValueError(f"bad message size {size}")  # not libfranka: hang up
-            payload = self._read(conn, size - P.HEADER.itemsize) if size > P.HEADER.itemsize else b""
+            n_payload = size - P.HEADER.itemsize
+            payload = self._read(conn, n_payload) if n_payload > 0 else b""
             with self.lock:
                 reply = self._command(command, cid, payload, addr)
             if reply is not None:
@@ -511,7 +514,8 @@ class FciEmulator:
                 # this emulator implements the joint velocity generator with an internal controller
                 return struct.pack("<B", P.MoveStatus.INVALID_ARGUMENT_REJECTED)
             self.n_motions += 1
-            self.motion = Motion(self.n_motions, cid, int(ctrl), last_command_id=self.message_id - 1)
+            self.motion = Motion(self.n_motions, cid, int(ctrl),
+                                 last_command_id=self.message_id - 1)
             self.robot_mode = P.RobotMode.MOVE
             self.dq_c[:] = 0.0
             self.ddq_c[:] = 0.0
@@ -594,7 +598,8 @@ class FciEmulator:
                         else:
                             frame = self.world.camera.capture()
                             h, w = frame.left.shape
-                            reply = {"time_ns": int(self.message_id) * 1_000_000, "height": h, "width": w}
+                            reply = {"time_ns": int(self.message_id) * 1_000_000, "height": h,
+                                     "width": w}
                             blob = frame.left.tobytes() + frame.right.tobytes()
                     elif op == "calibration":
                         cal = self.world.camera.device_calibration()
@@ -617,12 +622,14 @@ class FciEmulator:
         if not self.tick_us:
             return {}
         t = np.array(self.tick_us)
-        return {"tick_us_p50": float(np.percentile(t, 50)), "tick_us_p99": float(np.percentile(t, 99))}
+        return {"tick_us_p50": float(np.percentile(t, 50)),
+                "tick_us_p99": float(np.percentile(t, 99))}
 
     def info(self) -> dict:
         return {"protocol_version": P.VERSION, "client_protocol_version": self.client_version,
                 "host": self.host, "motions": self.n_motions, "faults": asdict(self.faults),
-                "stats": {**self.stats, **self._tick_percentiles()}, "settings": self.settings_log[-12:],
+                "stats": {**self.stats, **self._tick_percentiles()},
+                "settings": self.settings_log[-12:],
                 "robot_mode": P.RobotMode(self.robot_mode).name}
 
 
@@ -635,7 +642,8 @@ def _realtime_priority() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description="FCI (libfranka 0.9.2, protocol 5) emulator backed by MuJoCo")
+    ap = argparse.ArgumentParser(description="FCI (libfranka 0.9.2, protocol 5) emulator backed by "
+                                             "MuJoCo")
     ap.add_argument("--config", required=True, help="peghole config (scene, camera, robot)")
     ap.add_argument("--host", default="127.0.0.1", help="loopback address to listen on")
     ap.add_argument("--cell-port", type=int, default=1339)
@@ -647,7 +655,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.add_argument(f"--{name}", type=typ, default=getattr(Faults, name.replace("-", "_")))
     args = ap.parse_args(argv)
     if not args.host.startswith("127."):
-        print("error: the emulator listens on loopback addresses (127.0.0.0/8) only", file=sys.stderr)
+        print("error: the emulator listens on loopback addresses (127.0.0.0/8) only",
+              file=sys.stderr)
         return 2
     if args.reflex and args.reflex not in P.ERROR_INDEX:
         print(f"error: --reflex {args.reflex!r} is not a libfranka error name", file=sys.stderr)

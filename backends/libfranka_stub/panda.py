@@ -134,7 +134,8 @@ class PandaRobot:
         self.library = libfranka_version()
         self.limits = limits or panda_limits()
         self._lim_lists = (self.limits.velocity_rad_s.tolist(),
-                           self.limits.acceleration_rad_s2.tolist(), self.limits.jerk_rad_s3.tolist())
+                           self.limits.acceleration_rad_s2.tolist(),
+                           self.limits.jerk_rad_s3.tolist())
         self._log: deque[RobotState] = deque(maxlen=LOG_LENGTH)
         self._F_T_EE_key: tuple | None = None
         self._EE_T_F_cached = np.eye(4)
@@ -278,7 +279,8 @@ class PandaRobot:
                         return lf.motion_finished(lf.JointVelocities([0.0] * 7))
                     if box["stop_t"] > STOP_TIMEOUT_S:
                         raise ControlException("motion_finish_timeout",
-                                               "the robot's dq_d did not come to rest", tuple(self._log))
+                                               "the robot's dq_d did not come to rest",
+                                               tuple(self._log))
                     # libfranka's limiter ramps a zero command down within the limits itself
                     dq = self._stop_step(s.dq_d, np.array(ddq_d)) if check else np.zeros(7)
                     return lf.JointVelocities(dq.tolist())

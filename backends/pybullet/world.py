@@ -190,7 +190,8 @@ def pybullet_urdf(urdf: str, scene: Scene, tmp: Path) -> Path:
     v_fl = (scene.T_flange_pegtip[:3, :3] @ v_tip.T).T + scene.T_flange_pegtip[:3, 3]
     write_obj(tmp / "peg.obj", v_fl, ConvexHull(v_fl).simplices)
     write_obj(tmp / "peg_collision.obj", *shrunk_hull(v_fl, MESH_MARGIN_M))
-    _tool_link(root, PEG_LINK, [(np.eye(4), _mesh(tmp / "peg.obj"), _mesh(tmp / "peg_collision.obj"))],
+    _tool_link(root, PEG_LINK,
+               [(np.eye(4), _mesh(tmp / "peg.obj"), _mesh(tmp / "peg_collision.obj"))],
                (0.55, 0.56, 0.58, 1.0))
     # Camera housing 90 x 25 x 25 mm and its support plate, as in the MuJoCo scene.
     cam = scene.config.camera

@@ -93,7 +93,8 @@ def _camera(bc, cam) -> tuple[bool, str]:
         want = [(i, cam.width_px, cam.height_px, bc.camera_fps) for i in (1, 2)]
         has = all(w in modes for w in want)
         found.append((has, f"{name} {serial} firmware {fw}: IR 1+2 Y8 {cam.width_px}x"
-                           f"{cam.height_px}@{bc.camera_fps} {'available' if has else 'NOT offered'}"))
+                           f"{cam.height_px}@{bc.camera_fps} "
+                           f"{'available' if has else 'NOT offered'}"))
     if not found:
         return False, f"no camera with serial {bc.camera_serial} (found {len(devices)} other)"
     return found[0]
@@ -108,7 +109,8 @@ def _emulated(config) -> list[tuple[bool, str, str]]:
         frame = backend.camera.capture()
         cal = backend.camera.device_calibration()
         return [(True, "robot", f"FCI emulator at {info['address']}: protocol version "
-                                f"{info['protocol_version']}, client libfranka {info['libfranka']}"),
+                                f"{info['protocol_version']}, client libfranka "
+                                f"{info['libfranka']}"),
                 (True, "camera", f"software_device {backend.camera.source.serial}: IR 1+2 Y8 "
                                  f"{frame.left.shape[1]}x{frame.left.shape[0]}, baseline "
                                  f"{cal.baseline_m * 1e3:.1f} mm")]

@@ -24,7 +24,8 @@ def stage_options(f):
     f = config_options(f)
     f = click.option("--run-dir", type=click.Path(path_type=Path), default=None,
                      help="Run directory (default: runs/<config name>).")(f)
-    f = click.option("--force", is_flag=True, help="Rerun the stages even if they are up to date.")(f)
+    f = click.option("--force", is_flag=True,
+                     help="Rerun the stages even if they are up to date.")(f)
     f = click.option("--from", "from_stage", metavar="STAGE", default=None,
                      help="Rerun from this stage on (it and the later stages of the verb).")(f)
     f = click.option("--only", metavar="STAGE", default=None,

@@ -10,8 +10,10 @@ import click
 
 @click.command("detect")
 @click.argument("images", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("--model", default=None, help="ONNX detector file (default: the config's, 'builtin').")
-@click.option("--threshold", type=float, default=None, help="Score threshold (default: the config's).")
+@click.option("--model", default=None,
+              help="ONNX detector file (default: the config's, 'builtin').")
+@click.option("--threshold", type=float, default=None,
+              help="Score threshold (default: the config's).")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
               help="Write an overlay PNG per image into this folder.")
@@ -71,8 +73,10 @@ def detect_cmd(images, model, threshold, as_json, out_dir, config_path, override
         for k, d in enumerate(r["detections"]):
             b = d["box_xyxy"]
             c = d["centroid_xy"]
-            cs = f"{c[0]:9.3f} {c[1]:9.3f} {d['centroid_sigma_px']:6.3f}" if c else f"{'-':>9} {'-':>9} {'-':>6}"
-            click.echo(f"  {k:>2} {d['score']:6.3f}  {b[0]:7.1f} {b[1]:7.1f} {b[2]:7.1f} {b[3]:7.1f}  {cs}")
+            cs = (f"{c[0]:9.3f} {c[1]:9.3f} {d['centroid_sigma_px']:6.3f}" if c
+                  else f"{'-':>9} {'-':>9} {'-':>6}")
+            click.echo(f"  {k:>2} {d['score']:6.3f}  {b[0]:7.1f} {b[1]:7.1f} {b[2]:7.1f} "
+                       f"{b[3]:7.1f}  {cs}")
     return 0
 
 

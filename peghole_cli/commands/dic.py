@@ -78,7 +78,8 @@ def read_calibration(path: Path):
     for name, K_ in (("K_left", K_l), ("K_right", K_r)):
         if K_.shape != (3, 3) or not (K_[0, 0] > 0 and K_[1, 1] > 0):
             raise InputError(f"calibration {path}: {name} must be a 3x3 camera matrix")
-    if R.shape != (3, 3) or abs(np.linalg.det(R) - 1) > 1e-3 or np.abs(R @ R.T - np.eye(3)).max() > 1e-3:
+    if (R.shape != (3, 3) or abs(np.linalg.det(R) - 1) > 1e-3
+            or np.abs(R @ R.T - np.eye(3)).max() > 1e-3):
         raise InputError(f"calibration {path}: R must be a 3x3 rotation matrix")
     if T.shape != (3,) or not np.linalg.norm(T) > 0:
         raise InputError(f"calibration {path}: T must be a non-zero 3-vector")
@@ -123,7 +124,8 @@ def overview_png(path: Path, image, pts, valid, zncc, step: int, zncc_min: float
 @click.option("--roi", "roi_path", type=click.Path(path_type=Path), default=None,
               help="Mask image of the left (reference) image: non-zero where the surface is.")
 @click.option("--step", type=int, default=5, show_default=True, help="Grid pitch, pixels.")
-@click.option("--subset", type=int, default=21, show_default=True, help="Subset side, pixels (odd).")
+@click.option("--subset", type=int, default=21, show_default=True,
+              help="Subset side, pixels (odd).")
 @click.option("--shape", type=click.Choice(["quadratic", "affine"]), default=None,
               help="Shape function (default: quadratic for stereo, affine for --2d).")
 @click.option("--zncc-min", type=float, default=0.9, show_default=True)
@@ -181,7 +183,8 @@ def dic_cmd(left, right, cal_path, out_dir, roi_path, step, subset, shape, zncc_
     t0 = time.perf_counter()
     summary: dict = {"mode": "2d" if two_d else "stereo", "left": str(left), "right": str(right),
                      "image_size": [L.shape[1], L.shape[0]], "dtype": str(L.dtype),
-                     "step_px": step, "subset_px": subset, "shape": shape, "zncc_min": zncc_min}  # fmt: skip
+                     "step_px": step, "subset_px": subset, "shape": shape,
+                     "zncc_min": zncc_min}  # fmt: skip
     with click.progressbar(length=len(steps), label="dic", file=sys.stderr,
                            item_show_func=lambda s: s) as bar:  # fmt: skip
         bar.update(0, steps[0])
@@ -194,7 +197,8 @@ def dic_cmd(left, right, cal_path, out_dir, roi_path, step, subset, shape, zncc_
                 except ValueError:
                     init, prio, how = None, None, "search"
                 res = correlate(L, R, pts, subset=subset, shape=shape, initial=init, mask=mask,
-                                zncc_min=zncc_min, seed_priority=prio, num_threads=threads)  # fmt: skip
+                                zncc_min=zncc_min, seed_priority=prio,
+                                num_threads=threads)  # fmt: skip
                 left_xy, right_xy, zncc, valid = pts, res.points, res.zncc, res.valid
                 reason, params = res.reason, res.params
                 xyz = np.full((len(pts), 3), np.nan)
@@ -203,7 +207,8 @@ def dic_cmd(left, right, cal_path, out_dir, roi_path, step, subset, shape, zncc_
             else:
                 pc = reconstruct_pair(L, R, rig, step=step, subset=subset, shape=shape,
                                       roi=_roi_box(mask, 0), mask=mask, zncc_min=zncc_min,
-                                      epipolar_tol_px=epipolar_tol, num_threads=threads)  # fmt: skip
+                                      epipolar_tol_px=epipolar_tol,
+                                      num_threads=threads)  # fmt: skip
                 left_xy, right_xy, zncc, valid = pc.uv_left, pc.uv_right, pc.zncc, pc.valid
                 reason, params, xyz = pc.reason, None, pc.xyz
                 counts = dict(pc.stats["reasons"])
@@ -215,7 +220,8 @@ def dic_cmd(left, right, cal_path, out_dir, roi_path, step, subset, shape, zncc_
         if not two_d:
             epi = epipolar_distance_px(left_xy[valid], right_xy[valid], rig)
             summary["epipolar_distance_px_median"] = float(np.median(epi)) if len(epi) else None
-            summary["epipolar_distance_px_p99"] = float(np.percentile(epi, 99)) if len(epi) else None
+            summary["epipolar_distance_px_p99"] = (float(np.percentile(epi, 99)) if len(epi)
+                                                   else None)
             bad_z = int(np.sum((reason == Reason.OK) & ~valid))
             if bad_z:
                 counts["BEHIND_CAMERA"] = bad_z
@@ -245,7 +251,8 @@ def dic_cmd(left, right, cal_path, out_dir, roi_path, step, subset, shape, zncc_
         bar.update(1, "done")
     click.echo(f"{int(valid.sum())} of {n} points valid ({100 * valid.mean():.1f} %), "
                f"{summary['points_per_second']:,.0f} points/s; "
-               + (", ".join(f"{k} {v}" for k, v in summary["failure_reasons"].items()) or "no failures")
+               + (", ".join(f"{k} {v}" for k, v in summary["failure_reasons"].items())
+                  or "no failures")
                + f" -> {out_dir}")  # fmt: skip
     if not valid.any():
         raise TaskFailed("no point matched (see summary.json's failure_reasons)")

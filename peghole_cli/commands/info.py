@@ -43,8 +43,9 @@ def _libfranka_state() -> tuple[str, str]:
             "cell through the FCI emulator (driver: fci_emulator); `peghole check` tests a cell")
     if missing:
         return "missing: " + "; ".join(missing), desc
-    return "ok (" + ", ".join(f"{what} {detail.split(';')[0]}" if what == "libfranka" else
-                              detail for what, _, detail in ((w, o, d) for o, w, d in rows)) + ")", desc
+    parts = (f"{what} {detail.split(';')[0]}" if what == "libfranka" else detail
+             for what, _, detail in ((w, o, d) for o, w, d in rows))
+    return "ok (" + ", ".join(parts) + ")", desc
 
 
 @click.group("config")

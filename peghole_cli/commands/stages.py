@@ -83,6 +83,7 @@ run_cmd = _verb("run", "Run the whole pipeline: " + " → ".join(VERBS["run"]) +
 scan_cmd = _verb("scan", "Calibrate the stereo camera and the hand-eye transform, then scan the "
                          "workpiece (stages calibrate, scan).")
 reconstruct_cmd = _verb("reconstruct", "Detect the holes, reconstruct the surface by stereo "
-                                       "3D-DIC and localize the holes (detect, reconstruct, localize).")
+                                       "3D-DIC and localize the holes (detect, reconstruct, "
+                                       "localize).")
 insert_cmd = _verb("insert", "Approach the target hole and insert the peg under admittance "
                              "control (approach, insert).")

@@ -40,7 +40,8 @@ some failed, 2 for a bad option, config or --vary.""")
               help="local: worker processes on this machine (default); ray: one Ray task per "
                    "trial (pip install 'peghole[ray]').")
 @click.option("--address", default=None,
-              help="Ray cluster to join (e.g. ray://head:10001 or auto); default: start a local Ray.")
+              help="Ray cluster to join (e.g. ray://head:10001 or auto); default: start a local "
+                   "Ray.")
 @click.option("--until", type=click.Choice(STAGE_NAMES), default=None,
               help="Run each trial's pipeline up to this stage (default: insert).")
 @click.option("--no-share-calibration", "no_share", is_flag=True, default=None,

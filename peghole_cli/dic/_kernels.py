@@ -1041,7 +1041,8 @@ def _grow(band, heap_k, heap_i, n_heap, state, attempts, tried_own, band_of, nbr
             reason = _judge(reason, zncc, zncc_min, p, j, x0, y0, M, quad, epi_on, epi_lines,
                             epi_K, epi_dist, epi_tol, tbad_on, tbad)  # fmt: skip
             iters = it
-            if reason != OK and not tried_own[j] and math.isfinite(init[j, 0]) and math.isfinite(init[j, 6]):
+            if (reason != OK and not tried_own[j] and math.isfinite(init[j, 0])
+                    and math.isfinite(init[j, 6])):
                 # the point's own guess, where it disagrees with the neighbour's warp
                 _extrapolate(q, x0 - xi0, y0 - yi0, p)
                 if abs(p[0] - init[j, 0]) > init_tol or abs(p[6] - init[j, 6]) > init_tol:
@@ -1049,7 +1050,8 @@ def _grow(band, heap_k, heap_i, n_heap, state, attempts, tried_own, band_of, nbr
                     for a in range(12):
                         p[a] = init[j, a]
                     reason, zncc, it = icgn(gcoef, Wt, Ht, x0, y0, M, quad, fh, fxb, fyb,
-                                            fnorm, Jsum, Jf, L, J, p, max_iter, tol, tol)  # fmt: skip
+                                            fnorm, Jsum, Jf, L, J, p, max_iter, tol,
+                                            tol)  # fmt: skip
                     reason = _judge(reason, zncc, zncc_min, p, j, x0, y0, M, quad, epi_on,
                                     epi_lines, epi_K, epi_dist, epi_tol, tbad_on, tbad)  # fmt: skip
                     iters += it

@@ -7,9 +7,9 @@ marks it as peghole's.
 
 A run directory is peghole's when it holds the marker file `MARKER` (written when peghole
 creates or first adopts it), or was written by an earlier peghole (a stage folder with its
-manifest, or peghole's summary.json).  peghole adopts a new or empty folder, and refuses any other: it never writes a
-config.yaml into, or deletes ``.tmp-*``/``.old-*`` entries from, a folder of someone else's
-files (``--run-dir ~``).
+manifest, or peghole's summary.json).  peghole adopts a new or empty folder, and refuses any
+other: it never writes a config.yaml into, or deletes ``.tmp-*``/``.old-*`` entries from, a
+folder of someone else's files (``--run-dir ~``).
 """
 
 from __future__ import annotations

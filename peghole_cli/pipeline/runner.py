@@ -117,7 +117,8 @@ class Runner:
       events: ``callback(event: dict)`` for every stage start/end/skip/fail (the recorder).
     """
 
-    def __init__(self, config, run_dir: Path, *, backend_factory: Callable[[Any], Any] | None = None,
+    def __init__(self, config, run_dir: Path, *,
+                 backend_factory: Callable[[Any], Any] | None = None,
                  stages: tuple[StageSpec, ...] = STAGES, resume_command: str | None = None,
                  progress: Progress | None = None,
                  events: Callable[[dict], None] | None = None,
@@ -273,7 +274,8 @@ class Runner:
             self._say(f"{head} running")
             outcome = self._run_stage(name)
             outcomes.append(outcome)
-            self._say(f"{head} done in {outcome.duration_s:.1f} s  {_short_metrics(outcome.metrics)}")
+            self._say(f"{head} done in {outcome.duration_s:.1f} s  "
+                      f"{_short_metrics(outcome.metrics)}")
             if outcome.metrics.get("success") is False and not failure:
                 failure = failure_reason(name, outcome.metrics)
         return failure

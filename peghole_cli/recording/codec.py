@@ -120,7 +120,8 @@ def encode_stereo_calibration(cal: StereoCalibration) -> dict:
 def decode_stereo_calibration(m: dict) -> StereoCalibration:
     def intr(d: dict) -> CameraIntrinsics:
         return CameraIntrinsics(int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]),
-                                float(d["ppx"]), float(d["ppy"]), tuple(float(x) for x in d["coeffs"]))
+                                float(d["ppx"]), float(d["ppy"]),
+                                tuple(float(x) for x in d["coeffs"]))
 
     return StereoCalibration(
         intr(m["left"]), intr(m["right"]),
@@ -159,7 +160,8 @@ def _mat(T: np.ndarray | None) -> list[float] | None:
 def encode_ground_truth(gt: GroundTruth) -> dict:
     return {
         "T_base_workpiece": _mat(gt.T_base_workpiece),
-        "holes": [{"T_base_hole": _mat(h.T_base_hole), "diameter_m": h.diameter_m} for h in gt.holes],
+        "holes": [{"T_base_hole": _mat(h.T_base_hole), "diameter_m": h.diameter_m}
+                  for h in gt.holes],
         "T_flange_camera": _mat(gt.T_flange_camera),
         "T_flange_pegtip": _mat(gt.T_flange_pegtip),
         "T_base_target": _mat(gt.T_base_target),

@@ -337,7 +337,8 @@ def _compare_entry(rec: dict, now: dict, where: str, tol: Tolerance,
         dev = max(abs(a - b) for a, b in zip(rec["blocks"], now["blocks"]))
         tol.see("grey levels (image block means)", dev, where)
         if dev > rec["block_tol"]:
-            return f"{where}: image differs (a block mean by {dev:.3g}, tolerance {rec['block_tol']:.3g})"
+            return (f"{where}: image differs (a block mean by {dev:.3g}, "
+                    f"tolerance {rec['block_tol']:.3g})")
         return None
     if rec != now:
         return f"{where}: differs (exact content: {str(rec)[:80]} recorded, {str(now)[:80]} now)"

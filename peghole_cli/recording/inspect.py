@@ -27,7 +27,8 @@ def describe(path: str | Path) -> str:
         t1 = m.log_time_ns if t1 is None else max(t1, m.log_time_ns)
         if m.topic == "/pipeline/stage":
             e = m.json()
-            stages.append(f"  {e.get('event'):<5} {e.get('stage'):<12} key {str(e.get('key'))[:12]}")
+            stages.append(f"  {e.get('event'):<5} {e.get('stage'):<12} key "
+                          f"{str(e.get('key'))[:12]}")
     lines = [f"recording: {p}",
              f"state: {'complete' if complete else 'TRUNCATED or corrupt: readable prefix only'}",
              f"messages: {len(msgs)}"]
@@ -56,8 +57,9 @@ def _platform_lines(meta: dict[str, str]) -> list[str]:
                 "within tolerance"]
     here = platform.fingerprint()
     same = rec.get("fingerprint") == here
-    lines = [f"platform: fingerprint {rec.get('fingerprint')} "
-             f"({'this machine: a replay here is bit-exact' if same else f'this machine is {here}: a replay here compares within tolerance'})"]
+    verdict = ("this machine: a replay here is bit-exact" if same
+               else f"this machine is {here}: a replay here compares within tolerance")
+    lines = [f"platform: fingerprint {rec.get('fingerprint')} ({verdict})"]
     lines += [f"  {k:<32} {v}" for k, v in rec.items() if k != "fingerprint"]
     if not same:
         lines += [f"  differs here: {d}" for d in platform.differences(rec)]

@@ -128,7 +128,8 @@ def describe() -> dict[str, str]:
 # What decides the arithmetic (the OS release and the CPU's marketing name do not, once the
 # effective kernels and instruction sets are known).
 _DECIDING = ("cpu_flags", "machine", "libc", "python", "numpy_dispatch", "openblas_core",
-             "opencv_dispatch", "numba_cpu", "onnxruntime_graph", *(f"version.{d}" for d in NUMERIC_LIBRARIES))
+             "opencv_dispatch", "numba_cpu", "onnxruntime_graph",
+             *(f"version.{d}" for d in NUMERIC_LIBRARIES))
 
 
 def fingerprint(desc: dict[str, str] | None = None) -> str:

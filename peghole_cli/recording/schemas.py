@@ -5,9 +5,9 @@ Messages are JSON (MCAP message encoding ``json``, schema encoding ``jsonschema`
 (`codec.encode_control_block`), which halves a recording.  Images,
 camera calibration use Foxglove's well-known schemas so that Foxglove opens a recording as it
 is; transforms, point clouds and scenes are protobuf in the schemas Foxglove's SDK publishes
-(see `recording.foxglove`); peghole's own types are ``peghole.*``.  Binary fields are base64 strings, as
-Foxglove's JSON encoding expects.  Floats are written with Python's shortest round-trip repr, so
-a float64 read back is bit-identical.
+(see `recording.foxglove`); peghole's own types are ``peghole.*``.  Binary fields are base64
+strings, as Foxglove's JSON encoding expects.  Floats are written with Python's shortest
+round-trip repr, so a float64 read back is bit-identical.
 """
 
 from __future__ import annotations

@@ -143,10 +143,12 @@ def panda_urdf(dyn: PandaDynamics, finger_half_opening_m: float) -> str:
     root = ET.fromstring(src.read_text())
     links = {lk.get("name"): lk for lk in root.findall("link")}
     for i, name in enumerate(ARM_LINKS):
-        _set_inertial(links[name], _inertial(dyn.mass_kg[i], dyn.com_link_m[i], dyn.inertia_kgm2[i]))
+        _set_inertial(links[name],
+                      _inertial(dyn.mass_kg[i], dyn.com_link_m[i], dyn.inertia_kgm2[i]))
     Ix, Iy, Iz = dyn.load_inertia_kgm2
     _set_inertial(links[FLANGE_LINK],
-                  _inertial(dyn.load_mass_kg, dyn.load_com_flange_m, np.array([Ix, 0, 0, Iy, 0, Iz])))
+                  _inertial(dyn.load_mass_kg, dyn.load_com_flange_m,
+                            np.array([Ix, 0, 0, Iy, 0, Iz])))
     for name in MASSLESS_LINKS:
         _set_inertial(links[name], None)
     _close_fingers(root, finger_half_opening_m)

@@ -83,7 +83,8 @@ class SheetProfile:
         """Frame at surface point (s, y): x = tangent, y = W's y, z = outward normal."""
         al = float(self.alpha(s))
         x, z = self.point(s)
-        R = np.array([[np.cos(al), 0.0, -np.sin(al)], [0.0, 1.0, 0.0], [np.sin(al), 0.0, np.cos(al)]])
+        R = np.array([[np.cos(al), 0.0, -np.sin(al)], [0.0, 1.0, 0.0],
+                      [np.sin(al), 0.0, np.cos(al)]])
         return pose(R, np.array([x, y, z]))
 
 
@@ -172,7 +173,8 @@ def _breakpoints(prof: SheetProfile, holes_sy: np.ndarray) -> np.ndarray:
     return np.unique(np.round(np.clip(s, 0.0, prof.total_m), 12))
 
 
-def _free_y_intervals(s_mid: float, holes_sy: np.ndarray, half_w: float) -> list[tuple[float, float]]:
+def _free_y_intervals(s_mid: float, holes_sy: np.ndarray, half_w: float) -> list[tuple[float,
+                                                                                       float]]:
     cuts = sorted((y - PATCH_HALF_M, y + PATCH_HALF_M) for s, y in holes_sy
                   if abs(s_mid - s) < PATCH_HALF_M)
     free, lo = [], -half_w
@@ -228,7 +230,8 @@ def top_mesh(prof: SheetProfile, holes_sy: np.ndarray, width_m: float):
         uv.append(np.column_stack([s / prof.total_m, np.full(len(s), v)]))
     n = len(s)
     i = np.arange(n - 1)
-    faces = np.concatenate([np.column_stack([i, i + 1, n + i + 1]), np.column_stack([i, n + i + 1, n + i])])
+    faces = np.concatenate([np.column_stack([i, i + 1, n + i + 1]),
+                            np.column_stack([i, n + i + 1, n + i])])
     return np.concatenate(verts), faces.astype(np.int32), np.concatenate(uv)
 
 

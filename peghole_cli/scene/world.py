@@ -44,7 +44,8 @@ def sample_T_base_workpiece(cfg: PlacementConfig, table_height_m: float,
 
 def nominal_T_base_workpiece(cfg: PlacementConfig, table_height_m: float) -> np.ndarray:
     x, y, _ = cfg.nominal_xyz_m
-    return pose(rpy_matrix((0.0, 0.0, np.deg2rad(cfg.nominal_yaw_deg))), np.array([x, y, table_height_m]))
+    return pose(rpy_matrix((0.0, 0.0, np.deg2rad(cfg.nominal_yaw_deg))),
+                np.array([x, y, table_height_m]))
 
 
 def perturb_mount(T_flange_camera: np.ndarray, pert: Perturbation,

@@ -76,7 +76,8 @@ def _yaml(text: str, where: str) -> Any:
     try:
         return yaml.safe_load(text) if text.strip() else ""
     except yaml.YAMLError as exc:
-        raise VaryError(f"{where}: {text!r} is not a valid YAML value ({getattr(exc, 'problem', exc)})") from None
+        raise VaryError(f"{where}: {text!r} is not a valid YAML value "
+                        f"({getattr(exc, 'problem', exc)})") from None
 
 
 def _number(v: Any, where: str, name: str) -> float:
@@ -117,7 +118,8 @@ def parse_dist(text: str, where: str) -> Dist:
 def parse_vary(item: str) -> tuple[str, Dist]:
     """``"KEY=DIST"`` → ``(key, Dist)``."""
     if "=" not in item:
-        raise VaryError(f"--vary {item!r}: expected KEY=DIST, e.g. insert.dead_zone_force_N=uniform(1.5,3)")
+        raise VaryError(f"--vary {item!r}: expected KEY=DIST, e.g. "
+                        "insert.dead_zone_force_N=uniform(1.5,3)")
     key, text = item.split("=", 1)
     key = key.strip()
     if not key or not all(key.split(".")):

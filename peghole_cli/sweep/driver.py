@@ -142,7 +142,8 @@ def run_sweep(spec: SweepSpec, stream=None) -> dict:
             for t in members:
                 t["shared_dir"] = str(shared_dir)
             if not stage_verified(shared_dir, "calibrate", key):
-                shared_tasks.append({**members[0], "kind": SHARED_CALIBRATION, "run_dir": str(shared_dir),
+                shared_tasks.append({**members[0], "kind": SHARED_CALIBRATION,
+                                     "run_dir": str(shared_dir),
                                      "name": f"calibrate-{key[:16]}"})
         n_keys = len({t["calibrate_key"] for t in tasks})
         _say(f"calibration: {n_keys} distinct calibrate key(s) among {len(tasks)} trial(s) to run; "
@@ -180,7 +181,8 @@ def run_sweep(spec: SweepSpec, stream=None) -> dict:
         summary = report.summarize(done, [k for k, _ in spec.vary], {
             "n_planned": len(plans), "complete": len(done) == len(plans) and not interrupted,
             "n_run": n_run, "elapsed_s": round(elapsed, 1),
-            "trials_per_hour": round(3600.0 * n_run / elapsed, 2) if n_run and elapsed > 0 else None,
+            "trials_per_hour": (round(3600.0 * n_run / elapsed, 2) if n_run and elapsed > 0
+                                else None),
             "executor": spec.executor, "workers": spec.workers,
             "calibrations_shared": len(shared_tasks)})
         report.write_csv(spec.out / "trials.csv", done, [k for k, _ in spec.vary], spec.targets)

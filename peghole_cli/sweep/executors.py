@@ -48,7 +48,8 @@ class LocalExecutor:
     def __exit__(self, *exc):
         return None
 
-    def run(self, fn: Callable[[Task], dict], tasks: list[Task], failed: Failed) -> Iterator[tuple[Task, dict]]:
+    def run(self, fn: Callable[[Task], dict], tasks: list[Task],
+            failed: Failed) -> Iterator[tuple[Task, dict]]:
         todo = list(tasks)
         breaks: dict[int, int] = {}
         while todo:
@@ -124,7 +125,8 @@ class RayExecutor:
                 ray.init(address=self.address, runtime_env={"env_vars": env} if env else None,
                          log_to_driver=False)
             except ConnectionError as exc:
-                raise UserError(f"--address {self.address}: cannot join the Ray cluster ({exc})") from None
+                raise UserError(f"--address {self.address}: cannot join the Ray cluster "
+                                f"({exc})") from None
             return self
         if ray.is_initialized():  # a caller's own Ray (e.g. a notebook): use it, leave it up
             return self
@@ -146,7 +148,8 @@ class RayExecutor:
         if self._started:
             self.ray.shutdown()
 
-    def run(self, fn: Callable[[Task], dict], tasks: list[Task], failed: Failed) -> Iterator[tuple[Task, dict]]:
+    def run(self, fn: Callable[[Task], dict], tasks: list[Task],
+            failed: Failed) -> Iterator[tuple[Task, dict]]:
         ray = self.ray
         remote = ray.remote(num_cpus=1, max_retries=self.max_retries)(fn)
         pending = {remote.remote(t): t for t in tasks}

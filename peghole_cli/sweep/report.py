@@ -106,7 +106,8 @@ def format_table(summary: dict) -> str:
              f" = {100 * summary['success_rate']:.1f} %   95 % CI (Wilson) "
              f"[{100 * lo:.1f}, {100 * hi:.1f}] %"]
     if summary["failures"]:
-        lines.append("failures: " + ", ".join(f"{c} {n}" for c, n in sorted(summary["failures"].items())))
+        counts = sorted(summary["failures"].items())
+        lines.append("failures: " + ", ".join(f"{c} {n}" for c, n in counts))
     lines.append(f"{'':<26}{'p50':>9}{'p90':>9}{'p95':>9}{'p99':>9}{'max':>9}{'n':>6}")
     for name, p in summary["errors"].items():
         if p is None:
@@ -159,7 +160,8 @@ def plot(out_dir: Path, rows: list[dict], vary: list[tuple[str, Any]]) -> list[P
         labels: list[str] = [] if numeric else sorted({json.dumps(v) for v in vals})
         xv = np.array([float(v) if numeric else labels.index(json.dumps(v)) for v in vals])
         ok = np.array([r["success"] for r in rows])
-        fig, axes = plt.subplots(1, 1 + len(errs), figsize=(3.2 * (1 + len(errs)), 2.8), squeeze=False)
+        fig, axes = plt.subplots(1, 1 + len(errs), figsize=(3.2 * (1 + len(errs)), 2.8),
+                                 squeeze=False)
         ax = axes[0][0]
         edges = (np.unique(np.quantile(xv, np.linspace(0, 1, 6))) if numeric
                  else np.arange(len(labels) + 1) - 0.5)

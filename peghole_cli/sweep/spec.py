@@ -50,7 +50,8 @@ class SweepSpec:
         if self.address and self.executor != "ray":
             raise UserError("--address is for --executor ray")
         if self.until not in STAGE_NAMES:
-            raise UserError(f"--until {self.until}: unknown stage; stages: {', '.join(STAGE_NAMES)}")
+            raise UserError(f"--until {self.until}: unknown stage; stages: "
+                            f"{', '.join(STAGE_NAMES)}")
         keys = [k for k, _ in self.vary]
         dup = sorted({k for k in keys if keys.count(k) > 1})
         if dup:
@@ -70,7 +71,8 @@ def read_sweep_file(path: Path) -> dict:
     sw = data["sweep"]
     unknown = sorted(set(sw) - _SPEC_KEYS)
     if unknown:
-        raise UserError(f"{path}: sweep.{unknown[0]}: unknown key; keys: {', '.join(sorted(_SPEC_KEYS))}")
+        raise UserError(f"{path}: sweep.{unknown[0]}: unknown key; keys: "
+                        f"{', '.join(sorted(_SPEC_KEYS))}")
     for k in ("config", "out"):
         if sw.get(k) is not None:
             p = Path(str(sw[k]))

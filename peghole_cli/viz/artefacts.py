@@ -248,7 +248,8 @@ def _cloud_frames(art: RunArtefacts) -> CloudFrames:
             from peghole_cli.scene.tool import nominal_T_flange_camera
 
             mount = nominal_T_flange_camera(art.config.camera)
-        flanges = [as_T(v.get("T_base_flange")) if isinstance(v, dict) else None for v in d["views"]]
+        flanges = [as_T(v.get("T_base_flange")) if isinstance(v, dict) else None
+                   for v in d["views"]]
         per_view = {k: T @ mount for k, T in enumerate(flanges) if T is not None}
         if 0 in per_view:
             return CloudFrames(per_view[0], per_view)
@@ -390,7 +391,7 @@ def _read_tip_paths(art: RunArtefacts) -> None:
 
 
 def _motion_from_logs(art: RunArtefacts, fps: float) -> None:
-    """No recorded states: the approach and insert joint logs (``t_s``, ``q_rad``) are the motion."""
+    """No recorded states: the approach and insert joint logs (``t_s``, ``q_rad``) give it."""
     times, qs, t0 = [], [], 0.0
     for stage in ("approach", "insert"):
         npz = art.run_dir / stage / "log.npz"

@@ -79,7 +79,8 @@ class CommandBuffer:
         self.commands.append(pack(SetObject(geometry_or_object, material, _path(path))))
 
     def set_transform(self, path: str, T_parent_node: np.ndarray) -> None:
-        self.commands.append(pack(SetTransform(np.asarray(T_parent_node, dtype=float), _path(path))))
+        self.commands.append(pack(SetTransform(np.asarray(T_parent_node, dtype=float),
+                                               _path(path))))
 
     def set_property(self, path: str, key: str, value) -> None:
         self.commands.append(pack(SetProperty(key, value, _path(path))))
@@ -103,7 +104,8 @@ class CommandBuffer:
         js = viewer_js_path().read_text(encoding="utf-8")
         if "</script" in js:  # would end the inline script early
             raise RuntimeError(f"{viewer_js_path()}: cannot be inlined (contains '</script')")
-        cmds = ",\n".join('"' + base64.b64encode(c.data).decode("ascii") + '"' for c in self.commands)
+        cmds = ",\n".join('"' + base64.b64encode(c.data).decode("ascii") + '"'
+                          for c in self.commands)
         return _PAGE.format(title=html.escape(title), js=js, commands=cmds, extra_js=extra_js)
 
     def write_static_html(self, path: Path, title: str = "peghole viz", extra_js: str = "") -> Path:

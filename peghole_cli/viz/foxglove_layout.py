@@ -3,8 +3,9 @@
 ``peghole_cli/assets/foxglove/peghole.layout.json`` is `layout_json()` (the form Foxglove's
 *Import from file* reads), ``peghole.sdk-layout.json`` the SDK's own form; regenerate them with
 
-    .venv/bin/python -m peghole_cli.viz.foxglove_layout > peghole_cli/assets/foxglove/peghole.layout.json
-    .venv/bin/python -m peghole_cli.viz.foxglove_layout sdk > peghole_cli/assets/foxglove/peghole.sdk-layout.json
+    cd peghole_cli/assets/foxglove
+    ../../../.venv/bin/python -m peghole_cli.viz.foxglove_layout > peghole.layout.json
+    ../../../.venv/bin/python -m peghole_cli.viz.foxglove_layout sdk > peghole.sdk-layout.json
 
 (tests/test_foxglove_layout.py checks the shipped file is current).  Left: the 3D scene (robot,
 clouds, mesh, estimated and true holes, frames) over the two IR images with the detections.

@@ -19,8 +19,8 @@ run directory is the single source, as for the meshcat view), stamped with the r
   from the URDF's meshes, checked current by a test), so a run loads no mesh file for them.
 
 Sizes are kept small for the committed recordings: clouds are thinned to `CLOUD_VOXEL_M`
-voxels, float32 on a 61 um grid, meshes are coarsened to `ROBOT_CELL_M` / `MESH_CELL_M` cells and their
-vertices rounded to a 2^-14 m grid (`MESH_GRID`).
+voxels, float32 on a 61 um grid, meshes are coarsened to `ROBOT_CELL_M` / `MESH_CELL_M` cells
+and their vertices rounded to a 2^-14 m grid (`MESH_GRID`).
 """
 
 from __future__ import annotations
@@ -306,7 +306,8 @@ def truth_messages(config, truth, time_ns: int) -> list[tuple[str, bytes]]:
         ents.append(entity(f"truth/hole_{i}", time_ns, arrows=axes_arrows(h.T_base_hole),
                            lines=[ring(h.T_base_hole, 0.5 * h.diameter_m, TRUTH_COLOR)]))
         frames.append(("base", name, h.T_base_hole))
-    return [("/truth/scene", scene_update(ents)), (fx.TF_TOPIC, fx.frame_transforms(frames, time_ns))]
+    return [("/truth/scene", scene_update(ents)),
+            (fx.TF_TOPIC, fx.frame_transforms(frames, time_ns))]
 
 
 ROBOT_ASSET = "panda_display.npz"

@@ -58,7 +58,8 @@ def read_tracks(path: Path) -> tuple[dict[int, Track], list[tuple[int, int, byte
                                       bytes(schema.data))
             msgs.append((int(m.log_time), ch.id, bytes(m.data)))
     except Exception as exc:  # noqa: BLE001 - any broken file is one clear line
-        raise InputError(f"{path}: cannot read the recording ({type(exc).__name__}: {exc})") from None
+        raise InputError(f"{path}: cannot read the recording ({type(exc).__name__}: "
+                         f"{exc})") from None
     return tracks, msgs
 
 
@@ -82,7 +83,8 @@ class FoxgloveReplay:
         try:
             self.server = foxglove.start_server(
                 name=f"peghole {self.path}", host=host, port=port, context=self.context,
-                capabilities=[Capability.Time], session_id=f"peghole-{self.path.stat().st_mtime_ns}")
+                capabilities=[Capability.Time],
+                session_id=f"peghole-{self.path.stat().st_mtime_ns}")
         except Exception as exc:  # noqa: BLE001 - e.g. the port is taken
             raise InputError(f"cannot start the Foxglove server on {host}:{port}: {exc}") from None
         self.host = host

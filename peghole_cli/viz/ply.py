@@ -33,7 +33,8 @@ class _Element:
 
 @dataclass(frozen=True)
 class PlyData:
-    """Attributes: points (N, 3) float64; faces (M, 3) int64 or None; scalars: other vertex props."""
+    """Attributes: points (N, 3) float64; faces (M, 3) int64 or None; scalars: other vertex
+    properties."""
 
     points: np.ndarray
     faces: np.ndarray | None
@@ -66,7 +67,8 @@ def _header(raw: bytes, path: Path) -> tuple[str, list[_Element], int]:
 
 
 def _fan(polys: list[np.ndarray]) -> np.ndarray:
-    tris = [np.column_stack([np.full(len(p) - 2, p[0]), p[1:-1], p[2:]]) for p in polys if len(p) >= 3]
+    tris = [np.column_stack([np.full(len(p) - 2, p[0]), p[1:-1], p[2:]])
+            for p in polys if len(p) >= 3]
     return np.concatenate(tris).astype(np.int64) if tris else np.zeros((0, 3), np.int64)
 
 

@@ -61,7 +61,8 @@ def draw_robot(buf: CommandBuffer, robot, q: np.ndarray, T_flange_pegtip: np.nda
     for name, mesh, T in zip(robot.names, robot.meshes(), robot.placements(q)):
         mat = g.MeshLambertMaterial(color=0xFFFFFF, vertexColors=True)
         buf.set_object(f"{ROBOT_PATH}/{name}",
-                       g.Mesh(g.TriangularMeshGeometry(mesh.vertices, mesh.faces, mesh.colors), mat))
+                       g.Mesh(g.TriangularMeshGeometry(mesh.vertices, mesh.faces, mesh.colors),
+                              mat))
         buf.set_transform(f"{ROBOT_PATH}/{name}", T)
     cyl, T_pegtip_cyl = peg_visual_transform(config)
     buf.set_object(f"{PEG_NODE}/body", cyl, g.MeshPhongMaterial(color=0x9098A0, reflectivity=0.8))

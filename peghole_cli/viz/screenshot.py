@@ -60,5 +60,6 @@ def screenshot(html_path: Path, png_path: Path, size: tuple[int, int] = (1024, 7
             proc.wait()
     if proc.returncode != 0 or not png_path.exists():
         tail = (err or out)[-2000:]
-        raise RuntimeError(f"chromium failed (exit {proc.returncode}) rendering {html_path}:\n{tail}")
+        raise RuntimeError(f"chromium failed (exit {proc.returncode}) rendering "
+                           f"{html_path}:\n{tail}")
     return png_path

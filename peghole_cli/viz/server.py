@@ -39,7 +39,8 @@ RECORD = 57
 def _viewer_page(target_js: str) -> str:
     return f"""<!DOCTYPE html>
 <html><head><meta charset="utf-8"><title>peghole viz</title>
-<style>body {{ margin: 0; }} #meshcat-pane {{ width: 100vw; height: 100vh; overflow: hidden; }}</style>
+<style>body {{ margin: 0; }}
+#meshcat-pane {{ width: 100vw; height: 100vh; overflow: hidden; }}</style>
 </head><body><div id="meshcat-pane"></div>
 <script src="main.min.js"></script>
 <script>
@@ -136,7 +137,8 @@ def serve(args: argparse.Namespace) -> None:
         if not data:  # the parent is gone
             loop.stop()
             return
-        last = data[len(data) - len(data) % RECORD - RECORD:][:RECORD] if len(data) >= RECORD else b""
+        end = len(data) - len(data) % RECORD
+        last = data[end - RECORD:end] if len(data) >= RECORD else b""
         if robot is not None and last[:1] == b"q":
             bridge.show_q(np.frombuffer(last[1:], dtype="<f8"))
 
