@@ -998,9 +998,6 @@ class Config(Section):
                              f"{n} holes (scene.workpiece.n_holes), indices 0-{n - 1}")
         return self
 
-    def section(self, name: str) -> Any:
-        return getattr(self, name)
-
     def section_json(self, name: str) -> str:
         """Canonical JSON of one section (sorted keys), used in stage keys."""
         return json.dumps(getattr(self, name).model_dump(mode="json"), sort_keys=True)

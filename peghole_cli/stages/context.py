@@ -80,11 +80,6 @@ class StageContext:
         self.progress = progress
         self._recorder_hook = recorder_hook
 
-    @property
-    def section(self) -> Any:
-        """Deprecated, untyped: read ``ctx.config.<stage>`` (goes once no stage uses it)."""
-        return getattr(self.config, self.name)
-
     def input_dir(self, stage: str) -> Path:
         try:
             return self._input_dirs[stage]
