@@ -23,6 +23,7 @@ The equations are `_kernels.admittance_step`, `analytic_wrench`, `euler_xyz` and
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.linalg import expm
 
 from peghole_cli.control import _kernels as K
@@ -49,17 +50,17 @@ def analytic_wrench(h: np.ndarray, T_phi: np.ndarray) -> np.ndarray:
     return K.analytic_wrench(np.asarray(h, dtype=float), np.ascontiguousarray(T_phi, dtype=float))
 
 
-def zoh_coefficients(M_p: np.ndarray, D_p: np.ndarray, K_p: np.ndarray,
+def zoh_coefficients(M_p: ArrayLike, D_p: ArrayLike, K_p: ArrayLike,
                      dt_s: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold discretisation of ``m a + d v + k x = u`` per axis: the rows
     ``a = [Phi_00, Phi_01, Gamma_0]`` and ``b = [Phi_10, Phi_11, Gamma_1]`` of
     ``expm([[0, 1, 0], [-k/m, -d/m, 1/m], [0, 0, 0]] dt)``, each (3, 6) (one column per axis),
     for `_kernels.admittance_step`."""
-    M_p, D_p, K_p = (np.asarray(v, dtype=float) for v in (M_p, D_p, K_p))
-    if np.any(M_p <= 0) or np.any(D_p < 0) or np.any(K_p < 0):
+    m_, d_, k_ = (np.asarray(v, dtype=float) for v in (M_p, D_p, K_p))
+    if np.any(m_ <= 0) or np.any(d_ < 0) or np.any(k_ < 0):
         raise ValueError("M_p must be positive, D_p and K_p non-negative")
     G = np.stack([expm(np.array([[0.0, 1.0, 0.0], [-k / m, -d / m, 1.0 / m], [0.0, 0.0, 0.0]])
-                       * dt_s)[:2, :] for m, d, k in zip(M_p, D_p, K_p, strict=True)])
+                       * dt_s)[:2, :] for m, d, k in zip(m_, d_, k_, strict=True)])
     return np.ascontiguousarray(G[:, 0, :].T), np.ascontiguousarray(G[:, 1, :].T)
 
 

@@ -98,8 +98,10 @@ def _params(model: PandaModel, T_flange_pegtip: np.ndarray, a_insert: np.ndarray
     p["has_finger"] = x_hole is not None and k_finger > 0.0
     p["x_hole"] = np.zeros(3) if x_hole is None else x_hole
     p["k_finger"] = float(k_finger)
-    p["q7_lo"] = float(lim.position_min_rad[6]) + LAST_JOINT_MARGIN_RAD
-    p["q7_hi"] = float(lim.position_max_rad[6]) - LAST_JOINT_MARGIN_RAD
+    q_min = model.q_min_rad if lim.position_min_rad is None else lim.position_min_rad
+    q_max = model.q_max_rad if lim.position_max_rad is None else lim.position_max_rad
+    p["q7_lo"] = float(q_min[6]) + LAST_JOINT_MARGIN_RAD
+    p["q7_hi"] = float(q_max[6]) - LAST_JOINT_MARGIN_RAD
     p["align_damping"] = ALIGN_DAMPING
     p["position_damping"], p["position_threshold"] = POSITION_DAMPING, POSITION_THRESHOLD
     p["lim_J"], p["lim_A"], p["lim_V"] = rate_limits()

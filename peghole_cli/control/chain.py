@@ -34,14 +34,15 @@ import numba as nb
 import numpy as np
 import pinocchio as pin
 
-_JIT = dict(cache=True, nogil=True)
+jit = nb.njit(cache=True, nogil=True)
+jit_inline = nb.njit(cache=True, nogil=True, inline="always")
 
 _AXES = {"JointModelRX": 0, "JointModelRY": 1, "JointModelRZ": 2}
 
 
 @dataclass(frozen=True)
 class SerialChain:
-    """A serial chain of revolute joints about their local x, y or z axis (arrays for `chain_terms`).
+    """A serial chain of revolute joints about their local x, y or z axis (for `chain_terms`).
 
     Attributes:
       R_pl (n,3,3), p_pl (n,3): placement of each joint in its parent joint's frame.
@@ -82,9 +83,9 @@ class SerialChain:
             p_pl=np.ascontiguousarray([p.translation for p in pl], dtype=float),
             axis=np.array([_AXES[model.joints[i].shortname()] for i in range(1, n + 1)],
                           dtype=np.int64),
-            mass=np.array([float(I.mass) for I in ins]),
-            com=np.ascontiguousarray([I.lever for I in ins], dtype=float),
-            I_com=np.ascontiguousarray([I.inertia for I in ins], dtype=float),
+            mass=np.array([float(b.mass) for b in ins]),
+            com=np.ascontiguousarray([b.lever for b in ins], dtype=float),
+            I_com=np.ascontiguousarray([b.inertia for b in ins], dtype=float),
             T_last_flange=np.ascontiguousarray(f.placement.homogeneous, dtype=float),
             gravity=np.asarray(model.gravity.linear, dtype=float).copy(),
         )
@@ -95,12 +96,12 @@ class SerialChain:
                 self.T_last_flange, self.gravity)
 
 
-@nb.njit(**_JIT, inline="always")
+@jit_inline
 def _cross(a0, a1, a2, b0, b1, b2):
     return a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
 
 
-@nb.njit(**_JIT, inline="always")
+@jit_inline
 def _mul3(A, B, out, transpose_b=False):
     """``out = A B`` (or ``A B^T``) for 3x3 blocks (views of larger arrays allowed)."""
     for r in range(3):
@@ -111,7 +112,7 @@ def _mul3(A, B, out, transpose_b=False):
             out[r, k] = acc
 
 
-@nb.njit(**_JIT)
+@jit
 def chain_kinematics(q, R_pl, p_pl, axis, T_last_flange, T_ff, out_R, out_p, out_T_flange,
                      out_T_frame, out_J):
     """Joint frames (out_R (n,3,3), out_p (n,3)), the flange pose, the pose of the frame T_ff
@@ -160,7 +161,7 @@ def chain_kinematics(q, R_pl, p_pl, axis, T_last_flange, T_ff, out_R, out_p, out
         out_J[3, i], out_J[4, i], out_J[5, i] = z0, z1, z2
 
 
-@nb.njit(**_JIT)
+@jit
 def chain_dynamics(q, dq, R, p, axis, mass, com, I_com, gravity, out_M, out_Ctdq, out_g):
     """M(q), ``C(q, dq)^T dq`` and g(q) from the joint frames of `chain_kinematics` (module doc)."""
     n = q.shape[0]
@@ -225,7 +226,8 @@ def chain_dynamics(q, dq, R, p, axis, mass, com, I_com, gravity, out_M, out_Ctdq
             V[k + 1, r] = V[k, r] + S[k, r] * dq[k]
     H = np.zeros((n + 1, 6))
     for k in range(n - 1, -1, -1):
-        w0, w1, w2, v0, v1, v2 = V[k + 1, 0], V[k + 1, 1], V[k + 1, 2], V[k + 1, 3], V[k + 1, 4], V[k + 1, 5]
+        w0, w1, w2 = V[k + 1, 0], V[k + 1, 1], V[k + 1, 2]
+        v0, v1, v2 = V[k + 1, 3], V[k + 1, 4], V[k + 1, 5]
         m = mass[k]
         # linear momentum L = m (v + w x c); angular about O: Ic w + c x L
         e0, e1, e2 = _cross(w0, w1, w2, c[k, 0], c[k, 1], c[k, 2])
@@ -246,7 +248,7 @@ def chain_dynamics(q, dq, R, p, axis, mass, com, I_com, gravity, out_M, out_Ctdq
                        + (b0 + e0) * H[i, 3] + (b1 + e1) * H[i, 4] + (b2 + e2) * H[i, 5])
 
 
-@nb.njit(**_JIT)
+@jit
 def chain_terms(q, dq, R_pl, p_pl, axis, mass, com, I_com, T_last_flange, gravity, T_ff,
                 out_T_flange, out_T_frame, out_J, out_M, out_Ctdq, out_g, dynamics):
     """`chain_kinematics`, then (``dynamics``) `chain_dynamics`, in one call."""

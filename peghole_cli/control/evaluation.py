@@ -53,8 +53,9 @@ def eq11_reference(model: PandaModel, T_fp: np.ndarray, q_log: np.ndarray, h_tru
     r = np.zeros(7)
     out = np.zeros_like(h_true)
     for i, (q, h) in enumerate(zip(q_log, h_true, strict=True)):
-        chain_terms(np.asarray(q, dtype=float), z, *chain.arrays(), T_ff, T_fl, T_tip, J, M,
-                    Ctdq, g, False)
+        chain_terms(np.asarray(q, dtype=float), z, chain.R_pl, chain.p_pl, chain.axis,
+                    chain.mass, chain.com, chain.I_com, chain.T_last_flange, chain.gravity, T_ff,
+                    T_fl, T_tip, J, M, Ctdq, g, False)
         tau_e = J.T @ h
         out[i] = K.wrench_estimate(J, r, WRENCH_DAMPING**2)
         r = tau_e + (r - tau_e) * decay

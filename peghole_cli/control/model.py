@@ -28,7 +28,8 @@ def gaz_friction(dq: np.ndarray, phi1: np.ndarray, phi2: np.ndarray,
     """Gaz 2019 sigmoid friction tau_f(dq) (`_kernels.gaz_friction`, the one implementation)."""
     dq = np.asarray(dq, dtype=float)
     out = np.empty_like(dq)
-    K.gaz_friction(dq, *(np.asarray(v, dtype=float) for v in (phi1, phi2, phi3)), out)
+    K.gaz_friction(dq, np.asarray(phi1, dtype=float), np.asarray(phi2, dtype=float),
+                   np.asarray(phi3, dtype=float), out)
     return out
 
 

@@ -50,7 +50,8 @@ class MotionResult:
 
 def joint_move_duration(q_start: np.ndarray, q_goal: np.ndarray, *, speed_scale: float = 0.5,
                         limits: JointLimits | None = None, min_duration_s: float = 0.2) -> float:
-    """Duration of a quintic q_start → q_goal whose peaks stay within ``speed_scale`` x the limits."""
+    """Duration of a quintic q_start → q_goal whose peaks stay within ``speed_scale`` x the
+    limits."""
     if not 0.0 < speed_scale <= 1.0:
         raise ValueError(f"speed_scale must be in (0, 1], got {speed_scale}")
     lim = limits or panda_limits()
@@ -150,6 +151,7 @@ def move_cartesian(robot: Robot, model, T_base_goal: np.ndarray,
     q0 = robot.read_once().q if q_seed is None else np.asarray(q_seed, dtype=float)
     sol = ik(model, np.asarray(T_base_goal, dtype=float), q0, T_flange_frame)
     if not sol.converged:
-        raise MotionError(f"no IK solution for the goal pose (residual {sol.position_error_m * 1e3:.2f} mm,"
+        raise MotionError("no IK solution for the goal pose (residual "
+                          f"{sol.position_error_m * 1e3:.2f} mm,"
                           f" {np.rad2deg(sol.rotation_error_rad):.2f} deg)")
     return move_joints(robot, sol.q, duration_s, **kwargs)

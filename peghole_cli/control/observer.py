@@ -11,8 +11,9 @@ i.e. eq. (3) with ``tau - F dq`` replaced by ``tau_J``.  The observer is fed ``t
 friction term, and then ``d tau_e_hat/dt = K_o (tau_e - tau_e_hat)`` (eq. (11)) holds without
 any friction model at all, which is why torque-sensed robots are used this way.  A backend that
 reported MOTOR torques instead would need the model's Gaz friction subtracted (the ``-F dq`` term
-of eq. (10), ``insert.observer_subtract_friction``).  The MuJoCo backend reports ``tau_J`` as the link-side sensor does (actuator
-torque minus joint friction), so the default is right for it and for the real Panda.
+of eq. (10), ``insert.observer_subtract_friction``).  The MuJoCo backend reports ``tau_J`` as the
+link-side sensor does (actuator torque minus joint friction), so the default is right for it and
+for the real Panda.
 
 Eq. (10) as printed has ``+`` before the integral; the momentum balance
 ``d nu/dt = tau + tau_e + C^T dq - g`` (from ``dM/dt = C + C^T``) needs ``-``, which is what is
