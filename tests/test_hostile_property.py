@@ -15,8 +15,9 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from pydantic import BaseModel
 
+from backends.mujoco.config import MujocoBackendConfig
 from peghole_cli.cli import main
-from peghole_cli.config import Config, MujocoBackendConfig
+from peghole_cli.config import Config
 
 
 def _leaf_paths(model: type[BaseModel], prefix: str = "") -> list[str]:
@@ -46,7 +47,8 @@ scalars = st.one_of(
     st.booleans(), st.none(), st.sampled_from(WORDS),
     st.text(max_size=12),
 )
-values = st.one_of(scalars, st.lists(scalars, max_size=8), st.dictionaries(st.sampled_from(["a", "kind", "x"]), scalars, max_size=2))
+values = st.one_of(scalars, st.lists(scalars, max_size=8),
+                   st.dictionaries(st.sampled_from(["a", "kind", "x"]), scalars, max_size=2))
 
 
 def _flat(d: dict, prefix: str = "") -> dict[str, typing.Any]:
@@ -75,7 +77,8 @@ def _near(default, factor: float, shift: int):
     return default
 
 
-near_default = st.tuples(st.sampled_from(sorted(DEFAULTS)), st.floats(0.5, 1.5), st.integers(-2, 2)).map(
+near_default = st.tuples(st.sampled_from(sorted(DEFAULTS)), st.floats(0.5, 1.5),
+                         st.integers(-2, 2)).map(
     lambda t: (t[0], _near(DEFAULTS[t[0]], t[1], t[2])))
 
 
@@ -95,12 +98,14 @@ def _nest(pairs: list[tuple[str, typing.Any]]) -> dict:
 
 
 def _flow(value) -> str:
-    return yaml.safe_dump(value, default_flow_style=True, width=10_000).strip().removesuffix("...").strip()
+    return yaml.safe_dump(value, default_flow_style=True,
+                          width=10_000).strip().removesuffix("...").strip()
 
 
 config_texts = st.one_of(
     st.lists(near_default, max_size=6).map(lambda p: yaml.safe_dump(_nest(p))),
-    st.lists(st.tuples(st.sampled_from(PATHS), values), max_size=6).map(lambda p: yaml.safe_dump(_nest(p))),
+    st.lists(st.tuples(st.sampled_from(PATHS), values),
+             max_size=6).map(lambda p: yaml.safe_dump(_nest(p))),
     st.text(max_size=300),  # anything at all
     st.lists(st.tuples(st.sampled_from(PATHS), values), max_size=4).map(
         lambda p: yaml.safe_dump(_nest(p))).flatmap(
@@ -183,8 +188,7 @@ def _unranged(model: type[BaseModel], prefix: str = "") -> list[str]:
     for name, field in model.model_fields.items():
         ann = field.annotation
         if name == "backend" and model is Config:
-            kinds = [C.MujocoBackendConfig, C.PybulletBackendConfig, C.LibfrankaStubConfig,
-                     C.ReplayBackendConfig]
+            kinds = [C.backend_model(k) for k in ("mujoco", "pybullet", "libfranka_stub", "replay")]
             for kind in kinds:
                 bad += _unranged(kind, "backend.")
         elif isinstance(ann, type) and issubclass(ann, BaseModel):
