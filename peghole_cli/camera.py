@@ -19,6 +19,20 @@ import numpy as np
 from peghole_cli.interfaces import CameraIntrinsics, StereoCalibration
 
 
+def brown_conrady(p_cam: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """`Camera.project` in numpy for (..., 3) camera points (pinhole + OpenCV's k1 k2 p1 p2 k3):
+    the form the calibration's least squares differentiate; equal to cv2.projectPoints to
+    rounding (tests/test_calibrate_math.py)."""
+    k1, k2, p1, p2, k3 = (list(np.ravel(dist)) + [0.0] * 5)[:5]
+    x = p_cam[..., 0] / p_cam[..., 2]
+    y = p_cam[..., 1] / p_cam[..., 2]
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return np.stack([K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=-1)
+
+
 @dataclass(frozen=True)
 class Camera:
     """One imager: 3x3 ``K`` and (5,) distortion ``dist`` (OpenCV's Brown-Conrady order)."""
@@ -118,6 +132,16 @@ class StereoRig:
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = self.R, self.t
         return T
+
+    def project(self, p_left: np.ndarray, side: str = "left") -> np.ndarray:
+        """(N, 2) distorted pixels, in the ``side`` image, of (N, 3) left-frame points."""
+        xyz = np.asarray(p_left, np.float64).reshape(-1, 3)
+        if side == "left":
+            R, t, cam = np.eye(3), np.zeros(3), self.left
+        else:
+            R, t, cam = self.R, self.t, self.right
+        uv, _ = cv2.projectPoints(xyz, cv2.Rodrigues(R)[0], t, cam.K, cam.dist)
+        return uv.reshape(-1, 2)
 
     def rays_in_left(self, uv: np.ndarray, side: str) -> tuple[np.ndarray, np.ndarray]:
         """Origins (N, 3) and unit directions (N, 3), in the LEFT frame, of ``side``'s pixels."""

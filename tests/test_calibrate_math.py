@@ -9,6 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from peghole_cli.camera import brown_conrady
 from peghole_cli.config import Config
 from peghole_cli.planning.views import board_outline
 from peghole_cli.scene.target import make_target, placed_T_base_target
@@ -40,10 +41,10 @@ def synthetic_views(n=30, noise_px=0.02, seed=0):
     flanges, pl, pr = [], [], []
     for T in T_cams:
         p_cam = cal.transform(cal.inv(T) @ T_base_board, obj)
-        pl.append(cal.project(p_cam, K_TRUE, DIST_TRUE)
+        pl.append(brown_conrady(p_cam, K_TRUE, DIST_TRUE)
                   + noise_px * rng.standard_normal((len(obj), 2)))
         p_r = cal.transform(cal.inv(T_lr), p_cam)
-        pr.append(cal.project(p_r, K_TRUE, DIST_TRUE)
+        pr.append(brown_conrady(p_r, K_TRUE, DIST_TRUE)
                   + noise_px * rng.standard_normal((len(obj), 2)))
         flanges.append(T @ cal.inv(X))
     return obj, flanges, pl, pr, X, T_lr, T_base_board
@@ -97,7 +98,7 @@ def test_rigid_fit_recovers_any_rigid_transform(rotvec, t):
 def test_project_matches_opencv():
     rng = np.random.default_rng(2)
     p = rng.uniform([-0.2, -0.1, 0.2], [0.2, 0.1, 0.5], size=(50, 3))
-    ours = cal.project(p, K_TRUE, DIST_TRUE)
+    ours = brown_conrady(p, K_TRUE, DIST_TRUE)
     cv, _ = cv2.projectPoints(p, np.zeros(3), np.zeros(3), K_TRUE, DIST_TRUE)
     assert np.allclose(ours, cv.reshape(-1, 2), atol=1e-9)
 
@@ -141,7 +142,7 @@ def test_corners_come_out_in_board_order_at_any_roll(roll_deg):
     img = render_board(T_cam_board, K_TRUE)
     c = cal.detect_corners(img, cfg.cols, cfg.rows)
     assert c is not None
-    truth = cal.project(cal.transform(T_cam_board, make_target(cfg).corners_target_m), K_TRUE,
+    truth = brown_conrady(cal.transform(T_cam_board, make_target(cfg).corners_target_m), K_TRUE,
                         np.zeros(5))
     err = np.linalg.norm(c - truth, axis=1)
     assert err.max() < 0.15, err.max()
@@ -152,7 +153,7 @@ def test_canonical_order_undoes_any_flip():
     R = Rotation.from_euler("xyz", [185.0, 5.0, 30.0], degrees=True).as_matrix()
     T_cam_board = cal.pose(R, [0.0, 0.0, 0.3]) @ cal.pose(np.eye(3), [-0.054, -0.036, 0.0])
     img = render_board(T_cam_board, K_TRUE, noise_gl=0.0)
-    truth = cal.project(cal.transform(T_cam_board, make_target(cfg).corners_target_m), K_TRUE,
+    truth = brown_conrady(cal.transform(T_cam_board, make_target(cfg).corners_target_m), K_TRUE,
                         np.zeros(5)).reshape(cfg.rows, cfg.cols, 2)
     for g in (truth, truth[::-1], truth[:, ::-1], truth[::-1, ::-1]):
         out = cal.canonical_order(g.copy(), img)

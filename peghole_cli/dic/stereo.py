@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from peghole_cli.artefacts import PointCloud
-from peghole_cli.camera import StereoRig
+from peghole_cli.camera import Camera, StereoRig
 from peghole_cli.dic.bspline import normalise_image, spline_image
 from peghole_cli.dic.correlate import Epipolar, correlate, grid_points
 from peghole_cli.interfaces import StereoCalibration
@@ -39,10 +39,10 @@ def triangulate(uv_left, uv_right, calib) -> np.ndarray:
     ok = np.isfinite(uv_left).all(1) & np.isfinite(uv_right).all(1)
     if not ok.any():
         return out
-    nl = cv2.undistortPoints(uv_left[ok].reshape(-1, 1, 2), rig.K_left, rig.dist_left)
-    nr = cv2.undistortPoints(uv_right[ok].reshape(-1, 1, 2), rig.K_right, rig.dist_right)
-    dl = np.concatenate([nl.reshape(-1, 2), np.ones((ok.sum(), 1))], axis=1)
-    dr_r = np.concatenate([nr.reshape(-1, 2), np.ones((ok.sum(), 1))], axis=1)
+    nl = rig.left.normalised(uv_left[ok])
+    nr = rig.right.normalised(uv_right[ok])
+    dl = np.concatenate([nl, np.ones((ok.sum(), 1))], axis=1)
+    dr_r = np.concatenate([nr, np.ones((ok.sum(), 1))], axis=1)
     Rt = rig.R.T
     dr = dr_r @ Rt.T  # right rays in the left frame
     c = -Rt @ rig.t  # right camera centre in the left frame
@@ -60,15 +60,8 @@ def triangulate(uv_left, uv_right, calib) -> np.ndarray:
 
 
 def project(xyz_left, calib, camera: str = "left") -> np.ndarray:
-    """Pixels of left-frame points in the left or right image."""
-    rig = as_rig(calib)
-    xyz = np.asarray(xyz_left, np.float64).reshape(-1, 3)
-    if camera == "left":
-        R, t, K, d = np.eye(3), np.zeros(3), rig.K_left, rig.dist_left
-    else:
-        R, t, K, d = rig.R, rig.t, rig.K_right, rig.dist_right
-    uv, _ = cv2.projectPoints(xyz, cv2.Rodrigues(R)[0], t, K, d)
-    return uv.reshape(-1, 2)
+    """Pixels of left-frame points in the left or right image (`StereoRig.project`)."""
+    return as_rig(calib).project(xyz_left, camera)
 
 
 def essential(rig) -> np.ndarray:
@@ -78,12 +71,13 @@ def essential(rig) -> np.ndarray:
     return tx @ rig.R
 
 
-def _normalised(uv, K, dist) -> np.ndarray:
+def _normalised(uv, camera: Camera) -> np.ndarray:
+    """`Camera.normalised` with NaN rows kept NaN."""
     uv = np.asarray(uv, np.float64).reshape(-1, 2)
     out = np.full((len(uv), 2), np.nan)
     ok = np.isfinite(uv).all(1)
     if ok.any():
-        out[ok] = cv2.undistortPoints(uv[ok].reshape(-1, 1, 2), K, dist).reshape(-1, 2)
+        out[ok] = camera.normalised(uv[ok])
     return out
 
 
@@ -91,7 +85,7 @@ def epipolar_lines(uv_left, calib) -> np.ndarray:
     """(N, 3) epipolar lines of left pixels in the right camera's undistorted normalised
     plane, scaled so that ``|a x + b y + c|`` is the distance (a^2 + b^2 = 1)."""
     rig = as_rig(calib)
-    nl = _normalised(uv_left, rig.K_left, rig.dist_left)
+    nl = _normalised(uv_left, rig.left)
     xl = np.column_stack([nl, np.ones(len(nl))])
     lines = xl @ essential(rig).T
     nrm = np.hypot(lines[:, 0], lines[:, 1])
@@ -103,7 +97,7 @@ def epipolar_distance_px(uv_left, uv_right, calib) -> np.ndarray:
     """Distance (right-image pixels) of each right pixel from its left pixel's epipolar line."""
     rig = as_rig(calib)
     lines = epipolar_lines(uv_left, rig)
-    nr = _normalised(uv_right, rig.K_right, rig.dist_right)
+    nr = _normalised(uv_right, rig.right)
     f = 0.5 * (rig.K_right[0, 0] + rig.K_right[1, 1])
     return np.abs(lines[:, 0] * nr[:, 0] + lines[:, 1] * nr[:, 1] + lines[:, 2]) * f
 
@@ -317,8 +311,7 @@ def coarse_disparity_guess(left, right, uv_left, calib, *, depth_range_m=(0.15, 
     ray_r = ray @ R2  # R2^T applied to row vectors
     ok = np.isfinite(ray_r).all(1)
     if ok.any():
-        uv, _ = cv2.projectPoints(ray_r[ok], np.zeros(3), np.zeros(3), rig.K_right, rig.dist_right)
-        out[ok] = uv.reshape(-1, 2)
+        out[ok] = rig.right.project(ray_r[ok])
     return out
 
 

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from peghole_cli.camera import brown_conrady
 from peghole_cli.errors import UserError
 
 HAND_EYE_METHODS = {
@@ -76,18 +77,6 @@ def pose_from_vec(x: np.ndarray) -> np.ndarray:
 
 def vec_from_pose(T: np.ndarray) -> np.ndarray:
     return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
-
-
-def project(p_cam: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """Pinhole + Brown-Conrady (OpenCV's k1 k2 p1 p2 k3) projection of (..., 3) camera points."""
-    k1, k2, p1, p2, k3 = (list(np.ravel(dist)) + [0.0] * 5)[:5]
-    x = p_cam[..., 0] / p_cam[..., 2]
-    y = p_cam[..., 1] / p_cam[..., 2]
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-    return np.stack([K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=-1)
 
 
 def rigid_fit(p_src: np.ndarray, p_dst: np.ndarray) -> np.ndarray:
@@ -209,7 +198,7 @@ class StereoFit:
 
 
 def _errors(obj: np.ndarray, img_pts: list[np.ndarray], K, dist, T_cam_board) -> np.ndarray:
-    return np.concatenate([np.linalg.norm(project(transform(T, obj), K, dist) - uv, axis=1)
+    return np.concatenate([np.linalg.norm(brown_conrady(transform(T, obj), K, dist) - uv, axis=1)
                            for uv, T in zip(img_pts, T_cam_board, strict=False)])
 
 
@@ -299,9 +288,9 @@ def chain_residuals(T_base_flange, T_flange_cam, T_base_board, obj, fit: StereoF
     out = []
     for F, ul, ur in zip(T_base_flange, pts_left, pts_right, strict=False):
         p_cam = transform(inv(F @ T_flange_cam) @ T_base_board, obj)
-        out.append((project(p_cam, fit.left.K, fit.left.dist) - ul).ravel())
+        out.append((brown_conrady(p_cam, fit.left.K, fit.left.dist) - ul).ravel())
         p_right = transform(fit.T_right_left, p_cam)
-        out.append((project(p_right, fit.right.K, fit.right.dist) - ur).ravel())
+        out.append((brown_conrady(p_right, fit.right.K, fit.right.dist) - ur).ravel())
     return np.concatenate(out)
 
 

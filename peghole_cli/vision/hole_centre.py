@@ -43,6 +43,7 @@ import numpy as np
 from scipy.special import ndtr
 
 from peghole_cli.config import HoleCentreConfig
+from peghole_cli.vision.rim_edges import first_rise
 
 _DEFAULT = HoleCentreConfig()
 
@@ -146,14 +147,9 @@ def _rim_crossings(roi_f: np.ndarray, c0: np.ndarray, r_max: float, level: float
     xs = (c0[0] + np.cos(th)[:, None] * r[None, :]).astype(np.float32)
     ys = (c0[1] + np.sin(th)[:, None] * r[None, :]).astype(np.float32)
     prof = cv2.remap(roi_f, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    above = prof >= level
-    first = np.argmax(above, axis=1)
-    ok = above[np.arange(p.n_rays), first] & (first > 0)
-    i = first[ok]
-    rows = np.nonzero(ok)[0]
-    p0, p1 = prof[rows, i - 1], prof[rows, i]
-    frac = np.clip((level - p0) / np.maximum(p1 - p0, 1e-6), 0.0, 1.0)
-    return th[rows], r[i - 1] + frac * p.ray_step_px
+    rr = first_rise(prof, r, level)
+    ok = np.isfinite(rr)
+    return th[ok], rr[ok]
 
 
 def _ellipse_radius(th: np.ndarray, a: float, b: float, ang: float) -> np.ndarray:

@@ -21,6 +21,7 @@ import numpy as np
 from peghole_cli.camera import Camera, StereoRig
 from peghole_cli.dic.stereo import triangulate
 from peghole_cli.geometry import perpendicular
+from peghole_cli.vision.rim_edges import first_rise
 
 
 def epipolar_distance_px(uv_left: np.ndarray, uv_right: np.ndarray, rig: StereoRig) -> np.ndarray:
@@ -430,17 +431,6 @@ def _profiles(gray: np.ndarray, uv: np.ndarray, nrm: np.ndarray, s: np.ndarray) 
                            mode="nearest").reshape(len(uv), len(s))
 
 
-def _first_rise(prof: np.ndarray, s: np.ndarray, thr: float) -> np.ndarray:
-    """Offset of each profile's first upward crossing of ``thr`` (linear interpolation); NaN
-    where it has none or does not start below it."""
-    up = (prof[:, :-1] < thr) & (prof[:, 1:] >= thr)
-    i = np.argmax(up, axis=1)
-    rows = np.arange(len(prof))
-    p0, p1 = prof[rows, i], prof[rows, i + 1]
-    off = s[i] + (thr - p0) / np.where(p1 > p0, p1 - p0, 1.0) * (s[1] - s[0])
-    return np.where(up.any(1) & (prof[:, 0] < thr), off, np.nan)
-
-
 def rim_edge_offsets(prof: np.ndarray, s: np.ndarray, dark: float, bright: float,
                      ink: float | None = None, *, plateau_px: float = 1.0,
                      max_ramp_px: float = 1.6) -> np.ndarray:
@@ -453,14 +443,14 @@ def rim_edge_offsets(prof: np.ndarray, s: np.ndarray, dark: float, bright: float
     so), a profile that rises above the hole's level more than ``max_ramp_px`` before the
     half-level crossing goes hole → ink → paper: a speckle touches the rim there and moves the
     crossing outward, so it is dropped too (a clean, blurred edge takes 1.1-1.5 px)."""
-    off = _first_rise(prof, s, 0.5 * (dark + bright))
+    off = first_rise(prof, s, 0.5 * (dark + bright))
     i = np.clip(np.searchsorted(s, np.nan_to_num(off, nan=s[0])), 0, len(s) - 1)
     n_plat = int(round(plateau_px / (s[1] - s[0])))
     idx = np.minimum(i[:, None] + np.arange(n_plat)[None, :], prof.shape[1] - 1)
     bright_after = (prof[np.arange(len(prof))[:, None], idx] >= 0.5 * (dark + bright)).all(1)
     off = np.where(bright_after, off, np.nan)
     if ink is not None:
-        rise = _first_rise(prof, s, 0.5 * (dark + ink))
+        rise = first_rise(prof, s, 0.5 * (dark + ink))
         off = np.where(np.isfinite(rise) & (off - rise < max_ramp_px), off, np.nan)
     return off
 
