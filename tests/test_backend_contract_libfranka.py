@@ -145,6 +145,12 @@ def backend():
     b.close()
 
 
+def test_no_simulator_truth_through_the_network_robot(backend):
+    """The emulator's world is in another process: the cell gives no contact wrenches (a query
+    per 1 ms period over the cell port would load the loop it measures), as hardware gives none."""
+    assert backend.sim_truth() is None
+
+
 def test_the_client_is_libfranka_0_9_2_speaking_protocol_5(backend):
     info = backend.connection_info()
     assert info["libfranka"] == "0.9.2" and info["protocol_version"] == 5
