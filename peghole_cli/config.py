@@ -461,6 +461,9 @@ class ScanConfig(Section):
     )
 
 
+_Ratio100 = Annotated[float, Field(gt=0.0, le=100.0)]
+
+
 class HoleCentreConfig(Section):
     """The sub-pixel hole centre inside a detector box (`vision.hole_centre`)."""
 
@@ -514,7 +517,7 @@ class HoleCentreConfig(Section):
     box_centre_px: float = Field(
         1.5, ge=0.0, le=50.0, description="See box_centre_fraction (the least tolerance) [px].",
     )
-    box_size_ratio: tuple[float, float] = Field(
+    box_size_ratio: tuple[_Ratio100, _Ratio100] = Field(
         (0.6, 1.5),
         description=(
             "A rim fit agrees with its box when its bounding box is between these multiples of "
@@ -571,7 +574,7 @@ class HoleCentreConfig(Section):
         0.8, gt=0.0, le=20.0,
         description="Initial edge blur (Gaussian sigma) of the rim model [px].",
     )
-    grey_blur_range_px: tuple[float, float] = Field(
+    grey_blur_range_px: tuple[_Ratio100, _Ratio100] = Field(
         (0.3, 4.0), description="Bounds of the rim model's edge blur [px].",
     )
 

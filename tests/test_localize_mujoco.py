@@ -140,7 +140,7 @@ def test_reconstruction_and_merge_errors(run):
 
 
 def test_holes_json_is_what_approach_reads(run):
-    from peghole_cli.stages.approach import parse_holes
+    from peghole_cli.control.target import parse_holes
 
     d, _, gt, _ = run
     doc = json.loads((d / "localize" / "holes.json").read_text())

@@ -34,7 +34,7 @@ from peghole_cli.artefacts import (
 from peghole_cli.camera import Camera, StereoRig
 from peghole_cli.config import ReconstructConfig
 from peghole_cli.dic.bspline import normalise_image
-from peghole_cli.dic.merge import predict_pixels, register_views
+from peghole_cli.dic.merge import PairRegistration, predict_pixels, register_views
 from peghole_cli.dic.mesh import Mesh, build_mesh
 from peghole_cli.dic.stereo import reconstruct_pair
 from peghole_cli.vision import calibration as cal
@@ -108,11 +108,13 @@ predicted inside the next view than this is redone from a SIFT homography (the k
 hand-eye mount are off by more than the DIC's search around its initial guess)."""
 
 
-def register_pair(lefts, clouds, views, X, rig, k, sec, log):
+def register_pair(lefts: list[np.ndarray], clouds: list[PointCloud], views: list[ScanView],
+                  X: np.ndarray, rig: StereoRig | None, k: int, sec: ReconstructConfig,
+                  log: Log) -> PairRegistration:
     """Views k and k+1 by DIC, seeded by where view k's points should fall in view k+1 given
     the flange poses and the calibrated mount (`dic.merge.predict_pixels`); SIFT if that fails.
     The transform is the DIC's robust rigid fit either way: the robot only seeds the search."""
-    kw = dict(subset=sec.subset_px, zncc_min=sec.min_zncc)
+    kw: dict[str, Any] = dict(subset=sec.subset_px, zncc_min=sec.min_zncc)
     if rig is None:  # no camera model to predict with
         return register_views(lefts[k], clouds[k], lefts[k + 1], clouds[k + 1], **kw)
     pred = predict_pixels(clouds[k], cal.inv(kinematic_T_a_b(views[k], views[k + 1], X)),
@@ -129,7 +131,8 @@ def register_pair(lefts, clouds, views, X, rig, k, sec, log):
     return register_views(lefts[k], clouds[k], lefts[k + 1], clouds[k + 1], **kw)
 
 
-def merge(lefts, clouds, views, X, sec, log, rig=None
+def merge(lefts: list[np.ndarray], clouds: list[PointCloud], views: list[ScanView],
+          X: np.ndarray, sec: ReconstructConfig, log: Log, rig: StereoRig | None = None,
           ) -> tuple[list[np.ndarray], list[dict], np.ndarray]:
     """Chain the pairwise registrations into view 0's frame.
 

@@ -17,17 +17,18 @@ import time
 import numpy as np
 
 from peghole_cli.control.model import PandaModel
-from peghole_cli.pipeline.cleanup import cleanup
+from peghole_cli.errors import cleanup
 from peghole_cli.planning.capture import capture_at
 from peghole_cli.planning.views import plan_calibration_views
 from peghole_cli.scene.target import make_target
+from peghole_cli.stages.context import StageContext
 from peghole_cli.vision import calibration as cal
 from peghole_cli.vision.viewpoints import PinholeView
 
 VERSION = "1"
 
 
-def run(ctx) -> dict:
+def run(ctx: StageContext) -> dict:
     cfg = ctx.config
     sec = cfg.calibrate
     t_start = time.perf_counter()

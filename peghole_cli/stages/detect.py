@@ -23,6 +23,7 @@ import numpy as np
 
 from peghole_cli.artefacts import scan_images
 from peghole_cli.errors import StageInputMissing
+from peghole_cli.stages.context import StageContext
 from peghole_cli.viz.plots_vision import overlay
 
 __all__ = ["VERSION", "key_extra", "overlay", "run"]
@@ -36,7 +37,7 @@ def key_extra(config) -> str:
     return hashlib.sha256(resolve_model(config.detect.model).read_bytes()).hexdigest()
 
 
-def run(ctx) -> dict:
+def run(ctx: StageContext) -> dict:
     from peghole_cli.vision.detector import HoleDetector, read_image
 
     cfg = ctx.config.detect

@@ -28,13 +28,14 @@ from peghole_cli.artefacts import (
     load_views,
 )
 from peghole_cli.errors import UserError
+from peghole_cli.stages.context import StageContext
 from peghole_cli.vision.hole_metrics import ground_truth_metrics
 from peghole_cli.vision.holes import localize_holes
 
 VERSION = "3"
 
 
-def run(ctx) -> dict:
+def run(ctx: StageContext) -> dict:
     t_start = time.perf_counter()
     scan_dir = ctx.input_dir("scan")
     rig, X = load_rig(ctx.input_dir("calibrate"))

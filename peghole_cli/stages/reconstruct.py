@@ -21,12 +21,13 @@ from peghole_cli.dic.metrics import ground_truth_metrics
 from peghole_cli.dic.reconstruct import reconstruct_scan
 from peghole_cli.errors import UserError
 from peghole_cli.ply import write_ply
+from peghole_cli.stages.context import StageContext
 from peghole_cli.vision.localize import T_base_camera0
 
 VERSION = "2"  # 2: reliability-guided DIC with feature seeds and an epipolar check
 
 
-def run(ctx) -> dict:
+def run(ctx: StageContext) -> dict:
     t_start = time.perf_counter()
     scan_dir = ctx.input_dir("scan")
     rig, X = load_rig(ctx.input_dir("calibrate"))

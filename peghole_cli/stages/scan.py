@@ -21,13 +21,14 @@ from peghole_cli.artefacts import load_rig
 from peghole_cli.control.model import PandaModel
 from peghole_cli.planning.capture import capture_at
 from peghole_cli.planning.views import plan_scan
+from peghole_cli.stages.context import StageContext
 from peghole_cli.vision import calibration as cal
 from peghole_cli.vision.viewpoints import PinholeView, visibility
 
 VERSION = "2"
 
 
-def run(ctx) -> dict:
+def run(ctx: StageContext) -> dict:
     cfg = ctx.config
     sec = cfg.scan
     t_start = time.perf_counter()

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from peghole_cli.artefacts import Reconstruction, ScanView, read_gray
+from peghole_cli.artefacts import PointCloud, Reconstruction, ScanView, read_gray
 from peghole_cli.camera import StereoRig
 from peghole_cli.config import LocalizeConfig
 from peghole_cli.dic.stereo import triangulate
@@ -198,7 +198,8 @@ def surface_behind(cloud, uv: np.ndarray, o: np.ndarray, d: np.ndarray) -> np.nd
     return o + ((c - o) @ n) / den * d
 
 
-def view_groups(k: int, cloud, dets_l: list[dict], dets_r: list[dict], rig, sec) -> list[Group]:
+def view_groups(k: int, cloud: PointCloud, dets_l: list[dict], dets_r: list[dict],
+                rig: StereoRig, sec: LocalizeConfig) -> list[Group]:
     """The stereo pairs and lone left centroids of view ``k`` with their 3-D points (frame k)."""
     uv_l, sig_l, idx_l = centroids(dets_l)
     uv_r, sig_r, idx_r = centroids(dets_r)
@@ -225,13 +226,16 @@ def view_groups(k: int, cloud, dets_l: list[dict], dets_r: list[dict], rig, sec)
 # ---------------------------------------------------------------------------- per hole
 
 
-def fit_surface(points, centre, sec, hint):
+def fit_surface(points: np.ndarray, centre: np.ndarray, sec: LocalizeConfig,
+                hint: np.ndarray) -> loc.LocalSurface:
     r_in, r_out = sec.annulus_m
     return loc.fit_local_surface(points, centre, r_in, r_out, normal_hint=hint,
                                  quadratic=sec.surface_model == "quadric")
 
 
-def ray_points(hole_groups, centre0, clouds, T_0k, surf0, rig, sec):
+def ray_points(hole_groups: list[Group], centre0: np.ndarray, clouds: list[PointCloud],
+               T_0k: list[np.ndarray], surf0: loc.LocalSurface, rig: StereoRig,
+               sec: LocalizeConfig) -> tuple[np.ndarray, np.ndarray]:
     """Each observation's corrected viewing ray cut with its own view's surface, frame 0.
 
     Returns (points (M, 3), per-point lateral sigma [m], per-view surfaces)."""
@@ -266,7 +270,8 @@ def ray_points(hole_groups, centre0, clouds, T_0k, surf0, rig, sec):
     return np.asarray(out), np.asarray(sig)
 
 
-def corrected_triangulation(g: Group, T_0k, rig, surf0, sec) -> np.ndarray:
+def corrected_triangulation(g: Group, T_0k: list[np.ndarray], rig: StereoRig,
+                            surf0: loc.LocalSurface, sec: LocalizeConfig) -> np.ndarray:
     """A stereo pair's centroids with the perspective shift removed, triangulated, frame 0."""
     if not g.triangulated:
         return np.full(3, np.nan)
@@ -341,7 +346,7 @@ def fuse_centres(p_rim: np.ndarray, p_rays: np.ndarray, surf, weight: float, gat
     return surf.project(weight * p_rim + (1.0 - weight) * p_rays), gap
 
 
-def duplicate_distance_m(sec) -> float:
+def duplicate_distance_m(sec: LocalizeConfig) -> float:
     """Two estimated holes closer than this are one: distinct holes are at least a diameter apart
     (centre to centre) or they would overlap."""
     return max(sec.hole_diameter_m, sec.cluster_radius_m)
@@ -387,7 +392,9 @@ def rim_images(hole_groups, images, T_0k, rig) -> list[loc.RimImage]:
     return out
 
 
-def rim_fit(hole_groups, images, T_0k, rig, surf0, centre, sec, log) -> loc.RimFit | None:
+def rim_fit(hole_groups: list[Group], images: Images, T_0k: list[np.ndarray], rig: StereoRig,
+            surf0: loc.LocalSurface, centre: np.ndarray, sec: LocalizeConfig,
+            log: Log) -> loc.RimFit | None:
     """The model-based rim fit from the rays' centre (`vision.localize.fit_hole_rim`), or None
     (logged) where it fails or runs away."""
     try:
