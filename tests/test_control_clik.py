@@ -17,7 +17,6 @@ from peghole_cli.control.clik import (
     task_priority_velocity,
 )
 from peghole_cli.control.model import PandaModel
-from peghole_cli.control.peg import approach_axis, peg_tip_pose
 from peghole_cli.control.trajectory import Quintic
 from peghole_cli.scene.tool import nominal_T_flange_pegtip
 
@@ -54,11 +53,11 @@ def test_alignment_jacobian_is_the_derivative_of_sigma1(model):
         q = Q_HOME + rng.normal(scale=0.3, size=7)
         dq = rng.normal(size=7)
         J = model.jacobian(q, T_FP)
-        a_p = approach_axis(model.fk(q, T_FP))
+        a_p = model.fk(q, T_FP)[:3, 2]
         J1 = alignment_jacobian(a_h, a_p, J[3:])
         h = 1e-6
-        s_plus = alignment_error(a_h, approach_axis(model.fk(q + h * dq, T_FP)))
-        s_minus = alignment_error(a_h, approach_axis(model.fk(q - h * dq, T_FP)))
+        s_plus = alignment_error(a_h, model.fk(q + h * dq, T_FP)[:3, 2])
+        s_minus = alignment_error(a_h, model.fk(q - h * dq, T_FP)[:3, 2])
         np.testing.assert_allclose(J1 @ dq, (s_plus - s_minus) / (2 * h), rtol=1e-5, atol=1e-9)
 
 
@@ -95,7 +94,7 @@ def test_clik_aligns_below_1e6_while_tracking_p1(model):
     """Kinematic simulation at 1 kHz of eq. (8) with Table I gains (k = 1, K = 150)."""
     dt, k, K = 1e-3, CFG.approach.k_alignment, np.array(CFG.approach.K_position)
     q = Q_HOME.copy()
-    T0 = peg_tip_pose(model.fk_flange(q), T_FP)
+    T0 = model.fk(q, T_FP)
     a_hole = unit([np.sin(np.deg2rad(25)), 0.1, np.cos(np.deg2rad(25))])   # outward hole axis
     a_target = -a_hole                     # the peg's a_p points into the hole when aligned
     p_hole = np.array([0.55, 0.08, 0.06])
@@ -104,7 +103,7 @@ def test_clik_aligns_below_1e6_while_tracking_p1(model):
     sig = []
     for i in range(15000):
         T_fl = model.fk_flange(q)
-        Tp = peg_tip_pose(T_fl, T_FP)
+        Tp = T_fl @ T_FP
         J = model.jacobian(q, T_FP)
         a_p = Tp[:3, 2]
         s1 = alignment_error(a_target, a_p)
@@ -114,7 +113,7 @@ def test_clik_aligns_below_1e6_while_tracking_p1(model):
                                     Tp[:3, 3], k, K)
         q = q + dt * dq
     sig = np.array(sig)
-    Tp = peg_tip_pose(model.fk_flange(q), T_FP)
+    Tp = model.fk(q, T_FP)
     assert sig[0] > 0.1
     assert sig[-1] < 1e-6
     assert np.linalg.norm(Tp[:3, 3] - P1) < 1e-5
@@ -126,11 +125,11 @@ def test_clik_aligns_below_1e6_while_tracking_p1(model):
 def _finger_run(model, q, x_h, n=6000, q7_range=(-2.7973, 2.7973)):
     """Kinematic simulation of eq. (8) plus the finger task (`_kernels.finger_task_velocity`)."""
     dt, k, Kp = 1e-3, 1.0, np.full(3, 150.0)
-    T0 = peg_tip_pose(model.fk_flange(q), T_FP)
+    T0 = model.fk(q, T_FP)
     a_target, p_d = T0[:3, 2], T0[:3, 3].copy()   # already aligned (sigma1 = 0) and at the goal
     s3, sign = [], 0.0
     for _ in range(n):
-        Tp = peg_tip_pose(model.fk_flange(q), T_FP)
+        Tp = model.fk(q, T_FP)
         J = model.jacobian(q, T_FP)
         a_p, y_p = Tp[:3, 2], Tp[:3, 1]
         s1 = alignment_error(a_target, a_p)
@@ -142,13 +141,13 @@ def _finger_run(model, q, x_h, n=6000, q7_range=(-2.7973, 2.7973)):
         sign = chosen
         s3.append(sigma3)
         q = q + dt * (dq + dq3)
-    Tp = peg_tip_pose(model.fk_flange(q), T_FP)
+    Tp = model.fk(q, T_FP)
     return q, np.array(s3), Tp, a_target, p_d
 
 
 def _x_h_at(model, q, angle_rad):
     """A hole x axis whose finger target is ``angle_rad`` about the peg axis from y_p."""
-    T0 = peg_tip_pose(model.fk_flange(q), T_FP)
+    T0 = model.fk(q, T_FP)
     a, y = T0[:3, 2], T0[:3, 1]
     x0 = np.cross(y, a)           # perpendicular to the fingers: aligned for x_h = x0
     return np.cos(angle_rad) * x0 + np.sin(angle_rad) * np.cross(a, x0)

@@ -404,6 +404,25 @@ def quintic_eval(start, goal, T, t, out_x, out_v, out_a):
 
 
 @jit
+def pause_scale(h, lo, hi):
+    """The reference's progress scale while a contact force is high (beyond the paper): 1 below
+    ``lo``, 0 above ``hi``, linear between, on the force |h[:3]|; 1 when off (hi <= lo)."""
+    if not hi > lo:
+        return 1.0
+    f = math.sqrt(h[0] * h[0] + h[1] * h[1] + h[2] * h[2])
+    return min(1.0, max(0.0, (hi - f) / (hi - lo)))
+
+
+@jit
+def distance(a, b):
+    """``|a - b|`` of two 3-vectors."""
+    acc = 0.0
+    for i in range(3):
+        acc += (a[i] - b[i]) ** 2
+    return math.sqrt(acc)
+
+
+@jit
 def path_step(start, goal, T, zones, n_zones, ramp_s, state, last_x, last_v, has_last, dt,
               coordinate, scale, out_x, out_v):
     """A quintic whose progress slows down inside zones: ``dtau/dt = rate``, with ``rate`` ramped

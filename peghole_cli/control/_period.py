@@ -131,10 +131,7 @@ def _start_insertion(p, s, dq, dq_d):
 @jit
 def _reference(p, s, dt):
     """x_d, dx_d: the speed-capped quintic, paused while the filtered force is high; the seat."""
-    scale = 1.0
-    if p.pause_hi > p.pause_lo:
-        f = math.sqrt(s.h_f[0] * s.h_f[0] + s.h_f[1] * s.h_f[1] + s.h_f[2] * s.h_f[2])
-        scale = min(1.0, max(0.0, (p.pause_hi - f) / (p.pause_hi - p.pause_lo)))
+    scale = K.pause_scale(s.h_f, p.pause_lo, p.pause_hi)
     tr = np.empty(2)
     tr[0], tr[1] = s.tau, s.rate
     s.has_last = K.path_step(s.x_start, s.x_goal, p.duration, p.zones, p.n_zones, p.ramp_s, tr,
@@ -297,12 +294,9 @@ def approach_period(P, S, L, q, dq_d, dt):
         for k in range(1, p.n_seg):
             s.seg_start[k] = p.seg_goal[k - 1]
         s.started = True
-    pe = 0.0
     P1 = p.seg_goal[p.n_seg - 1]
-    for i in range(3):
-        pe += (P1[i] - p_tip[i]) ** 2
     s.sigma1 = K.alignment_error(p.a_insert, a_p)
-    s.position_error = math.sqrt(pe)
+    s.position_error = K.distance(P1, p_tip)
     # desired tip position: the quintic segment at t, P1 after the last one
     p_d = P1.copy()
     dp_d = np.zeros(3)
