@@ -242,8 +242,20 @@ def test_simulator_truth_is_recorded_and_served_bit_exactly_in_order(tmp_path):
     assert len(replayed) == len(live) == 1502
     for (p0, t0), (p1, t1) in zip(live, replayed, strict=True):
         assert np.array_equal(p0, p1) and (t0 is None or np.array_equal(t0, t1))
+    assert b.remaining() == []
     with pytest.raises(ReplayDivergence, match="more simulator truth than was recorded"):
         b.sim_truth().tool_contact_wrench()  # the recording has one tool wrench less
+
+
+def test_truth_left_unasked_is_reported_as_remaining(tmp_path):
+    path = tmp_path / "truth.mcap"
+    with RecordingWriter(path) as w:
+        rb = RecordingBackend(TruthBackend(), w)
+        truth_session(rb, periods=50)
+        rb.close()
+    b = replay_backend(path)
+    b.robot.control_joint_velocities(controller(1.0, 50))  # the same motion, no truth asked
+    assert b.remaining() == ["/ground_truth/contact"]
 
 
 def test_a_backend_without_truth_records_none_and_replays_none(recording):

@@ -269,6 +269,10 @@ class ReplayTruth:
         self._next[kind] = i + 1
         return rows[i].copy()
 
+    def unserved(self) -> int:
+        """Recorded values the replay has not asked for (a run that did less than recorded)."""
+        return sum(len(rows) - self._next[k] for k, rows in self._values.items())
+
     def peg_contact_wrench(self) -> np.ndarray:
         return self._serve("peg")
 
@@ -338,5 +342,8 @@ class ReplayBackend(BackendBase):
 
     def remaining(self) -> list[str]:
         """Boundary messages the replay has not consumed (a run that did less than recorded)."""
-        return ([p.topic for p in self.cursor.pending]
+        left = ([p.topic for p in self.cursor.pending]
                 + [m.topic for m in self.messages[self.cursor.i:] if m.topic in _BOUNDARY])
+        if self._truth is not None and self._truth.unserved():
+            left.append(truth.TOPIC)
+        return left
