@@ -72,7 +72,10 @@ def test_rate_limiter_never_exceeds_its_limits(seed, scale):
     rng = np.random.default_rng(seed)
     r = RateLimiter()
     J, A, V = (MARGIN * x for x in (LIM.jerk_rad_s3, LIM.acceleration_rad_s2, LIM.velocity_rad_s))
-    out = np.array([r(rng.normal(size=7) * scale) for _ in range(300)])
+    # piecewise-constant targets, each held long enough to drive the output into its limits
+    cmds = np.concatenate([np.tile(rng.normal(size=7) * scale, (int(rng.integers(1, 400)), 1))
+                           for _ in range(6)])
+    out = np.array([r(c) for c in cmds])
     dt = 1e-3
     vel = np.vstack([np.zeros(7), out])
     acc = np.diff(vel, axis=0) / dt
