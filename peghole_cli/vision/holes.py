@@ -291,8 +291,11 @@ def corrected_triangulation(g: Group, T_0k: list[np.ndarray], rig: StereoRig,
     return cal.transform(T_0k[g.view], p_k[None])[0]
 
 
-def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm, images=None,
-                  log=print) -> Hole:
+def localize_hole(hole_groups: list[Group], clouds: list[PointCloud], T_0k: list[np.ndarray],
+                  xyz0: np.ndarray, rig: StereoRig, sec: LocalizeConfig, merge_mm: float | None,
+                  images: Images | None = None, log: Log = print) -> Hole:
+    """One hole from its observations (steps 2-5, view 0's frame).  Raises ValueError where the
+    surface around it is too sparse to fit."""
     tri = [g.p0 for g in hole_groups if g.triangulated]
     centre, _ = loc.robust_mean(np.array(tri if tri else [g.p0 for g in hole_groups]))
     cam_centres = np.array([T_0k[g.view][:3, 3] for g in hole_groups])
@@ -318,7 +321,7 @@ def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm, images=No
         if rim is not None:  # again on the surface fitted about the rim's centre
             surf0 = fit_surface(xyz0, rim.centre, sec, hint)
             rim = rim_fit(hole_groups, images, T_0k, rig, surf0, rim.centre, sec, log) or rim
-            # step 3c: the two independent estimates fused (`LocalizeConfig.rim_weight`), kept
+            # step 5: the two independent estimates fused (`LocalizeConfig.rim_weight`), kept
             # on the fitted surface, unless they disagree beyond `rim_fusion_gate_m`
             centre, gap = fuse_centres(rim.centre, p_rays, surf0, sec.rim_weight,
                                        sec.rim_fusion_gate_m)
@@ -338,7 +341,7 @@ def localize_hole(hole_groups, clouds, T_0k, xyz0, rig, sec, merge_mm, images=No
 
 def fuse_centres(p_rim: np.ndarray, p_rays: np.ndarray, surf, weight: float, gate_m: float
                  ) -> tuple[np.ndarray, float]:
-    """Step 3c: ``surf.project(w p_rim + (1 - w) p_rays)``, or ``p_rim`` alone where the two are
+    """Step 5: ``surf.project(w p_rim + (1 - w) p_rays)``, or ``p_rim`` alone where the two are
     more than ``gate_m`` apart.  Returns (centre, their distance)."""
     gap = float(np.linalg.norm(p_rim - p_rays))
     if gap > gate_m:
@@ -354,7 +357,7 @@ def duplicate_distance_m(sec: LocalizeConfig) -> float:
 
 def merge_duplicates(holes: list[Hole], distance_m: float, locate, log=print
                      ) -> tuple[list[Hole], int]:
-    """Step 1b: one view's first estimate can fall outside the clustering radius of the others (a
+    """Step 1: one view's first estimate can fall outside the clustering radius of the others (a
     stereo pair matched to the wrong partner, triangulated centimetres off) and start a cluster
     of its own, which the surface and rim fits then pull onto the same hole.  Holes whose
     refined centres are within ``distance_m`` are localized again from their joined views
