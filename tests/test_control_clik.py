@@ -184,3 +184,30 @@ def test_finger_task_turns_the_long_way_when_the_short_one_leaves_joint_7_range(
     assert abs(s3[-1]) < 1e-3
     assert abs(Tp[:3, 1] @ near) < 1e-3
     assert np.linalg.norm(Tp[:3, 3] - p_d) < 1e-5
+
+
+def test_compiled_approach_reaches_P1_aligned_on_a_kinematic_plant(model):
+    """The whole compiled approach period (`approach_params` from the config, eqs. 6-8, the
+    finger task, the rate limiter) on the model plant: it converges at P1 within the config's
+    tolerances, aligned with -a_h, fingers perpendicular to x_h, and ends at rest."""
+    from peghole_cli.control.approach import ApproachController, approach_params
+    from tests.model_robot import ModelRobot
+
+    a_h = unit([np.sin(np.deg2rad(15)), 0.1, np.cos(np.deg2rad(15))])
+    T_h = np.eye(4)
+    x_h = unit(np.cross([0.0, 1.0, 0.0], a_h))
+    T_h[:3, 0], T_h[:3, 1], T_h[:3, 2] = x_h, np.cross(a_h, x_h), a_h
+    T_h[:3, 3] = [0.55, 0.05, 0.05]
+    cfg = CFG.approach
+    ctl = ApproachController(approach_params(cfg, model, T_FP, T_h))
+    final = ModelRobot(model, Q_HOME).control_joint_velocities(ctl)
+    res = ctl.result()
+    T = model.fk(final.q, T_FP)
+    P1 = T_h[:3, 3] + cfg.delta1_m * a_h
+    assert res.converged
+    assert alignment_error(-a_h, T[:3, 2]) < cfg.alignment_tolerance
+    assert np.linalg.norm(T[:3, 3] - P1) < cfg.position_tolerance_m
+    assert abs(T[:3, 1] @ x_h) < 1e-2
+    np.testing.assert_array_equal(final.dq_d, 0.0)
+    # the logged sigma1 is eq. (6) of the logged tip (p_tip from the same kinematics)
+    assert res.log["sigma1"][0] > 1e-3 and res.log["sigma1"][-1] < cfg.alignment_tolerance

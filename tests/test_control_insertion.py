@@ -147,3 +147,27 @@ def test_reflex_and_timeout_stop_the_motion_with_a_message(model, case):
     lg = ctl.log()
     if case == "force":
         assert np.linalg.norm(lg["h_hat"][-1, :3]) > 20.0  # it was the estimate that tripped it
+
+
+def test_insertion_params_carry_the_config(model):
+    """The constants the compiled period runs with are the config's, in the units it expects."""
+    cfg = CFG.insert
+    q0 = np.array(CFG.robot.q_home_rad)
+    T_h = _hole_below_tip(model, q0)
+    p = insertion_params(cfg, model, T_FP, T_h, CFG.scene.peg.length_m)[0]
+    np.testing.assert_array_equal(p["K_o"], cfg.K_o)
+    np.testing.assert_array_equal(p["Lambda"], cfg.Lambda)
+    np.testing.assert_array_equal(p["R_h"], T_h[:3, :3])
+    alpha = 1 - np.exp(-2 * np.pi * cfg.lowpass_cutoff_Hz * 1e-3)
+    assert p["lowpass_alpha"] == pytest.approx(alpha)
+    assert p["tilt_max"] == pytest.approx(np.radians(cfg.max_tilt_deg))
+    assert p["seat_z"] == pytest.approx(-(CFG.scene.peg.length_m - cfg.seat_zone_m))
+    assert (p["pause_lo"], p["pause_hi"]) == tuple(cfg.pause_force_N)
+    above, below = cfg.rim_zone_m
+    assert int(p["n_zones"]) == 2
+    np.testing.assert_allclose(p["zones"][0], [-below, above, cfg.contact_speed_m_s])
+    # a zone without a cap is left out
+    off = cfg.model_copy(update={"seat_speed_m_s": 0.0})
+    assert int(insertion_params(off, model, T_FP, T_h, 0.03)[0]["n_zones"]) == 1
+    with pytest.raises(ValueError, match="K_o"):
+        insertion_params(cfg.model_copy(update={"K_o": (1.0,) * 6}), model, T_FP, T_h, 0.03)
