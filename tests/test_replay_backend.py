@@ -283,4 +283,4 @@ def test_the_recorder_passes_only_the_contracts_through(tmp_path):
                                (rb.camera, "robot")):
             with pytest.raises(AttributeError):
                 getattr(wrapper, extra)
-        assert rb.sim_truth() is rb.sim_truth() and rb.sim_truth() is not rb.inner
+        assert rb.sim_truth() is rb.sim_truth() and rb.sim_truth() is not rb._inner

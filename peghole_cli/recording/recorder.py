@@ -201,10 +201,14 @@ class RecordingCamera:
 
 
 class RecordingBackend(BackendBase):
-    """Wraps ``inner`` so that its traffic is written to ``writer``."""
+    """Wraps ``inner`` so that its traffic is written to ``writer``.
+
+    The inner backend stays private: what a stage reads must cross a contract, so that it is
+    recorded (and a replay can serve it).
+    """
 
     def __init__(self, inner: Backend, writer: RecordingWriter):
-        self.inner = inner
+        self._inner = inner
         self.name = inner.name
         self.writer = writer
         self.clock = _Clock()
@@ -230,16 +234,16 @@ class RecordingBackend(BackendBase):
         return self._truth
 
     def _write_ground_truth(self) -> None:
-        gt = self.inner.ground_truth()
+        gt = self._inner.ground_truth()
         if gt is not None:
             t = self.clock.time_ns
             self.writer.write("/ground_truth", codec.encode_ground_truth(gt), t)
 
     def ground_truth(self) -> GroundTruth | None:
-        return self.inner.ground_truth()
+        return self._inner.ground_truth()
 
     def place_calibration_target(self, present: bool) -> None:
-        self.inner.place_calibration_target(present)
+        self._inner.place_calibration_target(present)
         t = self.clock.time_ns
         self.writer.write("/robot/event", {"time_ns": t, "event": "calibration_target",
                                            "reason": "present" if present else "absent",
@@ -251,4 +255,4 @@ class RecordingBackend(BackendBase):
             if self._truth is not None:
                 self._truth.flush()
         finally:
-            self.inner.close()
+            self._inner.close()
