@@ -14,7 +14,7 @@ import pytest
 from peghole_cli.control.target import parse_holes
 from peghole_cli.errors import InputError
 from peghole_cli.geometry import frame_from_axis
-from peghole_cli.pipeline.context import Progress, StageContext
+from peghole_cli.stages.context import Progress, StageContext
 
 pytest.importorskip("mujoco")
 

@@ -18,12 +18,13 @@ import numpy as np
 from peghole_cli.control import tasks
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.target import load_target
+from peghole_cli.stages.context import StageContext
 from peghole_cli.viz.insert_plots import plot_alignment
 
 VERSION = "3"
 
 
-def run(ctx) -> dict:
+def run(ctx: StageContext) -> dict:
     cfg = ctx.config.approach
     target = load_target(ctx.input_dir("localize"), ctx.config.scene.peg)
     T_h, T_fp = target.T_base_hole, target.T_flange_pegtip

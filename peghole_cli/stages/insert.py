@@ -35,12 +35,13 @@ from peghole_cli.control import tasks
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.target import load_target
 from peghole_cli.errors import InputError
+from peghole_cli.stages.context import StageContext
 from peghole_cli.viz.insert_plots import plot_admittance_error, plot_alignment, plot_wrench
 
 VERSION = "3"
 
 
-def run(ctx) -> dict:
+def run(ctx: StageContext) -> dict:
     cfg = ctx.config.insert
     target = load_target(ctx.input_dir("localize"), ctx.config.scene.peg)
     approach_dir = Path(ctx.input_dir("approach"))
