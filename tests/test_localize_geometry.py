@@ -7,7 +7,7 @@ import pytest
 
 from peghole_cli.camera import Camera
 from peghole_cli.dic import StereoRig, synth
-from peghole_cli.dic.stereo import project
+from peghole_cli.dic.stereo import epipolar_distance_px, project
 from peghole_cli.vision import localize as loc
 
 
@@ -19,9 +19,9 @@ def test_epipolar_distance_is_zero_for_true_pairs_and_pixels_off_the_line():
     r = rig()
     X = np.array([[0.01, -0.02, 0.3], [-0.04, 0.03, 0.35]])
     uv_l, uv_r = project(X, r, "left"), project(X, r, "right")
-    d = loc.epipolar_distance_px(uv_l, uv_r + [[0.0, 0.0], [0.0, 1.5]], r)
-    assert d[0, 0] < 1e-6
-    assert d[1, 1] == pytest.approx(1.5, abs=1e-3)  # a horizontal baseline: rows are lines
+    d = epipolar_distance_px(uv_l, uv_r + [[0.0, 0.0], [0.0, 1.5]], r)
+    assert d[0] < 1e-6
+    assert d[1] == pytest.approx(1.5, abs=1e-3)  # a horizontal baseline: rows are lines
 
 
 def test_match_stereo_uses_the_surface_depth_to_reject_a_hole_on_the_same_row():

@@ -19,24 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from peghole_cli.camera import Camera, StereoRig
-from peghole_cli.dic.stereo import triangulate
+from peghole_cli.dic.stereo import epipolar_distance_px, triangulate
 from peghole_cli.geometry import perpendicular
 from peghole_cli.vision.rim_edges import first_rise
-
-
-def epipolar_distance_px(uv_left: np.ndarray, uv_right: np.ndarray, rig: StereoRig) -> np.ndarray:
-    """(Nl, Nr) distance [right px] of each right point from each left point's epipolar line
-    (undistorted; ``x_r^T E x_l = 0`` with ``E = [t]x R``)."""
-    xl = rig.left.rays(uv_left)
-    xr = rig.right.rays(uv_right)
-    xl = xl / xl[:, 2:3]
-    xr = xr / xr[:, 2:3]
-    t = rig.t
-    E = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]]) @ rig.R
-    lines = xl @ E.T  # (Nl, 3) lines in the right normalised image
-    num = np.abs(lines @ xr.T)
-    den = np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
-    return num / den * rig.K_right[0, 0]
 
 
 def match_stereo(uv_left: np.ndarray, uv_right: np.ndarray, rig: StereoRig, *,
@@ -49,7 +34,9 @@ def match_stereo(uv_left: np.ndarray, uv_right: np.ndarray, rig: StereoRig, *,
     nl, nr = len(uv_left), len(uv_right)
     if nl == 0 or nr == 0:
         return []
-    epi = epipolar_distance_px(uv_left, uv_right, rig)
+    # every left/right combination: (Nl, Nr)
+    epi = epipolar_distance_px(np.repeat(uv_left, nr, axis=0), np.tile(uv_right, (nl, 1)),
+                               rig).reshape(nl, nr)
     cand = []
     for i in range(nl):
         for j in range(nr):
