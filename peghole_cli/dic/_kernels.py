@@ -40,10 +40,10 @@ MAX_DRIFT_PX = 3.0
 # which inlines its callees, and a load from numba's cache gave different last bits -- so the
 # same images reconstructed differently in a fresh checkout and replay could not be bit-exact.
 FAST = False
-_JIT = dict(cache=True, fastmath=FAST, nogil=True)
+_jit = nb.njit(cache=True, fastmath=FAST, nogil=True)
 
 
-@nb.njit(**_JIT)
+@_jit
 def _cholesky(H, L, n):
     """Cholesky factor of the n x n leading block of H into L; False if not positive."""
     for j in range(n):
@@ -61,7 +61,7 @@ def _cholesky(H, L, n):
     return True
 
 
-@nb.njit(**_JIT)
+@_jit
 def _chol_solve(L, b, x, n):
     for i in range(n):
         s = b[i]
@@ -75,7 +75,7 @@ def _chol_solve(L, b, x, n):
         x[i] = s / L[i, i]
 
 
-@nb.njit(**_JIT)
+@_jit
 def _expand(q, p, quad):
     """Compact solver vector q (6 or 12) -> full parameter vector p (12)."""
     if quad:
@@ -96,41 +96,13 @@ def _expand(q, p, quad):
         p[11] = 0.0
 
 
-@nb.njit(**_JIT)
-def _jac_row(gx, gy, xi, eta, quad, J):
-    """Steepest-descent row  grad f . dW/dp  of one subset pixel (compact order)."""
-    if quad:
-        a = 0.5 * xi * xi
-        b = xi * eta
-        c = 0.5 * eta * eta
-        J[0] = gx
-        J[1] = gx * xi
-        J[2] = gx * eta
-        J[3] = gx * a
-        J[4] = gx * b
-        J[5] = gx * c
-        J[6] = gy
-        J[7] = gy * xi
-        J[8] = gy * eta
-        J[9] = gy * a
-        J[10] = gy * b
-        J[11] = gy * c
-    else:
-        J[0] = gx
-        J[1] = gx * xi
-        J[2] = gx * eta
-        J[3] = gy
-        J[4] = gy * xi
-        J[5] = gy * eta
-
-
 # monomials of the shape-function Jacobian: (power of xi, power of eta, coefficient)
 _MONO_P = np.array([0, 1, 0, 2, 1, 0], np.int64)
 _MONO_Q = np.array([0, 0, 1, 0, 1, 2], np.int64)
 _MONO_C = np.array([1.0, 1.0, 1.0, 0.5, 1.0, 0.5])
 
 
-@nb.njit(**_JIT)
+@_jit
 def _moments(fh, fxb, fyb, M, quad, Jsum, Jf, H):
     """Hessian, sum J and sum J f^ from image moments.  Every Hessian entry is a gradient
     product (gx gx, gx gy, gy gy) summed with a monomial xi^p eta^q (p + q <= 4), so one
@@ -194,7 +166,7 @@ def _moments(fh, fxb, fyb, M, quad, Jsum, Jf, H):
                     )  # fmt: skip
 
 
-@nb.njit(**_JIT)
+@_jit
 def _affine_moments(fh, fxb, fyb, M, Jsum, Jf, H):
     """Affine Hessian, sum J and sum J f^ from moments: every entry is a gradient product
     (gx gx, gx gy, gy gy) summed with a weight in {1, xi, eta, xi^2, xi eta, eta^2}."""
@@ -266,7 +238,7 @@ def _affine_moments(fh, fxb, fyb, M, Jsum, Jf, H):
                     H[3 * ga + wa, 3 * gb + wb] = m[cc, widx[wa][wb]]
 
 
-@nb.njit(**_JIT)
+@_jit
 def prepare_reference(
     fimg, fgx, fgy, fcoef, x0, y0, M, quad, min_std, fh, fxb, fyb, Jsum, Jf, H, L, J
 ):
@@ -312,34 +284,9 @@ def prepare_reference(
     if not _cholesky(H, L, n_par):
         return False, 0.0
     return True, math.sqrt(ss)
-    for a in range(n_par):
-        Jsum[a] = 0.0
-        Jf[a] = 0.0
-        for b in range(n_par):
-            H[a, b] = 0.0
-    k = 0
-    for j in range(side):
-        eta = float(j - M)
-        for i in range(side):
-            xi = float(i - M)
-            _jac_row(fxb[k], fyb[k], xi, eta, quad, J)
-            fk = fh[k]
-            for a in range(n_par):
-                ja = J[a]
-                Jsum[a] += ja
-                Jf[a] += ja * fk
-                for b in range(a + 1):
-                    H[a, b] += ja * J[b]
-            k += 1
-    for a in range(n_par):
-        for b in range(a):
-            H[b, a] = H[a, b]
-    if not _cholesky(H, L, n_par):
-        return False, 0.0
-    return True, math.sqrt(ss)
 
 
-@nb.njit(**_JIT)
+@_jit
 def _warp_point(p, x0, y0, xi, eta):
     x = x0 + xi + p[0] + p[1] * xi + p[2] * eta
     y = y0 + eta + p[6] + p[7] * xi + p[8] * eta
@@ -349,7 +296,7 @@ def _warp_point(p, x0, y0, xi, eta):
     return x, y
 
 
-@nb.njit(**_JIT)
+@_jit
 def _inside(p, x0, y0, M, quad, W, H):
     """Whether the warped subset stays where the interpolant is defined (corners, and for
     the quadratic warp also the edge midpoints)."""
@@ -369,7 +316,7 @@ def _inside(p, x0, y0, M, quad, W, H):
     return True
 
 
-@nb.njit(**_JIT)
+@_jit
 def _lift(p, A):
     """6x6 matrix of the quadratic warp acting on (xi^2, xi eta, eta^2, xi, eta, 1)."""
     a1 = 0.5 * p[3]
@@ -420,7 +367,7 @@ def _lift(p, A):
     A[5, 5] = 1.0
 
 
-@nb.njit(**_JIT)
+@_jit
 def _inv6(A, Ainv):
     """Gauss-Jordan inverse of a 6x6 matrix with partial pivoting; False if singular."""
     n = 6
@@ -458,7 +405,7 @@ def _inv6(A, Ainv):
     return True
 
 
-@nb.njit(**_JIT)
+@_jit
 def _compose_inverse(p, dp, quad):
     """p <- p o dp^-1 (in place).  Returns False if the increment warp is singular."""
     if not quad:
@@ -520,7 +467,7 @@ def _compose_inverse(p, dp, quad):
     return True
 
 
-@nb.njit(**_JIT)
+@_jit
 def icgn(
     gcoef, Wt, Ht, x0, y0, M, quad, fh, fxb, fyb, fnorm, Jsum, Jf, L, J, p, max_iter, tol,
     tol_first,
@@ -642,7 +589,7 @@ def icgn(
     return NOT_CONVERGED, zncc, max_iter
 
 
-@nb.njit(**_JIT)
+@_jit
 def _zncc_at(fr, fn, ns, M, gimg, tx, ty):
     side = 2 * M + 1
     sg = 0.0
@@ -662,7 +609,7 @@ def _zncc_at(fr, fn, ns, M, gimg, tx, ty):
     return sfg / (fn * math.sqrt(var))
 
 
-@nb.njit(**_JIT)
+@_jit
 def integer_search(fh, M, gimg, x0, y0, cu, cv, S):
     """Best integer displacement of the subset at integer (x0, y0) by ZNCC over the window
     (cu +- S, cv +- S): the subset subsampled by 2, offsets first on a step-2 lattice (the
@@ -714,7 +661,7 @@ def integer_search(fh, M, gimg, x0, y0, cu, cv, S):
     return bu, bv, best
 
 
-@nb.njit(**_JIT)
+@_jit
 def _extrapolate(prev, dx, dy, p):
     """Neighbour's converged warp re-expanded about a point offset by (dx, dy)."""
     for k in range(12):
@@ -865,7 +812,7 @@ _DONE = 1
 _FINAL = 2  # rejected before correlating (pre-reason, no texture): never tried again
 
 
-@nb.njit(**_JIT)
+@_jit
 def _undistort(u, v, K, dist):
     """Undistorted normalised coordinates of pixel (u, v): OpenCV's iteration for the
     (k1, k2, p1, p2, k3, k4, k5, k6) model (``dist`` zero-padded to 8)."""
@@ -891,7 +838,7 @@ def _undistort(u, v, K, dist):
     return x, y
 
 
-@nb.njit(**_JIT)
+@_jit
 def _epipolar_px(line, K, dist, u, v):
     """Distance (pixels of the target camera) of target pixel (u, v) from the epipolar line
     ``line`` (a, b, c with a^2 + b^2 = 1, in the target's undistorted normalised plane)."""
@@ -899,7 +846,7 @@ def _epipolar_px(line, K, dist, u, v):
     return abs(line[0] * x + line[1] * y + line[2]) * 0.5 * (K[0, 0] + K[1, 1])
 
 
-@nb.njit(**_JIT)
+@_jit
 def _target_clean(tbad, p, x0, y0, M, quad):
     """Whether the warped subset's footprint (bounding box of its corners and edge midpoints,
     grown by the spline's support) holds no bad target pixel (``tbad``: integral image)."""
@@ -924,7 +871,7 @@ def _target_clean(tbad, p, x0, y0, M, quad):
     return tbad[r1, c1] - tbad[r0, c1] - tbad[r1, c0] + tbad[r0, c0] == 0
 
 
-@nb.njit(**_JIT)
+@_jit
 def _judge(reason, zncc, need_zncc, p, i, x0, y0, M, quad, epi_on, epi_lines, epi_K, epi_dist,
            epi_tol, tbad_on, tbad):  # fmt: skip
     """Final verdict on a converged IC-GN run: ZNCC, epipolar distance, bad target pixels."""
@@ -939,7 +886,7 @@ def _judge(reason, zncc, need_zncc, p, i, x0, y0, M, quad, epi_on, epi_lines, ep
     return OK
 
 
-@nb.njit(**_JIT)
+@_jit
 def _heap_push(hk, hi, n, key, idx):
     """Max-heap on (key, -idx) in arrays hk/hi holding n items; returns the new size."""
     k = n
@@ -959,7 +906,7 @@ def _heap_push(hk, hi, n, key, idx):
     return n + 1
 
 
-@nb.njit(**_JIT)
+@_jit
 def _heap_pop(hk, hi, n):
     """Remove the top of the heap; returns (idx, new size)."""
     top = hi[0]
@@ -987,7 +934,7 @@ def _heap_pop(hk, hi, n):
     return top, n
 
 
-@nb.njit(**_JIT)
+@_jit
 def _key(zncc):
     """Heap key: the ZNCC to 1e-3 (finer differences are noise), so that among equally
     reliable points the lower index -- row-major order -- goes first: the growth then sweeps
@@ -995,7 +942,7 @@ def _key(zncc):
     return math.floor(zncc * 1000.0)
 
 
-@nb.njit(**_JIT)
+@_jit
 def _store(i, p, zncc, reason, iters, out_p, out_zncc, out_reason, out_iter):
     for a in range(12):
         out_p[i, a] = p[a]
@@ -1004,7 +951,7 @@ def _store(i, p, zncc, reason, iters, out_p, out_zncc, out_reason, out_iter):
     out_iter[i] += iters
 
 
-@nb.njit(**_JIT)
+@_jit
 def _grow(band, heap_k, heap_i, n_heap, state, attempts, tried_own, band_of, nbr_start, nbr_idx,
           fimg, fgx, fgy, fcoef, gcoef, Wt, Ht, pts, init, M, quad, max_iter, tol, warm_tol,
           zncc_min, min_std, init_tol, max_attempts, epi_on, epi_lines, epi_K, epi_dist,
@@ -1063,7 +1010,7 @@ def _grow(band, heap_k, heap_i, n_heap, state, attempts, tried_own, band_of, nbr
     return n_heap
 
 
-@nb.njit(**_JIT)
+@_jit
 def _seed(i, gimg, gcoef, Wt, Ht, pts, init, M, quad, max_iter, tol, seed_zncc, search_px,
           init_search_px, epi_on, epi_lines, epi_K, epi_dist, epi_tol, tbad_on, tbad,
           fh, fxb, fyb, fnorm, Jsum, Jf, L, J, p):  # fmt: skip
