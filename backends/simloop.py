@@ -14,6 +14,7 @@ states, and reflex mode refuses motions until ``automatic_error_recovery()``.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 
@@ -25,6 +26,7 @@ from peghole_cli.interfaces import (
     RobotMode,
     RobotState,
 )
+from peghole_cli.limits import JointLimitChecker
 
 
 class SimulatedPandaLoop:
@@ -32,6 +34,10 @@ class SimulatedPandaLoop:
     dq_d: np.ndarray
     q_d: np.ndarray
     _log: deque
+    # set by the subclass
+    checker: JointLimitChecker
+    reflex_force_N: float
+    _contact_force_N: Callable[[], float] | None
 
     def _init_loop(self, log_size: int = 50) -> None:
         self.mode = RobotMode.IDLE

@@ -108,6 +108,7 @@ def read_all(path: Path):
         by_topic = defaultdict(list)
         info = {}
         for schema, channel, msg in r.iter_messages(log_time_order=True):
+            assert schema is not None, channel.topic
             info[channel.topic] = (channel.message_encoding, schema.name, schema.encoding)
             by_topic[channel.topic].append((msg.log_time, msg.data))
     return info, by_topic

@@ -92,6 +92,12 @@ def _forge_complete_run(run_dir: Path, config, insert_metrics: dict) -> None:
     """A run folder whose every stage is current for ``config`` (real stage keys), with one
     small output file each, as a finished run leaves it."""
     runner = Runner(config, run_dir)
+
+    def outputs_of(stage: str) -> dict:
+        manifest = read_manifest(run_dir / stage)
+        assert manifest is not None, stage
+        return manifest["outputs"]
+
     (run_dir / preflight.MARKER).parent.mkdir(parents=True, exist_ok=True)
     (run_dir / preflight.MARKER).write_text("")
     for s in STAGES:
@@ -101,7 +107,7 @@ def _forge_complete_run(run_dir: Path, config, insert_metrics: dict) -> None:
         metrics = insert_metrics if s.name == "insert" else {"n": 1}
         m = {"stage": s.name, "key": runner.key(s.name),
              "inputs": {i: runner.key(i) for i in s.inputs},
-             "input_outputs": {i: digest(read_manifest(run_dir / i)["outputs"]) for i in s.inputs},
+             "input_outputs": {i: digest(outputs_of(i)) for i in s.inputs},
              "outputs": hash_outputs(d), "duration_s": 0.1, "metrics": metrics}
         m["digest"] = manifest_digest(m)
         (d / MANIFEST).write_text(json.dumps(m))

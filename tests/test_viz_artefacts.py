@@ -54,10 +54,12 @@ def _state(t_ns: int, q: np.ndarray, T: np.ndarray) -> RobotState:
     return RobotState(time_ns=t_ns, q=q, dq=z, tau_J=z, dq_d=z, O_T_EE=T)
 
 
-def sheet_points(cfg: Config, T_bw: np.ndarray, n_s: int, n_y: int, y_range) -> np.ndarray:
+def sheet_points(cfg: Config, T_bw: np.ndarray, n_s: int, n_y: int,
+                 y_range: tuple[float, float]) -> np.ndarray:
     wc = cfg.scene.workpiece
     prof = make_profile(wc)
-    s, y = np.meshgrid(np.linspace(0.005, prof.total_m - 0.005, n_s), np.linspace(*y_range, n_y))
+    s, y = np.meshgrid(np.linspace(0.005, prof.total_m - 0.005, n_s),
+                       np.linspace(y_range[0], y_range[1], n_y))
     xz = prof.point(s.ravel())
     p_w = np.column_stack([xz[:, 0], y.ravel(), xz[:, 1]])
     return p_w @ T_bw[:3, :3].T + T_bw[:3, 3]

@@ -84,10 +84,10 @@ def wait_gone(pid: int, timeout_s: float = 10.0) -> bool:
 
 def other_addresses() -> list[str]:
     """This machine's non-loopback IPv4 addresses (where an all-interfaces bind would answer)."""
-    addrs = set()
+    addrs: set[str] = set()
     try:
         for info in socket.getaddrinfo(socket.gethostname(), None, socket.AF_INET):
-            addrs.add(info[4][0])
+            addrs.add(str(info[4][0]))
     except OSError:
         pass
     try:
@@ -120,6 +120,7 @@ def start_viz(run_dir: Path, *extra: str) -> tuple[subprocess.Popen, int, str]:
            "viz", str(run_dir), *extra]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             cwd=Path(__file__).resolve().parents[1])
+    assert proc.stdout is not None
     lines = []
     deadline = time.monotonic() + 120
     url = None
@@ -176,7 +177,7 @@ def _server_scene(zmq_url: str) -> tuple[dict[str, list[float]], set[str]]:
     import umsgpack
     import zmq
 
-    sock = zmq.Context.instance().socket(zmq.REQ)
+    sock: zmq.Socket[bytes] = zmq.Context.instance().socket(zmq.REQ)
     sock.setsockopt(zmq.RCVTIMEO, 10_000)
     sock.connect(zmq_url)
     sock.send(b"get_scene")
@@ -189,7 +190,9 @@ def _server_scene(zmq_url: str) -> tuple[dict[str, list[float]], set[str]]:
             cmd = umsgpack.unpackb(raw)
             transforms[cmd["path"]] = cmd["matrix"]
         elif b"set_object" in raw[:24]:
-            objects.add(re.search(rb"/meshcat/[\w/<>]+", raw).group().decode())
+            found = re.search(rb"/meshcat/[\w/<>]+", raw)
+            assert found is not None, raw[:64]
+            objects.add(found.group().decode())
     return transforms, objects
 
 

@@ -23,7 +23,7 @@ import numpy as np  # noqa: E402
 
 from backends.mujoco.backend import MujocoBackend  # noqa: E402
 from peghole_cli.config import Config  # noqa: E402
-from peghole_cli.interfaces import JointVelocities  # noqa: E402
+from peghole_cli.interfaces import Backend, JointVelocities  # noqa: E402
 
 REPEATS = 5
 """Each figure is the best of REPEATS runs: the machine is shared, the minimum is the cost."""
@@ -43,7 +43,7 @@ def bench_physics(b: MujocoBackend, n: int) -> float:
     return best
 
 
-def _loop_once(b: MujocoBackend, n: int) -> float:
+def _loop_once(b: Backend, n: int) -> float:
     cmd = JointVelocities(np.zeros(7))
     last = JointVelocities.finished(np.zeros(7))
     count = [0]
@@ -57,7 +57,7 @@ def _loop_once(b: MujocoBackend, n: int) -> float:
     return (time.perf_counter() - t) / n * 1e6
 
 
-def bench_control_loop(b: MujocoBackend, n: int) -> dict:
+def bench_control_loop(b: Backend, n: int) -> dict:
     """Per-period time of control_joint_velocities with a trivial callback, minus the callback."""
     total = min(_loop_once(b, n) for _ in range(REPEATS))
     count = [0]
@@ -73,7 +73,7 @@ def bench_control_loop(b: MujocoBackend, n: int) -> dict:
     return {"period_total_us": total, "callback_us": cb_us, "backend_us": total - cb_us}
 
 
-def bench_capture(b: MujocoBackend, n: int) -> dict:
+def bench_capture(b: Backend, n: int) -> dict:
     t = time.perf_counter()
     b.camera.capture()
     first = time.perf_counter() - t

@@ -8,12 +8,8 @@ holes partly out of view or occluded count neither way, as VOC's "difficult"):
   - recall and precision at the operating score threshold;
   - centre error [px] of the matched detections at the operating threshold: against the
     projected true hole centre (the target) and against the centre of the projected rim ellipse
-    (perspective moves the two apart by up to a few tenths of a pixel at grazing views).  The
-    detector is given each image's intrinsics and table normal (base +z in the camera frame), so
-    its centres are perspective-corrected (`hole_centre.perspective_centre`), and the figure
-    against the rim ellipse grows by the correction (the fitted ellipse's own centre against it,
-    on the true boxes: ``rim_ellipse_centre_vs_ellipse_label_mean``); ``--no-perspective``
-    measures the rim-ellipse centres instead;
+    (perspective moves the two apart by up to a few tenths of a pixel at grazing views; the
+    detector measures the rim ellipse's centre, and localize corrects the perspective);
   - latency per frame (onnxruntime, ``--threads`` intra-op threads): network + decode + NMS, and
     with the centres; median and 95th percentile, per image size.
 """
@@ -102,17 +98,14 @@ def main(argv=None) -> int:
     ap.add_argument("--pick-recall", type=float, default=None, metavar="R",
                     help="Also report the highest score threshold whose recall on this split "
                          "is >= R (run on --split val, then set detect.score_threshold).")
-    ap.add_argument("--no-perspective", action="store_true",
-                    help="Centres of the rim ellipses, without the perspective correction (the "
-                         "images' intrinsics and table normal are otherwise given to the "
-                         "detector).")
     ap.add_argument("--out", type=Path, default=ROOT / ".bench" / "detector.json")
     a = ap.parse_args(argv)
     from peghole_cli.config import DetectConfig
 
     dc = DetectConfig()
     thr = dc.score_threshold if a.threshold is None else a.threshold
-    det = HoleDetector(a.model, score_threshold=thr, nms_iou=dc.nms_iou, threads=a.threads)
+    det = HoleDetector(a.model, score_threshold=thr, nms_iou=dc.nms_iou, threads=a.threads,
+                       centre=dc.centre)
     split_dir = a.data / a.split
     index = json.loads((split_dir / "index.json").read_text())
     recs = index["images"][: a.limit or None]
@@ -120,8 +113,11 @@ def main(argv=None) -> int:
     raw_scores, raw_flags = [], []
     n_pos_size: dict[str, int] = {}
     hits_size: dict[str, int] = {}
-    err_c, err_e, n_cen_fail, sig, err_o = [], [], 0, [], []
-    err_oe, n_resolved = [], 0
+    err_c: list[float] = []
+    err_e: list[float] = []
+    sig: list[float] = []
+    err_o: list[float] = []
+    n_cen_fail = 0
     lat: dict[str, list[float]] = {}
     lat_full: dict[str, list[float]] = {}
     n_fp_op = 0
@@ -131,17 +127,14 @@ def main(argv=None) -> int:
     err_by_tilt: dict[str, list[float]] = {}
     for rec in recs:
         img = cv2.imread(str(split_dir / rec["file"]), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            raise SystemExit(f"{split_dir / rec['file']}: cannot read the image")
         size = f"{rec['width']}x{rec['height']}"
         t0 = time.perf_counter()
         boxes_raw, scores_raw, _ = det.raw_detect(img, min_score=0.01)
         t1 = time.perf_counter()
         # The detector's output: boxes refined by the measured rims, with the hole centres.
-        # The renders are undistorted pinhole images, principal point at the image centre; the
-        # table normal (base +z) in the camera frame is the third row of R_base_cam.
-        intr = None if a.no_perspective else (
-            rec["fx_px"], rec["fy_px"], (rec["width"] - 1) / 2, (rec["height"] - 1) / 2)
-        up = None if a.no_perspective else np.asarray(rec["T_base_cam"])[2, :3]
-        dets = det.detect(img, min_score=0.01, intrinsics=intr, up_cam=up)
+        dets = det.detect(img, min_score=0.01)
         boxes = np.array([d.box_xyxy for d in dets]).reshape(-1, 4)
         scores = np.array([d.score for d in dets])
         flag, which, full = match(boxes, scores, rec["holes"])
@@ -165,7 +158,7 @@ def main(argv=None) -> int:
             else:
                 missed_tilts.append(float(h["tilt_deg"]))
         t2 = time.perf_counter()
-        det.detect(img, intrinsics=intr, up_cam=up)  # timing at the operating threshold
+        det.detect(img)  # timing at the operating threshold
         t2b = time.perf_counter()
         for d in np.nonzero(op)[0]:
             if flag[d] != 1:
@@ -177,21 +170,19 @@ def main(argv=None) -> int:
             err_c.append(float(np.hypot(*(dets[d].centroid_xy - h["centre_xy"]))))
             err_by_tilt.setdefault(tilt_bin(h["tilt_deg"]), []).append(err_c[-1])
             err_e.append(float(np.hypot(*(dets[d].centroid_xy - h["ellipse_centre_xy"]))))
-            sig.append(dets[d].centroid_sigma_px)
+            sigma = dets[d].centroid_sigma_px
+            if sigma is not None:
+                sig.append(sigma)
         for h in full:  # the centre method alone, on the true boxes
-            c = hole_centre(img, np.asarray(h["box_xyxy"]), intrinsics=intr, up_cam=up)
+            c = hole_centre(img, np.asarray(h["box_xyxy"]), dc.centre)
             if c is not None:
                 err_o.append(float(np.hypot(*(c.centre_xy - h["centre_xy"]))))
-                if c.ellipse_centre_xy is not None:
-                    err_oe.append(float(np.hypot(*(c.ellipse_centre_xy
-                                                    - h["ellipse_centre_xy"]))))
-                    n_resolved += c.normal_cam is not None
         lat.setdefault(size, []).append((t1 - t0) * 1e3)
         lat_full.setdefault(size, []).append((t2b - t2) * 1e3)
     scores = np.concatenate(all_scores)
     flags = np.concatenate(all_flags)
     n_tp_op = int(np.sum((scores >= thr) & (flags == 1)))
-    err_c, err_e = np.array(err_c), np.array(err_e)
+    err_c_px, err_e_px = np.array(err_c), np.array(err_e)
     out = {
         "model": str(det.model_path), "dataset_sha256": det.meta.dataset_sha256,
         "test_images": len(recs), "test_world_seeds": index["seeds"], "positives": n_pos,
@@ -208,10 +199,10 @@ def main(argv=None) -> int:
                                / max(int(np.sum((scores >= t) & (flags >= 0))), 1), 5)]
             for t in (0.1, 0.2, 0.3, 0.4, 0.5)},
         "recall_by_size": {k: round(hits_size[k] / max(v, 1), 5) for k, v in n_pos_size.items()},
-        "centre_error_px": {"mean": round(float(err_c.mean()), 4) if len(err_c) else None,
-                            "median": pct(err_c, 50), "p95": pct(err_c, 95),
-                            "max": round(float(err_c.max()), 4) if len(err_c) else None,
-                            "n": len(err_c), "failed": n_cen_fail},
+        "centre_error_px": {"mean": round(float(err_c_px.mean()), 4) if len(err_c_px) else None,
+                            "median": pct(err_c_px, 50), "p95": pct(err_c_px, 95),
+                            "max": round(float(err_c_px.max()), 4) if len(err_c_px) else None,
+                            "n": len(err_c_px), "failed": n_cen_fail},
         "recall_by_tilt_deg": {k: round(tilt_hit.get(k, 0) / max(v, 1), 5)
                                for k, v in sorted(tilt_pos.items())},
         "positives_by_tilt_deg": dict(sorted(tilt_pos.items())),
@@ -221,15 +212,11 @@ def main(argv=None) -> int:
                                          "p95": pct(v, 95), "n": len(v)}
                                      for k, v in sorted(err_by_tilt.items())},
         "centre_error_vs_rim_ellipse_px": {
-            "mean": round(float(err_e.mean()), 4) if len(err_e) else None,
-            "p95": pct(err_e, 95)},
+            "mean": round(float(err_e_px.mean()), 4) if len(err_e_px) else None,
+            "p95": pct(err_e_px, 95)},
         "centre_error_on_true_boxes_px": {
             "mean": round(float(np.mean(err_o)), 4) if err_o else None,
-            "p95": pct(err_o, 95), "n": len(err_o),
-            "rim_ellipse_centre_vs_ellipse_label_mean": round(
-                float(np.mean(err_oe)), 4) if err_oe else None,
-            "perspective_resolved": n_resolved},
-        "perspective_correction": not a.no_perspective,
+            "p95": pct(err_o, 95), "n": len(err_o)},
         "centre_sigma_px_median": pct(sig, 50),
         "latency_ms": {k: {"detect_median": pct(v, 50), "detect_p95": pct(v, 95),
                            "with_centres_median": pct(lat_full[k], 50),

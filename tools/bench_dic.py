@@ -49,6 +49,7 @@ from peghole_cli.dic import (  # noqa: E402
     reconstruct_pair,
     synth,  # noqa: E402
 )
+from peghole_cli.geometry import rot_y  # noqa: E402
 
 H, W = 720, 1280
 PYVALE_VENV = ROOT / ".bench" / "pyvale-venv"
@@ -289,8 +290,7 @@ def _rig_pose_right(rig, T_world_left):
 
 
 def _rot_y(deg):
-    a = np.radians(deg)
-    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    return rot_y(np.radians(deg))
 
 
 def _surface_pattern():

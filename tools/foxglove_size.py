@@ -32,11 +32,13 @@ def rewrite(path: Path, keep) -> int:
             if not keep(ch.topic):
                 continue
             if ch.id not in channels:
-                if schema.id not in schemas:
-                    schemas[schema.id] = w.register_schema(schema.name, schema.encoding,
-                                                           schema.data)
-                channels[ch.id] = w.register_channel(ch.topic, ch.message_encoding,
-                                                     schemas[schema.id])
+                schema_id = 0  # a schemaless channel
+                if schema is not None:
+                    if schema.id not in schemas:
+                        schemas[schema.id] = w.register_schema(schema.name, schema.encoding,
+                                                               schema.data)
+                    schema_id = schemas[schema.id]
+                channels[ch.id] = w.register_channel(ch.topic, ch.message_encoding, schema_id)
             w.add_message(channels[ch.id], msg.log_time, msg.data, msg.publish_time,
                           msg.sequence)
     w.finish()
@@ -48,7 +50,8 @@ def main(argv: list[str]) -> int:
         print(__doc__.strip().splitlines()[2].strip(), file=sys.stderr)
         return 2
     path = Path(argv[0])
-    n, raw = Counter(), Counter()
+    n: Counter[str] = Counter()
+    raw: Counter[str] = Counter()
     with open(path, "rb") as fh:
         for _, ch, msg in make_reader(fh).iter_messages(log_time_order=False):
             n[ch.topic] += 1

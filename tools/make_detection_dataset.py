@@ -27,6 +27,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -35,6 +36,8 @@ import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from peghole_cli.geometry import rot_z  # noqa: E402
 
 TRAIN_SEED0 = 10_000
 TEST_SEED0 = 900_000
@@ -148,8 +151,7 @@ def look_at(p_eye: np.ndarray, p_target: np.ndarray, roll_rad: float) -> np.ndar
     x /= np.linalg.norm(x)
     y = np.cross(z, x)
     R = np.column_stack([x, y, z])
-    c, s = np.cos(roll_rad), np.sin(roll_rad)
-    R = R @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    R = R @ rot_z(roll_rad)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, p_eye
     return T
@@ -263,7 +265,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     meta_path = a.out / "dataset.json"
-    meta = {"generator": "tools/make_detection_dataset.py", "splits": {}}
+    meta: dict[str, Any] = {"generator": "tools/make_detection_dataset.py", "splits": {}}
     if meta_path.exists():  # rendering one split (e.g. --train 0 --test 0) keeps the others
         meta["splits"] = json.loads(meta_path.read_text()).get("splits", {})
     for split, n, s0 in (("train", a.train, TRAIN_SEED0), ("test", a.test, TEST_SEED0),

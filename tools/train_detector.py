@@ -53,7 +53,8 @@ CROP = (256, 192)  # training crop in network px (w, h): fully convolutional, so
 def vga_input_size(image_scale: float) -> tuple[int, int]:
     """Network input (w, h) of a 640 x 480 frame at ``image_scale``, padded to a multiple of 32."""
     m = max(STRIDES)
-    return tuple(int(math.ceil(round(v * image_scale) / m) * m) for v in VGA)
+    w, h = (int(math.ceil(round(v * image_scale) / m) * m) for v in VGA)
+    return w, h
 
 
 def anchor_rescale(init_scale: float | None, new_scale: float) -> float:
@@ -93,9 +94,12 @@ def load_split(data: Path, split: str, meta: ModelMeta):
     imgs, pos, ign = [], [], []
     for rec in index["images"]:
         g = cv2.imread(str(data / split / rec["file"]), cv2.IMREAD_GRAYSCALE)
+        if g is None:
+            raise SystemExit(f"{data / split / rec['file']}: cannot read the image")
         lb = letterbox_geometry(g.shape, meta, dynamic=True)
         imgs.append(letterbox_image(g, lb, meta.pad_value))
-        p, q = [], []
+        p: list[np.ndarray] = []
+        q: list[np.ndarray] = []
         for h in rec["holes"]:
             b = np.asarray(h["box_xyxy"], dtype=np.float64) + 0.5
             b = b * lb.scale + [lb.pad_x, lb.pad_y, lb.pad_x, lb.pad_y]
@@ -230,7 +234,11 @@ def yolo_loss(outs, boxes, ignores, anchors: dict[int, np.ndarray], ignore_iou: 
             pred = torch.stack([pcx - pw / 2, pcy - ph / 2, pcx + pw / 2, pcy + ph / 2], -1)
         noobj = torch.ones(bsz, na, gh, gw, dtype=torch.bool, device=dev)
         obj_t = torch.zeros(bsz, na, gh, gw, device=dev)
-        sel_b, sel_a, sel_y, sel_x, t_xy, t_wh, w_box = [], [], [], [], [], [], []
+        sel_b: list[int] = []
+        sel_a: list[int] = []
+        sel_y: list[int] = []
+        sel_x: list[int] = []
+        t_xy, t_wh, w_box = [], [], []
         for b in range(bsz):
             gt = boxes[b]
             for region, thr in ((gt, ignore_iou), (ignores[b], 0.3)):

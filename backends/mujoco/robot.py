@@ -35,6 +35,7 @@ from peghole_cli.limits import JointLimitChecker
 from peghole_cli.scene.robot_description import FLANGE_LINK, PandaDynamics
 
 from . import kernels
+from .config import MujocoBackendConfig
 
 LOG_LENGTH = 50
 
@@ -45,7 +46,7 @@ class MujocoRobot(SimulatedPandaLoop):
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, config: Config,
                  dynamics: PandaDynamics, contact_force_N=None):
         self.m, self.d = model, data
-        bcfg = config.backend
+        bcfg = MujocoBackendConfig.of(config)
         self.n_sub = int(round(CONTROL_PERIOD_S / model.opt.timestep))
         if abs(self.n_sub * model.opt.timestep - CONTROL_PERIOD_S) > 1e-12:
             raise ValueError("backend.timestep_s must divide the 1 ms control period")
@@ -55,8 +56,9 @@ class MujocoRobot(SimulatedPandaLoop):
         self.friction_in_tau_J = bcfg.tau_J_includes_friction
         self.reflex_force_N = bcfg.reflex_contact_force_N
         self._contact_force_N = contact_force_N
-        self.phi = tuple(np.ascontiguousarray(p, dtype=float) for p in
-                         (dynamics.phi1_Nm, dynamics.phi2_s_per_rad, dynamics.phi3_rad_per_s))
+        phi1, phi2, phi3 = (np.ascontiguousarray(p, dtype=float) for p in
+                            (dynamics.phi1_Nm, dynamics.phi2_s_per_rad, dynamics.phi3_rad_per_s))
+        self.phi = (phi1, phi2, phi3)
         self.flange_id = model.body(FLANGE_LINK).id
         self.checker = JointLimitChecker()
         self.time_ns = 0

@@ -16,11 +16,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from peghole_cli.config import Config
+from peghole_cli.geometry import pose
 from peghole_cli.scene.peg import peg_vertices_pegtip
 from peghole_cli.scene.robot_description import ARM_JOINTS, FLANGE_LINK
 from peghole_cli.scene.target import PLATE_THICKNESS_M
-from peghole_cli.scene.tool import T_left_right, pose
+from peghole_cli.scene.tool import T_left_right
 from peghole_cli.scene.world import Scene
+
+from .config import MujocoBackendConfig
 
 ARM_TYPE, ARM_AFFINITY = 2, 1
 WORLD_TYPE, WORLD_AFFINITY = 1, 2
@@ -162,7 +165,7 @@ def add_camera(spec: mujoco.MjSpec, flange, scene: Scene, contact: ContactParams
 
 def configure_arm(spec: mujoco.MjSpec, config: Config, contact: ContactParams) -> None:
     """Joint armature, gravity compensation through the actuators, velocity-loop actuators."""
-    bcfg = config.backend
+    bcfg = MujocoBackendConfig.of(config)
     for body in spec.bodies:
         if body.name.startswith("panda_"):
             body.gravcomp = 1.0
@@ -188,7 +191,7 @@ def configure_arm(spec: mujoco.MjSpec, config: Config, contact: ContactParams) -
 
 def configure_options(spec: mujoco.MjSpec, config: Config) -> None:
     opt = spec.option
-    opt.timestep = config.backend.timestep_s
+    opt.timestep = MujocoBackendConfig.of(config).timestep_s
     opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     opt.impratio = 1.0
@@ -217,7 +220,7 @@ def add_lights(spec: mujoco.MjSpec) -> None:
 
 
 def contact_params(config: Config) -> ContactParams:
-    return ContactParams(solref=(max(2.0 * config.backend.timestep_s, 0.001), 1.0))
+    return ContactParams(solref=(max(2.0 * MujocoBackendConfig.of(config).timestep_s, 0.001), 1.0))
 
 
 def build_model(config: Config, scene: Scene, urdf: str) -> mujoco.MjModel:

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import importlib.util
 import os
-import pkgutil
 import sys
 
 import numpy as np
@@ -77,15 +77,14 @@ def load_renderer(client: int, choice: str) -> tuple[int, int | None]:
     """
     if choice == "tiny":
         return p.ER_TINY_RENDERER, None
-    loader = pkgutil.get_loader("eglRenderer")
+    spec = importlib.util.find_spec("eglRenderer")
     plugin = -1
-    if loader is not None:
+    if spec is not None and spec.origin:
         with quiet_plugin_output():
-            plugin = p.loadPlugin(loader.get_filename(), "_eglRendererPlugin",
-                                  physicsClientId=client)
+            plugin = p.loadPlugin(spec.origin, "_eglRendererPlugin", physicsClientId=client)
     if plugin >= 0:
         return p.ER_BULLET_HARDWARE_OPENGL, plugin
-    why = "pybullet has no eglRenderer module" if loader is None else "its EGL plugin did not load"
+    why = "pybullet has no eglRenderer module" if spec is None else "its EGL plugin did not load"
     if choice == "egl":
         raise RuntimeError(f"backend.renderer=egl: {why}")
     if not _NOTE_PRINTED[0]:

@@ -38,6 +38,7 @@ from peghole_cli.interfaces import (
 from peghole_cli.limits import JointLimitChecker
 from peghole_cli.scene.robot_description import PandaDynamics
 
+from .config import PybulletBackendConfig
 from .world import World
 
 LOG_LENGTH = 50
@@ -59,7 +60,7 @@ class PybulletRobot(SimulatedPandaLoop):
     def __init__(self, client: int, world: World, config: Config, dynamics: PandaDynamics,
                  contact_force_N=None):
         self.c, self.w = client, world
-        bcfg = config.backend
+        bcfg = PybulletBackendConfig.of(config)
         self.dt = bcfg.timestep_s
         self.n_sub = int(round(CONTROL_PERIOD_S / self.dt))
         if abs(self.n_sub * self.dt - CONTROL_PERIOD_S) > 1e-12:

@@ -33,11 +33,13 @@ import pybullet as p
 from scipy.spatial import ConvexHull, HalfspaceIntersection
 from scipy.spatial.transform import Rotation
 
+from peghole_cli.geometry import pose
 from peghole_cli.scene.peg import peg_vertices_pegtip
 from peghole_cli.scene.robot_description import ARM_JOINTS, FLANGE_LINK
 from peghole_cli.scene.target import PLATE_THICKNESS_M
-from peghole_cli.scene.tool import pose
 from peghole_cli.scene.world import Scene
+
+from .config import PybulletBackendConfig
 
 PEG_LINK = "peg"
 FINGER_LINKS = ("panda_leftfinger", "panda_rightfinger")
@@ -131,7 +133,7 @@ def _margin_compensated_meshes(root: ET.Element, tmp: Path) -> None:
     for link in root.findall("link"):
         for i, mesh in enumerate(link.iterfind("collision/geometry/mesh")):
             scale = np.array([float(a) for a in mesh.get("scale", "1 1 1").split()])
-            verts = obj_vertices(Path(mesh.get("filename"))) * scale
+            verts = obj_vertices(Path(mesh.attrib["filename"])) * scale
             path = tmp / f"collision_{link.get('name')}_{i}.obj"
             write_obj(path, *shrunk_hull(verts, MESH_MARGIN_M))
             mesh.set("filename", str(path))
@@ -371,7 +373,7 @@ def load_robot(c: int, urdf_path: Path) -> tuple[int, tuple[int, ...], int, int,
 def build_world(c: int, scene: Scene, urdf: str, tmp: Path) -> World:
     cfg = scene.config
     p.setGravity(0.0, 0.0, -9.81, physicsClientId=c)
-    p.setTimeStep(cfg.backend.timestep_s, physicsClientId=c)
+    p.setTimeStep(PybulletBackendConfig.of(cfg).timestep_s, physicsClientId=c)
     p.setPhysicsEngineParameter(numSubSteps=0, deterministicOverlappingPairs=1,
                                 contactBreakingThreshold=CONTACT_BREAKING_M, physicsClientId=c)
     robot, arm, flange, peg, fingers = load_robot(c, pybullet_urdf(urdf, scene, tmp))

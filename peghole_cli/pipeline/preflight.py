@@ -102,7 +102,7 @@ def check_backend(config) -> None:
     cls = backends.backend_class(bc.kind)  # unknown name, missing extra: BackendUnavailable
     for field in ("driver", "camera"):
         choice = getattr(bc, field, None)
-        if (bc.kind, field, choice) in _DRIVER_MODULES:
+        if isinstance(choice, str) and (bc.kind, field, choice) in _DRIVER_MODULES:
             module, extra = _DRIVER_MODULES[(bc.kind, field, choice)]
             if importlib.util.find_spec(module) is None:
                 raise BackendUnavailable(f"backend.{field} {choice!r} needs the {module} module, "

@@ -160,8 +160,10 @@ def _execute(inv: Invocation, backend_factory, on_event) -> RunResult:
     if writer is not None and inv.foxglove_live:
         from peghole_cli.viz.foxglove_server import LiveRecording
 
-        writer = LiveRecording(writer)
-        print(f"foxglove live: {writer.url} (127.0.0.1 only)", flush=True)
+        live = LiveRecording(writer)
+        print(f"foxglove live: {live.url} (127.0.0.1 only)", flush=True)
+        # LiveRecording wraps the writer with the same write/metadata/close (duck typing)
+        writer = live  # type: ignore[assignment]
     if writer is not None:
         from peghole_cli.viz.foxglove_scene import FoxgloveScene
 

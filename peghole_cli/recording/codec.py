@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import base64
 import json
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -20,6 +20,8 @@ from peghole_cli.interfaces import (
     StereoCalibration,
     StereoFrame,
 )
+
+Coeffs5 = tuple[float, float, float, float, float]  # CameraIntrinsics.coeffs (Brown-Conrady)
 
 
 def dumps(obj: dict) -> bytes:
@@ -121,7 +123,7 @@ def decode_stereo_calibration(m: dict) -> StereoCalibration:
     def intr(d: dict) -> CameraIntrinsics:
         return CameraIntrinsics(int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]),
                                 float(d["ppx"]), float(d["ppy"]),
-                                tuple(float(x) for x in d["coeffs"]))
+                                cast(Coeffs5, tuple(float(x) for x in d["coeffs"])))
 
     return StereoCalibration(
         intr(m["left"]), intr(m["right"]),
@@ -170,15 +172,18 @@ def encode_ground_truth(gt: GroundTruth) -> dict:
 
 
 def decode_ground_truth(m: dict) -> GroundTruth:
-    def mat(v: Any) -> np.ndarray | None:
-        return None if v is None else np.array(v, dtype=float).reshape(4, 4)
+    def mat(v: Any) -> np.ndarray:
+        return np.array(v, dtype=float).reshape(4, 4)
+
+    def optional_mat(v: Any) -> np.ndarray | None:
+        return None if v is None else mat(v)
 
     return GroundTruth(
         T_base_workpiece=mat(m["T_base_workpiece"]),
         holes=tuple(HoleTruth(mat(h["T_base_hole"]), float(h["diameter_m"])) for h in m["holes"]),
         T_flange_camera=mat(m["T_flange_camera"]),
         T_flange_pegtip=mat(m["T_flange_pegtip"]),
-        T_base_target=mat(m.get("T_base_target")),
+        T_base_target=optional_mat(m.get("T_base_target")),
         extras=m.get("extras", {}),
     )
 

@@ -32,7 +32,7 @@ def describe(path: str | Path) -> str:
     lines = [f"recording: {p}",
              f"state: {'complete' if complete else 'TRUNCATED or corrupt: readable prefix only'}",
              f"messages: {len(msgs)}"]
-    if t0 is not None:
+    if t0 is not None and t1 is not None:
         lines.append(f"robot time: {t0 / 1e9:.3f} s .. {t1 / 1e9:.3f} s")
     if complete:
         meta = read_metadata(p).get("peghole", {})

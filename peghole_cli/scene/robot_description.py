@@ -115,20 +115,27 @@ def _set_inertial(link: ET.Element, inertial: ET.Element | None) -> None:
         link.insert(0, inertial)
 
 
+def _find(parent: ET.Element, path: str) -> ET.Element:
+    el = parent.find(path)
+    if el is None:
+        raise ValueError(f"the robot description has no {path}")
+    return el
+
+
 def _close_fingers(root: ET.Element, half_opening_m: float) -> None:
     """Turn the finger slides into fixed joints, closed on the peg (inner faces at ±half)."""
     for name, sign in (("panda_finger_joint1", 1.0), ("panda_finger_joint2", -1.0)):
-        joint = root.find(f"joint[@name='{name}']")
+        joint = _find(root, f"joint[@name='{name}']")
         joint.set("type", "fixed")
         for tag in ("axis", "limit", "mimic"):
             for el in joint.findall(tag):
                 joint.remove(el)
-        joint.find("origin").set("xyz", f"0 {sign * half_opening_m:.9g} 0.0584")
+        _find(joint, "origin").set("xyz", f"0 {sign * half_opening_m:.9g} 0.0584")
 
 
 def _absolute_meshes(root: ET.Element, base: Path) -> None:
     for mesh in root.iter("mesh"):
-        fn = mesh.get("filename")
+        fn = mesh.get("filename", "")
         if fn.startswith("package://"):
             mesh.set("filename", str(base / fn[len("package://"):]))
 

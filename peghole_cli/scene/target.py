@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from peghole_cli.config import TargetConfig
+from peghole_cli.geometry import pose, rpy_matrix
 from peghole_cli.scene.speckle import BLACK_GL, WHITE_GL
-from peghole_cli.scene.tool import pose, rpy_matrix
 
 PX_PER_SQUARE = 32
 PLATE_THICKNESS_M = 0.003

@@ -8,9 +8,9 @@ them (`Perturbation`), and its ground truth reports the true ones.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from peghole_cli.config import CameraConfig, PegConfig
+from peghole_cli.geometry import pose, rpy_matrix
 from peghole_cli.interfaces import CameraIntrinsics, Extrinsics, StereoCalibration
 
 HAND_YAW_RAD = -np.pi / 4
@@ -19,19 +19,6 @@ FINGER_BASE_Z_M = 0.0584
 FINGER_LENGTH_M = 0.0538
 FINGER_END_Z_M = FINGER_BASE_Z_M + FINGER_LENGTH_M
 """Distance flange → finger ends along the flange z axis [m] (pybullet_data finger mesh)."""
-
-
-def pose(R: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """4x4 homogeneous transform from a rotation matrix and a translation."""
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = p
-    return T
-
-
-def rpy_matrix(rpy_rad) -> np.ndarray:
-    """URDF roll-pitch-yaw (fixed axes X, Y, Z): R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    return Rotation.from_euler("xyz", rpy_rad).as_matrix()
 
 
 def finger_half_opening_m(peg: PegConfig) -> float:

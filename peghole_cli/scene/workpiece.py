@@ -21,10 +21,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from peghole_cli.config import WorkpieceConfig
+from peghole_cli.geometry import pose
 from peghole_cli.scene.speckle import HOLE_GL, draw_discs, speckle_image
-from peghole_cli.scene.tool import pose
 
 N_RING = 24
 PATCH_HALF_M = 0.012
@@ -63,12 +64,12 @@ class SheetProfile:
     def region_length_m(self, region: str) -> float:
         return {"flat": self.flat_m, "arc": self.arc_m, "tilted": self.tilted_m}[region]
 
-    def alpha(self, s: np.ndarray) -> np.ndarray:
+    def alpha(self, s: ArrayLike) -> np.ndarray:
         """Slope angle of the profile at arc length s."""
         s = np.asarray(s, dtype=float)
         return np.clip((s - self.flat_m) / max(self.bend_radius_m, 1e-12), 0.0, self.bend_angle_rad)
 
-    def point(self, s: np.ndarray) -> np.ndarray:
+    def point(self, s: ArrayLike) -> np.ndarray:
         """(..., 2) array of (x, z) of the top surface in W."""
         s = np.asarray(s, dtype=float)
         a, rho, th = self.flat_m, self.bend_radius_m, self.bend_angle_rad

@@ -13,15 +13,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from peghole_cli.config import Config, Perturbation, PlacementConfig
+from peghole_cli.geometry import pose, rpy_matrix
 from peghole_cli.interfaces import GroundTruth, HoleTruth
 from peghole_cli.scene.robot_description import PandaDynamics, nominal_dynamics, perturbed_dynamics
 from peghole_cli.scene.target import CalibrationTarget, make_target, placed_T_base_target
-from peghole_cli.scene.tool import (
-    nominal_T_flange_camera,
-    nominal_T_flange_pegtip,
-    pose,
-    rpy_matrix,
-)
+from peghole_cli.scene.tool import nominal_T_flange_camera, nominal_T_flange_pegtip
 from peghole_cli.scene.workpiece import Workpiece, make_workpiece
 
 STREAMS = {"placement": 0, "speckle": 1, "perturbation": 2, "noise": 3}

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from peghole_cli.config import Config
+from peghole_cli.geometry import frame_from_axis
 from peghole_cli.interfaces import GroundTruth
 
 STATE_TOPIC = "/robot/state"
@@ -76,18 +77,6 @@ def as_T(value) -> np.ndarray | None:
     if a.size != 16 or not np.isfinite(a).all():
         return None
     return a.reshape(4, 4)
-
-
-def frame_from_axis(p: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """A frame at ``p`` with z along ``a`` (x chosen perpendicular, deterministic)."""
-    z = np.asarray(a, dtype=float) / np.linalg.norm(a)
-    ref = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = ref - z * (ref @ z)
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
-    T[:3, 3] = p
-    return T
 
 
 def _json(path: Path, art: RunArtefacts):
