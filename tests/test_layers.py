@@ -124,6 +124,8 @@ def test_the_bottom_layer_imports_only_the_bottom_layer():
     assert violations(bottom, ("peghole_cli", "backends"), low) == []
 
 
-def test_backends_import_no_pipeline_stage_or_command():
-    assert violations(("backends",), ("peghole_cli.pipeline", "peghole_cli.stages",
-                                      "peghole_cli.commands", "peghole_cli.cli")) == []
+def test_backends_import_only_lower_layers():
+    """Interfaces, limits, geometry, config, scene, control's model and kernels, and the
+    recording's data side (the replay backend, the emulator's ground-truth codec)."""
+    assert violations(("backends",), tuple(f"peghole_cli.{m}" for m in (
+        "pipeline", "stages", "commands", "cli", "sweep", "viz", "vision", "dic", "planning"))) == []
