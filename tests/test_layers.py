@@ -127,5 +127,5 @@ def test_the_bottom_layer_imports_only_the_bottom_layer():
 def test_backends_import_only_lower_layers():
     """Interfaces, limits, geometry, config, scene, control's model and kernels, and the
     recording's data side (the replay backend, the emulator's ground-truth codec)."""
-    assert violations(("backends",), tuple(f"peghole_cli.{m}" for m in (
-        "pipeline", "stages", "commands", "cli", "sweep", "viz", "vision", "dic", "planning"))) == []
+    higher = ("pipeline", "stages", "commands", "cli", "sweep", "viz", "vision", "dic", "planning")
+    assert violations(("backends",), tuple(f"peghole_cli.{m}" for m in higher)) == []
