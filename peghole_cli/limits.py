@@ -68,7 +68,9 @@ class JointLimitChecker:
     def check(self, dq_cmd: np.ndarray) -> None:
         dq = np.asarray(dq_cmd, dtype=float)
         if dq.shape != (7,) or not np.all(np.isfinite(dq)):
-            raise ControlException("invalid_command", f"joint velocity command must be 7 finite values, got {dq!r}")
+            raise ControlException(
+                "invalid_command", f"joint velocity command must be 7 finite values, got {dq!r}"
+            )
         lim = self.limits
         ddq = (dq - self._dq_last) / self.dt_s
         dddq = (ddq - self._ddq_last) / self.dt_s
