@@ -16,6 +16,7 @@ counter of ours.  An optional recorder (``record_to``) writes what a software de
 from __future__ import annotations
 
 import threading
+from typing import Any
 
 import numpy as np
 
@@ -144,7 +145,7 @@ class SoftwareSource:
         self.recorder = rs.recorder(record_to, self.dev) if record_to else None
         self.serial = serial
         self._cv = threading.Condition()
-        self._got: dict[int, object] = {}
+        self._got: dict[int, tuple[int, Any]] = {}  # stream index -> (frame number, frame)
         self._n = 0
         self._keep: list = []
         self.sensor.open(self.profiles)

@@ -128,7 +128,7 @@ def check_cmd(config_path, overrides):
         click.echo(f"backend {bc.kind}: a simulator, nothing to connect; `peghole backends` lists "
                    "what is installed")
         return 0
-    rows = driver_status()
+    rows: list[tuple[bool | None, str, str]] = list(driver_status())
     drivers_ok = all(ok for ok, _, _ in rows)
     if drivers_ok and bc.driver == "fci_emulator":
         from peghole_cli.errors import BackendUnavailable
@@ -145,8 +145,8 @@ def check_cmd(config_path, overrides):
         rows.append((ok, "camera", detail))
     else:
         rows.append((None, "robot", "not checked without the drivers"))
-    for ok, what, detail in rows:
-        click.echo(_line(ok, what, detail))
+    for status, what, detail in rows:
+        click.echo(_line(status, what, detail))
     missing = [what for ok, what, _ in rows if ok is False]
     if missing:
         click.echo(f"missing: {', '.join(missing)}", err=True)

@@ -188,6 +188,7 @@ def dic_cmd(left, right, cal_path, out_dir, roi_path, step, subset, shape, zncc_
     with click.progressbar(length=len(steps), label="dic", file=sys.stderr,
                            item_show_func=lambda s: s) as bar:  # fmt: skip
         bar.update(0, steps[0])
+        params: np.ndarray | None = None
         try:
             if two_d:
                 pts = grid_points(L.shape, step=step, subset=subset, roi=_roi_box(mask, 0))
@@ -210,9 +211,12 @@ def dic_cmd(left, right, cal_path, out_dir, roi_path, step, subset, shape, zncc_
                                       epipolar_tol_px=epipolar_tol,
                                       num_threads=threads)  # fmt: skip
                 left_xy, right_xy, zncc, valid = pc.uv_left, pc.uv_right, pc.zncc, pc.valid
-                reason, params, xyz = pc.reason, None, pc.xyz
-                counts = dict(pc.stats["reasons"])
-                summary.update({k: v for k, v in pc.stats.items() if k != "reasons"})
+                pc_reason, stats = pc.reason, pc.stats
+                # reconstruct_pair always reports why each point failed and what it measured
+                assert pc_reason is not None and stats is not None
+                reason, xyz = pc_reason, pc.xyz
+                counts = dict(stats["reasons"])
+                summary.update({k: v for k, v in stats.items() if k != "reasons"})
         except ValueError as exc:
             raise InputError(str(exc)) from None
         t_dic = time.perf_counter() - t0
@@ -234,9 +238,12 @@ def dic_cmd(left, right, cal_path, out_dir, roi_path, step, subset, shape, zncc_
             "time_s": t_dic, "failure_reasons": {k: v for k, v in counts.items() if k != "OK"},
         })  # fmt: skip
         names = np.array([r.name for r in Reason])
-        np.savez_compressed(out_dir / "dic.npz", left_xy=left_xy, right_xy=right_xy, zncc=zncc,
-                            valid=valid, xyz=xyz, reason=reason, reason_names=names,
-                            **({"params": params} if params is not None else {}))  # fmt: skip
+        arrays = {"left_xy": left_xy, "right_xy": right_xy, "zncc": zncc, "valid": valid,
+                  "xyz": xyz, "reason": reason, "reason_names": names}
+        if params is not None:
+            arrays["params"] = params
+        # numpy's stub lets a ** mapping reach its allow_pickle keyword; these are arrays
+        np.savez_compressed(out_dir / "dic.npz", **arrays)  # type: ignore[arg-type]
         if not two_d:
             k = valid
             write_ply(out_dir / "points.ply", {

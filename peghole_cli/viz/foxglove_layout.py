@@ -59,7 +59,7 @@ def three_d():
 
     cloud = fl.BaseRendererPointCloudTopicSettings
     scene = fl.BaseRendererSceneUpdateTopicSettings
-    topics = {
+    topics: dict[str, fl.BaseRendererTopicSettings] = {
         "/reconstruct/merged/cloud": cloud(visible=True, point_size=3.0, color_mode="colormap",
                                            color_field="z", color_map="turbo"),
         **{f"/reconstruct/view_{k:02d}/cloud": cloud(visible=False, point_size=2.0)

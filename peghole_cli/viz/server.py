@@ -124,6 +124,7 @@ def serve(args: argparse.Namespace) -> None:
             ])
 
         def show_q(self, q):
+            assert robot is not None  # only called with a robot to show
             for path, T in robot.transforms(q):
                 data = pack_set_transform(path, T)
                 self.forward_to_websockets((b"set_transform", path, data))
