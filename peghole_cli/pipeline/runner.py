@@ -25,13 +25,17 @@ import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import peghole_cli
 from peghole_cli.errors import StageInputMissing, StageNotImplemented, TaskFailed, UserError
 from peghole_cli.pipeline.graph import STAGES, StageSpec, upstream
 from peghole_cli.recording.codec import to_jsonable
 from peghole_cli.stages.context import Progress, StageContext
+
+if TYPE_CHECKING:
+    from peghole_cli.config import Config
+    from peghole_cli.interfaces import Backend
 
 MANIFEST = "manifest.json"
 
@@ -117,8 +121,8 @@ class Runner:
       events: ``callback(event: dict)`` for every stage start/end/skip/fail (the recorder).
     """
 
-    def __init__(self, config, run_dir: Path, *,
-                 backend_factory: Callable[[Any], Any] | None = None,
+    def __init__(self, config: Config, run_dir: Path, *,
+                 backend_factory: Callable[[Config], Backend] | None = None,
                  stages: tuple[StageSpec, ...] = STAGES, resume_command: str | None = None,
                  progress: Progress | None = None,
                  events: Callable[[dict], None] | None = None,
@@ -131,7 +135,7 @@ class Runner:
         self.progress = progress or Progress()
         self.events = events or (lambda e: None)
         self.record = record
-        self._backend = None
+        self._backend: Backend | None = None
         self._keys: dict[str, str] = {}
 
     # ------------------------------------------------------------------ keys and state
@@ -217,7 +221,7 @@ class Runner:
 
     # ------------------------------------------------------------------ running
 
-    def _get_backend(self):
+    def _get_backend(self) -> Backend:
         if self._backend is None:
             if self.backend_factory is None:
                 raise UserError("this run has no backend")
