@@ -20,9 +20,14 @@ def workpiece():
     return make_workpiece(WorkpieceConfig(), 0.94e-3, np.random.default_rng(0))
 
 
-def _inside_box(p_w, box) -> bool:
-    p = np.linalg.inv(box.T_workpiece_box) @ np.r_[p_w, 1.0]
-    return bool(np.all(np.abs(p[:3]) < box.half_size_m - 1e-9))
+def _inside_any_box(p_w: np.ndarray, boxes) -> np.ndarray:
+    """(N,) bool: whether each point of ``p_w`` (N, 3) lies strictly inside one of ``boxes``."""
+    P = np.column_stack([p_w, np.ones(len(p_w))])
+    inside = np.zeros(len(p_w), dtype=bool)
+    for box in boxes:
+        p = P @ np.linalg.inv(box.T_workpiece_box).T
+        inside |= np.all(np.abs(p[:, :3]) < box.half_size_m - 1e-9, axis=1)
+    return inside
 
 
 def test_hole_frames_are_on_the_surface_with_normal_axes(workpiece):
@@ -46,9 +51,10 @@ def test_holes_are_free_and_the_rim_is_solid(workpiece):
     for T in workpiece.T_workpiece_hole:
         for depth in (0.2 * t, 0.8 * t):
             for r, solid in ((R - 1e-5, False), (R + 3e-4, True), (R + 4e-3, True)):
-                pts = [(T @ np.r_[r * np.cos(a), r * np.sin(a), -depth, 1.0])[:3] for a in ang]
-                hit = [any(_inside_box(p, b) for b in workpiece.boxes) for p in pts]
-                assert all(hit) if solid else not any(hit)
+                pts = np.array([(T @ np.r_[r * np.cos(a), r * np.sin(a), -depth, 1.0])[:3]
+                                for a in ang])
+                hit = _inside_any_box(pts, workpiece.boxes)
+                assert hit.all() if solid else not hit.any()
 
 
 def test_ring_inner_faces_are_tangent_to_the_hole(workpiece):
