@@ -377,15 +377,3 @@ def write_yaml(path, fit: StereoFit, hand_eye: HandEyeFit) -> None:
         fs.write("reprojection_error_right_px", fit.right.rms_px)
     finally:
         fs.release()
-
-
-def load_calibration(data: dict) -> dict:
-    """``calibration.json`` → numpy arrays (K_left, dist_left, K_right, dist_right,
-    T_right_left, T_flange_camera, image_size)."""
-    T_rl = pose(np.array(data["R_right_left"]), np.array(data["T_right_left_m"]))
-    return {
-        "K_left": np.array(data["left"]["K"]), "dist_left": np.array(data["left"]["dist"]),
-        "K_right": np.array(data["right"]["K"]), "dist_right": np.array(data["right"]["dist"]),
-        "T_right_left": T_rl, "T_flange_camera": np.array(data["T_flange_camera"]),
-        "image_size": tuple(data["image_size_px"]),
-    }
