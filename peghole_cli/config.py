@@ -946,6 +946,106 @@ class RecordingConfig(Section):
     )
 
 
+# ============================================================================ faults
+
+_Prob = Annotated[float, Field(ge=0.0, le=1.0)]
+_BiasNm = Annotated[float, Field(ge=-20.0, le=20.0)]
+
+
+class CameraFaults(Section):
+    """Camera faults the fault layer injects (`peghole_cli.faults`); each capture draws them."""
+
+    drop_probability: _Prob = Field(
+        0.0,
+        description=("Probability that a capture times out, no frame arriving (librealsense's "
+                     "\"Frame didn't arrive within 5000\")."),
+    )
+    stale_probability: _Prob = Field(
+        0.0,
+        description="Probability that a capture returns the previous frame, its old time stamp.",
+    )
+    occlude_probability: _Prob = Field(
+        0.0,
+        description="Probability that one view (left or right, drawn) of a capture is covered.",
+    )
+    occlude_fraction: float = Field(
+        0.4, gt=0.0, le=1.0,
+        description="Share of the image the cover takes, from a drawn edge.",
+    )
+    occlude_grey_level: int = Field(
+        0, ge=0, le=255,
+        description="Grey level of the cover (0 black, 255 white).",
+    )
+    hidden_holes: tuple[Annotated[int, Field(ge=0, le=7)], ...] = Field(
+        (), max_length=8,
+        description=("True holes (scene order) filled with the surrounding texture in every "
+                     "view (simulated backends)."),
+    )
+    disconnect_after_captures: int = Field(
+        0, ge=0, le=100_000,
+        description="The camera disconnects after this many captures (0 = never).",
+    )
+
+
+class RobotFaults(Section):
+    """Robot faults the fault layer injects (`peghole_cli.faults`)."""
+
+    tau_bias_Nm: tuple[_BiasNm, _BiasNm, _BiasNm, _BiasNm, _BiasNm, _BiasNm, _BiasNm] = Field(
+        (0.0,) * 7,
+        description="Constant bias added to every measured joint torque tau_J [N m].",
+    )
+    tau_noise_Nm: float = Field(
+        0.0, ge=0.0, le=5.0,
+        description="Std of white noise added to tau_J in every state [N m].",
+    )
+    late_probability: _Prob = Field(
+        0.0,
+        description=("Probability that a control callback misses its period: the robot repeats "
+                     "its last command, the next callback sees the longer period."),
+    )
+    lost_probability: _Prob = Field(
+        0.0,
+        description=("Probability that a command packet is lost: the callback ran, the robot "
+                     "repeats its last command."),
+    )
+    max_missed_in_row: int = Field(
+        20, ge=1, le=1000,
+        description=("Periods in a row without a fresh command before the robot aborts with "
+                     "communication_constraints_violation (the Panda: 20)."),
+    )
+    reflex_motion: int = Field(
+        0, ge=0, le=100_000,
+        description="A reflex aborts this motion (from 1, per backend session; 0 = none) ...",
+    )
+    reflex_at_s: float = Field(
+        0.0, ge=0.0, le=3600.0,
+        description="... this long into it [s] ...",
+    )
+    reflex_reason: Literal["cartesian_reflex", "joint_reflex", "force_control_safety_violation"] = (
+        Field("cartesian_reflex", description="... with this libfranka reason.")
+    )
+
+
+class FaultsConfig(Section):
+    """Faults injected at the backend boundary, below the recorder (issue 20; none by default).
+
+    Every draw comes from a generator seeded by (``scene.seed``, ``faults.seed``): the same
+    config gives the same faults.
+    """
+
+    seed: int = Field(
+        0, ge=0, le=2**31 - 1,
+        description="The fault stream, mixed with scene.seed.",
+    )
+    camera: CameraFaults = Field(default_factory=CameraFaults, description="Camera faults.")
+    robot: RobotFaults = Field(default_factory=RobotFaults, description="Robot faults.")
+
+    @property
+    def active(self) -> bool:
+        """Whether any fault is configured (the seed alone injects nothing)."""
+        return self.camera != CameraFaults() or self.robot != RobotFaults()
+
+
 class Config(Section):
     """The whole configuration of a run."""
 
@@ -991,6 +1091,10 @@ class Config(Section):
     limits: LimitsConfig = Field(
         default_factory=LimitsConfig,
         description="Limits on input images.",
+    )
+    faults: FaultsConfig = Field(
+        default_factory=FaultsConfig,
+        description="Faults injected at the backend boundary (tests of recovery; none by default).",
     )
 
     @model_validator(mode="after")

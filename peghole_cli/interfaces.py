@@ -111,6 +111,16 @@ class CameraException(Exception):
     """A stereo frame could not be acquired."""
 
 
+class CameraTimeout(CameraException):
+    """No frame arrived in time (librealsense: "Frame didn't arrive within 5000"); the next
+    capture may succeed, so a caller may retry."""
+
+
+class CameraDisconnected(CameraException):
+    """The camera is gone (unplugged, USB reset): no later capture succeeds without a new
+    connection."""
+
+
 # --------------------------------------------------------------------------- robot
 
 

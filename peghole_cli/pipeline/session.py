@@ -177,7 +177,10 @@ def _execute(inv: Invocation, backend_factory, on_event) -> RunResult:
         viewer = LiveViewer(inv.config)
 
     def open_backend(config):
-        backend = factory(config)
+        from peghole_cli import faults
+
+        # backend -> faults -> recorder: the recording holds what the pipeline saw (issue 20)
+        backend = faults.wrap(factory(faults.backend_config(config)), config)
         if writer is None:
             return backend
         wrapped = RecordingBackend(backend, writer)

@@ -1,12 +1,50 @@
-"""Visiting a planned view: move there, settle, read the state and capture a stereo pair."""
+"""Visiting a planned view: move there, settle, read the state and capture a stereo pair.
+
+What a real cell does wrong here is recovered where it can be: a reflex during the move (the
+robot brakes in reflex mode) is cleared once and the move redone; a capture that times out,
+returns a stale frame (its time stamp not after the last accepted frame's) or has one view
+covered (one image much flatter than the other) is taken again, at most `MAX_CAPTURES` times.
+What cannot be recovered stops the stage with one message that says what to do (`TaskFailed`:
+exit 1, the run resumable): a camera that is gone, a fault that persists.
+"""
 
 from __future__ import annotations
 
+import sys
+import weakref
+from collections.abc import Callable
+
+import cv2
 import numpy as np
 
 from peghole_cli.control.motion import move_joints
 from peghole_cli.control.realtime import no_gc_pauses
-from peghole_cli.interfaces import JointVelocities, Robot, RobotState, StereoCamera, StereoFrame
+from peghole_cli.errors import TaskFailed
+from peghole_cli.interfaces import (
+    CameraDisconnected,
+    CameraException,
+    ControlException,
+    JointVelocities,
+    Robot,
+    RobotState,
+    StereoCamera,
+    StereoFrame,
+)
+
+MAX_CAPTURES = 4
+"""Captures tried for one view before the stage stops (a timeout, a stale or covered frame)."""
+MAX_MOVES = 2
+"""Tries of the move to a view: a reflex on the way is cleared once."""
+COVERED_GAP = 0.15
+"""A view is covered when its share of flat pixels exceeds the other view's by this much: the
+two views of one scene have about the same share (both see the same table and sheet)."""
+
+# The time stamp of the last frame each camera delivered that was accepted.
+_last_ns: weakref.WeakKeyDictionary[StereoCamera, int] = weakref.WeakKeyDictionary()
+
+
+def _warn(message: str) -> None:
+    print(f"warning: {message}", file=sys.stderr, flush=True)
 
 
 def hold(robot: Robot, duration_s: float) -> None:
@@ -26,10 +64,74 @@ def hold(robot: Robot, duration_s: float) -> None:
         robot.control_joint_velocities(callback)
 
 
+def flat_fraction(img: np.ndarray) -> float:
+    """Share of pixels whose 3 x 3 neighbourhood has one grey level (a cover, a saturated
+    patch: sensor noise and speckle leave almost none)."""
+    k = np.ones((3, 3), np.uint8)
+    spread = cv2.dilate(img, k) - cv2.erode(img, k)
+    return float(np.count_nonzero(spread == 0)) / spread.size
+
+
+def covered_view(frame: StereoFrame) -> str:
+    """Why one view of ``frame`` looks covered, or "" when neither does."""
+    left, right = flat_fraction(frame.left), flat_fraction(frame.right)
+    if abs(left - right) <= COVERED_GAP:
+        return ""
+    side = "left" if left > right else "right"
+    return (f"the {side} view is covered ({max(left, right):.0%} of it flat, the other view "
+            f"{min(left, right):.0%})")
+
+
+def capture_fresh(camera: StereoCamera, warn: Callable[[str], None] = _warn) -> StereoFrame:
+    """A stereo pair that arrived, is newer than the last one accepted and has both views clear;
+    re-captured up to `MAX_CAPTURES` times.  Raises `TaskFailed` when none is."""
+    problems: list[str] = []
+    for _ in range(MAX_CAPTURES):
+        try:
+            frame = camera.capture()
+        except CameraDisconnected as exc:
+            raise TaskFailed(f"the camera is disconnected ({exc}): reconnect it and resume"
+                             ) from None
+        except CameraException as exc:
+            problems.append(f"no frame ({exc})")
+            warn(f"capture: {problems[-1]}; capturing again")
+            continue
+        last = _last_ns.get(camera)
+        if last is not None and frame.time_ns <= last:
+            problems.append(f"a stale frame (stamped {frame.time_ns} ns, not after the last "
+                            f"frame's {last} ns)")
+            warn(f"capture: {problems[-1]}; capturing again")
+            continue
+        cover = covered_view(frame)
+        if cover:
+            problems.append(cover)
+            warn(f"capture: {cover}; capturing again")
+            continue
+        _last_ns[camera] = int(frame.time_ns)
+        return frame
+    raise TaskFailed(f"no usable stereo pair in {MAX_CAPTURES} captures: {'; '.join(problems)}. "
+                     "Check the camera and its view, then resume")
+
+
+def _move_and_settle(robot: Robot, q: np.ndarray, speed_scale: float, settle_s: float,
+                     warn: Callable[[str], None]) -> None:
+    for attempt in range(1, MAX_MOVES + 1):
+        try:
+            move_joints(robot, q, speed_scale=speed_scale)
+            hold(robot, settle_s)
+            return
+        except ControlException as exc:
+            if attempt == MAX_MOVES:
+                raise
+            warn(f"the move to a view stopped ({exc.reason}: {exc.message}); recovering the "
+                 "robot and moving again")
+            robot.automatic_error_recovery()
+
+
 def capture_at(robot: Robot, camera: StereoCamera, q: np.ndarray, *, speed_scale: float,
-               settle_s: float) -> tuple[RobotState, StereoFrame]:
+               settle_s: float, warn: Callable[[str], None] = _warn
+               ) -> tuple[RobotState, StereoFrame]:
     """Move to ``q``, wait ``settle_s`` still, and return the state and the pair captured there."""
-    move_joints(robot, q, speed_scale=speed_scale)
-    hold(robot, settle_s)
+    _move_and_settle(robot, q, speed_scale, settle_s, warn)
     state = robot.read_once()
-    return state, camera.capture()
+    return state, capture_fresh(camera, warn)
