@@ -19,6 +19,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from peghole_cli import geometry
 from peghole_cli.camera import brown_conrady
 from peghole_cli.errors import UserError
 
@@ -49,10 +50,8 @@ class CalibrationError(UserError):
 
 
 def pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = np.ravel(t)
-    return T
+    """`geometry.pose` for a translation in any shape OpenCV returns ((3,), (3, 1))."""
+    return geometry.pose(R, np.ravel(t))
 
 
 def inv(T: np.ndarray) -> np.ndarray:
