@@ -633,9 +633,14 @@ class ReconstructConfig(Section):
 
 
 class LocalizeConfig(Section):
-    target_hole: Annotated[int, Field(ge=0, le=7)] | Literal["best"] = Field(
+    target_hole: Annotated[int, Field(ge=0, le=7)] | Literal["best", "all"] = Field(
         "best",
-        description="Hole to insert into: an index, or 'best' (best-conditioned).",
+        description=(
+            "Hole(s) to insert into: a hole's id (its number on the workpiece model, shown in the "
+            "overlays), 'best' (the best-conditioned one) or 'all' (every hole in turn, in the "
+            "order of their ids: the same peg is withdrawn up each hole's axis to P0's height "
+            "before the approach to the next)."
+        ),
     )
     annulus_m: tuple[_Upto0_1, _Upto0_1] = Field(
         (0.009, 0.018),
@@ -884,6 +889,14 @@ class InsertConfig(Section):
         120.0, gt=1.0, lt=600.0,
         description="Safety: stop an insertion that takes longer than this [s].",
     )
+    max_uncertainty_fraction: float = Field(
+        0.5, gt=0.0, le=10.0,
+        description=(
+            "A hole whose lateral 1-sigma uncertainty (holes.json) exceeds this fraction of the "
+            "radial clearance (hole - peg diameter)/2 is refused, not inserted into (0.5: the "
+            "2-sigma error stays inside the clearance)."
+        ),
+    )
     seat_tolerance_m: float = Field(
         0.0005, ge=0.0, lt=0.01,
         description=(
@@ -903,6 +916,13 @@ class InsertConfig(Section):
         description=(
             "If the tip is farther than this from P1 when the insertion starts (e.g. resumed in a "
             "new process), move to P1 first [m]."
+        ),
+    )
+    withdraw_speed_m_s: float = Field(
+        0.015, gt=0.0, le=0.1,
+        description=(
+            "Peak speed of the (admittance-controlled) withdrawal of the peg from a hole to P1, "
+            "before the next hole of target_hole: all [m/s]."
         ),
     )
 
@@ -1100,9 +1120,9 @@ class Config(Section):
     @model_validator(mode="after")
     def _target_hole_exists(self) -> Config:
         th, n = self.localize.target_hole, self.scene.workpiece.n_holes
-        if th != "best" and th >= n:
+        if isinstance(th, int) and th >= n:
             raise ValueError(f"localize.target_hole {th} does not exist: the workpiece has "
-                             f"{n} holes (scene.workpiece.n_holes), indices 0-{n - 1}")
+                             f"{n} holes (scene.workpiece.n_holes), ids 0-{n - 1}")
         return self
 
     def section_json(self, name: str) -> str:

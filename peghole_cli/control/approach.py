@@ -8,7 +8,7 @@ direction ``-a_h`` in the role of the paper's a_h.
 
 `approach_params` builds the controller's constants from the typed config (a pure function),
 `ApproachController` is the control callback over them (`_period.approach_period`), and
-`run_approach` runs it on a robot.
+`run_approach` runs it on a robot; `retreat_params` is the move back up a hole's axis.
 """
 
 from __future__ import annotations
@@ -72,6 +72,23 @@ def approach_params(cfg: ApproachConfig, model: PandaModel, T_flange_pegtip: np.
                    tol_position_m=cfg.position_tolerance_m,
                    settle_timeout_s=cfg.settle_timeout_s, x_hole=T_h[:3, 0],
                    k_finger=cfg.k_finger_alignment)
+
+
+def retreat_params(cfg: ApproachConfig, model: PandaModel, T_flange_pegtip: np.ndarray,
+                   T_base_hole: np.ndarray, p_tip_base: np.ndarray) -> np.ndarray:
+    """Constants of a free-space move straight up the hole axis from the tip at ``p_tip_base``
+    (out of the hole: `insertion.withdrawal_params` takes it there) to the height of P0, in
+    ``final_duration_s``.  The tip keeps its lateral offset from the axis, its alignment with
+    the insertion direction and its turn about the axis (no finger task).  From P0's height the
+    approach to another hole passes above the workpiece."""
+    T_h = np.asarray(T_base_hole, dtype=float)
+    a_h = T_h[:3, 2]
+    p = np.asarray(p_tip_base, dtype=float)
+    up = cfg.delta1_m + cfg.pre_approach_m - float((p - T_h[:3, 3]) @ a_h)
+    return _params(model, T_flange_pegtip, -a_h, [(p + up * a_h, cfg.final_duration_s)],
+                   k=cfg.k_alignment, K=np.asarray(cfg.K_position, dtype=float),
+                   tol_sigma1=cfg.alignment_tolerance, tol_position_m=cfg.position_tolerance_m,
+                   settle_timeout_s=cfg.settle_timeout_s, x_hole=None, k_finger=0.0)
 
 
 def _params(model: PandaModel, T_flange_pegtip: np.ndarray, a_insert: np.ndarray,
@@ -180,7 +197,12 @@ class ApproachController:
 def run_approach(robot: Robot, model: PandaModel, T_flange_pegtip: np.ndarray,
                  T_base_hole: np.ndarray, cfg: ApproachConfig) -> tuple[ApproachResult, RobotState]:
     """Run the approach to P1 of ``T_base_hole``; (its result, the final robot state)."""
-    ctl = ApproachController(approach_params(cfg, model, T_flange_pegtip, T_base_hole))
+    return run_path(robot, approach_params(cfg, model, T_flange_pegtip, T_base_hole))
+
+
+def run_path(robot: Robot, params: np.ndarray) -> tuple[ApproachResult, RobotState]:
+    """Run the approach controller over ``params`` (`approach_params`, `retreat_params`)."""
+    ctl = ApproachController(params)
     with no_gc_pauses():
         final = robot.control_joint_velocities(ctl)
     return ctl.result(), final

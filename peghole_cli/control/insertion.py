@@ -109,6 +109,32 @@ def insertion_params(cfg: InsertConfig, model: PandaModel, T_flange_pegtip: np.n
     return out
 
 
+def withdrawal_params(cfg: InsertConfig, model: PandaModel, T_flange_pegtip: np.ndarray,
+                      T_base_hole: np.ndarray, p_tip_base: np.ndarray, peg_length_m: float,
+                      height_m: float) -> np.ndarray:
+    """The insertion controller run backwards: the peg drawn out of the hole, straight up its
+    axis from where the tip is, to ``height_m`` above the hole (Δ1: P1's height), with the same
+    observer, admittance and reflexes, so that a peg that rubs the wall yields to it instead of
+    loading it (a kinematic move drifts ~0.1 mm across the axis in simulation: the clearance).
+
+    The task frame Σw has its origin at the tip and z = -a_h (x_goal = (0, 0, -Δ) of the
+    insertion then lies Δ up the hole axis); the reference is a quintic whose peak speed is
+    ``withdraw_speed_m_s``; there is no seat and no speed zone."""
+    T_h = np.asarray(T_base_hole, dtype=float)
+    a_h = T_h[:3, 2]
+    p = np.asarray(p_tip_base, dtype=float)
+    up = max(height_m - float((p - T_h[:3, 3]) @ a_h), 1e-3)
+    T_w = np.eye(4)
+    T_w[:3, 0], T_w[:3, 1], T_w[:3, 2] = T_h[:3, 0], -T_h[:3, 1], -a_h
+    T_w[:3, 3] = p
+    duration = max(1.875 * up / cfg.withdraw_speed_m_s, 0.5)  # a quintic peaks at 15/8 its mean
+    out_cfg = cfg.model_copy(update={"delta2_m": up, "duration_s": duration,
+                                     "contact_speed_m_s": 0.0, "seat_speed_m_s": 0.0})
+    params = insertion_params(out_cfg, model, T_flange_pegtip, T_w, peg_length_m)
+    params[0]["has_seat"] = False
+    return params
+
+
 class InsertionController:
     """Control callback of the insertion over the constants of `insertion_params`.
 

@@ -3,16 +3,24 @@
 Each takes the robot, the controller's model, the `Target` and the typed config section, runs the
 controller through the 1 kHz loop and returns the outcome with its metrics.  Simulator truth
 (`SimulatorTruth`, ground truth) only feeds metrics.
+
+`insert_holes` inserts into several holes in turn with the same peg: before each hole it checks
+that the hole is localized precisely enough (`target.refusal`); between holes the peg is
+withdrawn straight up the axis of the hole it was in: out to P1's height by the insertion
+controller run backwards (`insertion.withdrawal_params`: compliant while the peg is in the
+hole), then to P0's height (above P1 by ``pre_approach_m``: the path to the next hole passes
+above the workpiece), and the next insertion's move to P1 is the approach P(now) -> P0 -> P1.
 """
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from peghole_cli.config import ApproachConfig, InsertConfig
-from peghole_cli.control.approach import ApproachResult, run_approach
+from peghole_cli.config import ApproachConfig, InsertConfig, PegConfig
+from peghole_cli.control.approach import ApproachResult, retreat_params, run_approach, run_path
 from peghole_cli.control.clik import alignment_error
 from peghole_cli.control.evaluation import (
     approach_true_errors,
@@ -21,10 +29,14 @@ from peghole_cli.control.evaluation import (
     matching_true_hole,
     rms,
 )
-from peghole_cli.control.insertion import InsertionController, insertion_params
+from peghole_cli.control.insertion import (
+    InsertionController,
+    insertion_params,
+    withdrawal_params,
+)
 from peghole_cli.control.model import PandaModel
 from peghole_cli.control.realtime import no_gc_pauses
-from peghole_cli.control.target import Target
+from peghole_cli.control.target import Target, refusal
 from peghole_cli.interfaces import ControlException, GroundTruth, Robot, RobotState, SimulatorTruth
 
 
@@ -151,3 +163,95 @@ def insert(robot: Robot, model: PandaModel, target: Target, cfg: InsertConfig,
     sigma1 = insertion_sigma1(lg["x"][:, 3:], ctl.R0, target.a_insert) if n else np.zeros(0)
     m["alignment_error_sq_final"] = float(sigma1[-1]) if n else float("nan")
     return InsertionOutcome(lg, final, reflex, moved, ctl.R0, sigma1, m)
+
+
+@dataclass(frozen=True)
+class HoleOutcome:
+    """One requested hole of `insert_holes`: refused (``refused`` says why), not attempted
+    (``skipped``), or inserted into (``outcome``); ``wall_s`` the wall-clock time it took."""
+
+    target: Target
+    outcome: InsertionOutcome | None = None
+    refused: str = ""
+    skipped: str = ""
+    wall_s: float = 0.0
+
+    @property
+    def success(self) -> bool:
+        return self.outcome is not None and bool(self.outcome.metrics["success"])
+
+    def record(self, seat_depth_mm: float) -> dict:
+        """Its ``per_hole`` entry of the insert metrics (``reason`` when not seated)."""
+        m = self.outcome.metrics if self.outcome is not None else {}
+        r: dict = {"hole_id": self.target.hole_id, "index": self.target.index,
+                   "success": self.success, "sigma_lateral_mm": self.target.sigma_lateral_mm}
+        for k in ("insertion_depth_mm", "lateral_error_mm", "max_force_N", "max_force_N_estimated",
+                  "observer_rms_error_N", "duration_s"):
+            if k in m:
+                r[k] = m[k]
+        r["wall_s"] = self.wall_s
+        if not self.success:
+            r["reason"] = (self.refused or self.skipped or str(m.get("reflex") or "")
+                           or f"not seated: depth {m.get('insertion_depth_mm', 0.0):.2f} mm < "
+                              f"{seat_depth_mm:.2f} mm")
+        return r
+
+
+def insert_holes(robot: Robot, model: PandaModel, targets: list[Target], cfg: InsertConfig,
+                 approach_cfg: ApproachConfig, peg: PegConfig, hole_diameter_m: float,
+                 truth: SimulatorTruth | None, gt: GroundTruth | None,
+                 log=print) -> list[HoleOutcome]:
+    """Insert the peg into each of ``targets`` in turn (the first is where the approach went).
+
+    A hole whose lateral uncertainty is above ``cfg.max_uncertainty_fraction`` of the radial
+    clearance is refused (not touched); after an insertion the peg is withdrawn up that hole's
+    axis (`control.approach.retreat_params`) before the next.  A reflex during a withdrawal
+    stops the sequence: the holes left are recorded as not attempted."""
+    out: list[HoleOutcome] = []
+    visited = targets[0] if targets else None  # the approach stage went to the first's P1
+    for k, t in enumerate(targets):
+        tic = time.perf_counter()
+        why = refusal(t, peg.diameter_m, hole_diameter_m, cfg.max_uncertainty_fraction)
+        if why:
+            log(f"refusing {why}: not inserting into it")
+            out.append(HoleOutcome(t, refused=why))
+            continue
+        if visited is not None and k > 0:
+            stop = _retreat(robot, model, visited, cfg, approach_cfg, peg.length_m, log)
+            if stop:
+                out += [HoleOutcome(u, skipped=f"not attempted: {stop}") for u in targets[k:]]
+                return out
+        log(f"inserting into hole {t.hole_id} ({k + 1} of {len(targets)})")
+        res = insert(robot, model, t, cfg, approach_cfg, peg.length_m, truth, gt, log=log)
+        visited = t
+        out.append(HoleOutcome(t, res, wall_s=time.perf_counter() - tic))
+    return out
+
+
+def _retreat(robot: Robot, model: PandaModel, t: Target, cfg: InsertConfig,
+             approach_cfg: ApproachConfig, peg_length_m: float, log) -> str:
+    """Withdraw the peg from ``t`` to P1's height (admittance, `withdrawal_params`), then up its
+    axis to P0's height (`retreat_params`); "" or why it stopped."""
+    T_fp, T_h = t.T_flange_pegtip, t.T_base_hole
+    p_tip = (robot.read_once().O_T_EE @ T_fp)[:3, 3]
+    what = f"the withdrawal from hole {t.hole_id}"
+    if float((p_tip - T_h[:3, 3]) @ T_h[:3, 2]) < approach_cfg.delta1_m - cfg.at_P1_tolerance_m:
+        ctl = InsertionController(withdrawal_params(cfg, model, T_fp, T_h, p_tip, peg_length_m,
+                                                    approach_cfg.delta1_m))
+        try:
+            with no_gc_pauses():
+                robot.control_joint_velocities(ctl)
+        except ControlException as exc:
+            robot.automatic_error_recovery()
+            return f"{what} stopped ({exc.reason}: {exc.message})"
+        if ctl.reflex:
+            return f"{what} stopped ({ctl.reflex})"
+        p_tip = (robot.read_once().O_T_EE @ T_fp)[:3, 3]
+    try:
+        res, _ = run_path(robot, retreat_params(approach_cfg, model, T_fp, T_h, p_tip))
+    except ControlException as exc:
+        robot.automatic_error_recovery()
+        return f"{what} stopped above the hole ({exc.reason}: {exc.message})"
+    if not res.converged:
+        log(f"warning: the move up from hole {t.hole_id} did not fully converge")
+    return ""

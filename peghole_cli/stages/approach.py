@@ -1,9 +1,10 @@
 """Stage approach (paper §III-C, eqs. (6)-(8)): bring the peg tip to P1, aligned with the hole axis.
 
-Input: ``localize/holes.json`` (format in `peghole_cli.control.target`).  The controller
-(`control.approach`) follows quintics P(now) → P0 → P1 with P0 = O_h + (Δ1 + pre_approach) a_h
-and P1 = O_h + Δ1 a_h, as the secondary task of eq. (8), while the primary task aligns a_p with
-the insertion direction -a_h.
+Input: ``localize/holes.json`` (format in `peghole_cli.control.target`); the hole approached is
+the first that ``localize.target_hole`` requests (the insert stage goes on to the others).
+The controller (`control.approach`) follows quintics P(now) → P0 → P1 with
+P0 = O_h + (Δ1 + pre_approach) a_h and P1 = O_h + Δ1 a_h, as the secondary task of eq. (8),
+while the primary task aligns a_p with the insertion direction -a_h.
 
 Outputs: ``result.json`` (final joints, tip pose, P1, convergence), ``log.npz`` (the 1 kHz log),
 ``fig9_alignment.png`` (the paper's Fig. 9 for the approach).  Metrics: ``alignment_error_sq``
@@ -17,19 +18,20 @@ import numpy as np
 
 from peghole_cli.control import tasks
 from peghole_cli.control.model import PandaModel
-from peghole_cli.control.target import load_target
+from peghole_cli.control.target import load_targets
 from peghole_cli.stages.context import StageContext
 from peghole_cli.viz.insert_plots import plot_alignment
 
-VERSION = "3"
+VERSION = "4"
 
 
 def run(ctx: StageContext) -> dict:
     cfg = ctx.config.approach
-    target = load_target(ctx.input_dir("localize"), ctx.config.scene.peg)
+    target = load_targets(ctx.input_dir("localize"), ctx.config.scene.peg,
+                          ctx.config.localize.target_hole)[0]
     T_h, T_fp = target.T_base_hole, target.T_flange_pegtip
     P1 = target.P1(cfg.delta1_m)
-    ctx.log(f"approach to hole {target.index}: P1 {np.round(P1 * 1e3, 1)} mm")
+    ctx.log(f"approach to hole {target.hole_id}: P1 {np.round(P1 * 1e3, 1)} mm")
     out = tasks.approach(ctx.backend.robot, PandaModel.from_config(ctx.config), target, cfg,
                          ctx.ground_truth())
     res, final = out.result, out.final
