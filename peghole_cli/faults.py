@@ -265,8 +265,8 @@ class FaultyCamera:
         cfg = self._cfg
         self.captures += 1
         if cfg.disconnect_after_captures and self.captures > cfg.disconnect_after_captures:
-            raise CameraDisconnected(f"the camera is disconnected (injected fault after "
-                                     f"{cfg.disconnect_after_captures} captures): no device")
+            raise CameraDisconnected(f"no device (injected fault after "
+                                     f"{cfg.disconnect_after_captures} captures)")
         u_drop, u_stale, u_occlude, u_view, u_edge = self._rng.random(5)
         if u_drop < cfg.drop_probability:
             raise CameraTimeout("Frame didn't arrive within 5000 (injected fault)")
