@@ -111,6 +111,24 @@ def test_config_target_hole_takes_an_id_best_or_all():
         Config(insert={"max_uncertainty_fraction": 0.0})
 
 
+def test_the_sweep_counts_seated_holes_across_trials():
+    from peghole_cli.sweep.report import format_table, summarize, wilson
+    from peghole_cli.sweep.trial import row_metrics
+
+    ins = {"success": False, "holes_requested": 4, "holes_seated": 3, "max_force_N": 5.0}
+    r = row_metrics({"insert": ins})
+    assert (r["holes_requested"], r["holes_seated"]) == (4, 3)
+    rows = [{"trial": i, "seed": i, "success": i != 1, "category": "" if i != 1 else "x",
+             "reason": "", "run_dir": "", "holes_requested": 4, "holes_seated": 4 - (i == 1)}
+            for i in range(3)]
+    s = summarize(rows, [], {})
+    assert (s["n_holes_seated"], s["n_holes_requested"]) == (11, 12)
+    assert s["hole_success_rate_ci95"] == list(wilson(11, 12))
+    assert "holes seated 11/12" in format_table(s)
+    one = summarize([{**rows[0], "holes_requested": 1, "holes_seated": 1}], [], {})
+    assert "holes seated" not in format_table(one)  # one hole per trial: the trial count says it
+
+
 # ------------------------------------------------------------------------------- MuJoCo
 
 def make_ctx(name: str, cfg: Config, backend, root: Path) -> StageContext:

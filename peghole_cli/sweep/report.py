@@ -20,7 +20,8 @@ PERCENTILES = (50, 90, 95, 99)
 _COLUMNS = ("trial", "seed", "success", "category", "failed_stage", "target_hole",
             "hole_position_error_mm", "hole_axis_error_deg", "target_lateral_error_mm",
             "hole_position_error_mm_max", "hole_axis_error_deg_max", "insertion_depth_mm",
-            "peak_peg_force_N", "observer_rms_error_N", "calibration_shared")
+            "peak_peg_force_N", "observer_rms_error_N", "holes_requested", "holes_seated",
+            "calibration_shared")
 
 
 def wilson(k: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -81,9 +82,13 @@ def summarize(rows: list[dict], vary_keys: list[str], extra: dict[str, Any]) -> 
     k = sum(1 for r in rows if r["success"])
     lo, hi = wilson(k, n)
     ok = [r for r in rows if r["success"]]
+    holes_n = sum(int(r.get("holes_requested") or 0) for r in rows)
+    holes_k = sum(int(r.get("holes_seated") or 0) for r in rows)
     return {
         "n_trials": n, "n_success": k, "n_failed": n - k,
         "success_rate": k / n if n else 0.0, "success_rate_ci95": [lo, hi],
+        "n_holes_requested": holes_n, "n_holes_seated": holes_k,
+        "hole_success_rate_ci95": list(wilson(holes_k, holes_n)),
         "failures": dict(Counter(r["category"] for r in rows if not r["success"])),
         "errors": {e: percentiles([r.get(e) for r in rows]) for e in ERRORS},
         "errors_successful_trials": {e: percentiles([r.get(e) for r in ok]) for e in ERRORS},
@@ -105,6 +110,10 @@ def format_table(summary: dict) -> str:
     lines = [f"trials {summary['n_trials']}   success {summary['n_success']}/{summary['n_trials']}"
              f" = {100 * summary['success_rate']:.1f} %   95 % CI (Wilson) "
              f"[{100 * lo:.1f}, {100 * hi:.1f}] %"]
+    if summary.get("n_holes_requested", 0) > summary["n_trials"]:  # several holes per trial
+        h_lo, h_hi = summary["hole_success_rate_ci95"]
+        lines.append(f"holes seated {summary['n_holes_seated']}/{summary['n_holes_requested']}"
+                     f"   95 % CI (Wilson) [{100 * h_lo:.1f}, {100 * h_hi:.1f}] %")
     if summary["failures"]:
         counts = sorted(summary["failures"].items())
         lines.append("failures: " + ", ".join(f"{c} {n}" for c, n in counts))

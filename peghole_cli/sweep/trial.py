@@ -94,6 +94,8 @@ def row_metrics(stages: dict[str, dict]) -> dict[str, Any]:
         "insertion_depth_mm": ins.get("insertion_depth_mm"),
         "peak_peg_force_N": ins.get("max_force_N"),
         "observer_rms_error_N": ins.get("observer_rms_error_N"),
+        "holes_requested": ins.get("holes_requested"),
+        "holes_seated": ins.get("holes_seated"),
     }
 
 
