@@ -121,7 +121,7 @@ def test_one_covered_view_is_captured_again_and_a_covered_camera_stops(warnings)
         b.close()
     b = faulty(camera={"occlude_probability": 1.0})
     try:
-        with pytest.raises(TaskFailed, match=r"view is covered \(4\d% of it flat"):
+        with pytest.raises(TaskFailed, match=r"view is covered \(\d+% of it at grey level 0"):
             capture_fresh(b.camera, warnings.append)
     finally:
         b.close()
@@ -276,3 +276,32 @@ def test_a_callback_that_is_never_called_late_on_the_first_period():
     finally:
         b.close()
     assert calls[0] == 0.0 and len(calls) == 3
+
+
+@pytest.mark.slow
+def test_a_camera_unplugged_during_calibration_stops_the_run_with_one_line(tmp_path):
+    """Through the command line: exit 1, one ``failed:`` line, the resume command, no traceback,
+    and a run folder that resumes (the config and the recording are there, no half stage)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from peghole_cli.recording.mcap_io import iter_messages
+
+    run_dir = tmp_path / "run"
+    env = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
+    r = subprocess.run([sys.executable, "-m", "peghole_cli.cli", "scan", "--run-dir", str(run_dir),
+                        "--set", "faults.camera.disconnect_after_captures=2"],
+                       capture_output=True, text=True, timeout=900, env=env,
+                       cwd=Path(__file__).resolve().parents[1], stdin=subprocess.DEVNULL)
+    assert r.returncode == 1, r.stderr[-3000:]
+    assert "Traceback" not in r.stderr
+    failed = [line for line in r.stderr.splitlines() if line.startswith("failed:")]
+    assert len(failed) == 1 and "the camera is disconnected" in failed[0], r.stderr[-2000:]
+    assert "resume with: peghole scan" in r.stderr
+    assert (run_dir / "config.yaml").is_file()
+    assert not (run_dir / "calibrate" / "manifest.json").exists()
+    assert not list(run_dir.glob(".tmp-*"))
+    frames = list(iter_messages(run_dir / "recording.mcap", ["/camera/left/image"]))
+    assert len(frames) == 2  # what crossed the boundary before the camera went

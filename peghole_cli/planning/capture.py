@@ -3,7 +3,8 @@
 What a real cell does wrong here is recovered where it can be: a reflex during the move (the
 robot brakes in reflex mode) is cleared once and the move redone; a capture that times out,
 returns a stale frame (its time stamp not after the last accepted frame's) or has one view
-covered (one image much flatter than the other) is taken again, at most `MAX_CAPTURES` times.
+covered (one image has far more of one grey level than the other) is taken again, at most
+`MAX_CAPTURES` times.
 What cannot be recovered stops the stage with one message that says what to do (`TaskFailed`:
 exit 1, the run resumable): a camera that is gone, a fault that persists.
 """
@@ -14,7 +15,6 @@ import sys
 import weakref
 from collections.abc import Callable
 
-import cv2
 import numpy as np
 
 from peghole_cli.control.motion import move_joints
@@ -36,8 +36,8 @@ MAX_CAPTURES = 4
 MAX_MOVES = 2
 """Tries of the move to a view: a reflex on the way is cleared once."""
 COVERED_GAP = 0.15
-"""A view is covered when its share of flat pixels exceeds the other view's by this much: the
-two views of one scene have about the same share (both see the same table and sheet)."""
+"""A view is covered when the share of its pixels at one grey level exceeds the other view's by
+this much (`covered_view`)."""
 
 # The time stamp of the last frame each camera delivered that was accepted.
 _last_ns: weakref.WeakKeyDictionary[StereoCamera, int] = weakref.WeakKeyDictionary()
@@ -64,22 +64,23 @@ def hold(robot: Robot, duration_s: float) -> None:
         robot.control_joint_velocities(callback)
 
 
-def flat_fraction(img: np.ndarray) -> float:
-    """Share of pixels whose 3 x 3 neighbourhood has one grey level (a cover, a saturated
-    patch: sensor noise and speckle leave almost none)."""
-    k = np.ones((3, 3), np.uint8)
-    spread = cv2.dilate(img, k) - cv2.erode(img, k)
-    return float(np.count_nonzero(spread == 0)) / spread.size
-
-
 def covered_view(frame: StereoFrame) -> str:
-    """Why one view of ``frame`` looks covered, or "" when neither does."""
-    left, right = flat_fraction(frame.left), flat_fraction(frame.right)
-    if abs(left - right) <= COVERED_GAP:
+    """Why one view of ``frame`` looks covered, or "" when neither does.
+
+    Both imagers see the same scene (50 mm apart at a 300 mm stand-off: a strip of about 8 % of
+    the width differs), so their grey-level histograms agree; something in front of one lens
+    puts a share of that view at one grey level that the other view does not have."""
+    n = frame.left.size
+    h_left = np.bincount(frame.left.ravel(), minlength=256) / n
+    h_right = np.bincount(frame.right.ravel(), minlength=256) / frame.right.size
+    gap = h_left - h_right
+    level = int(np.argmax(np.abs(gap)))
+    if abs(gap[level]) <= COVERED_GAP:
         return ""
-    side = "left" if left > right else "right"
-    return (f"the {side} view is covered ({max(left, right):.0%} of it flat, the other view "
-            f"{min(left, right):.0%})")
+    side, other = ("left", h_right) if gap[level] > 0 else ("right", h_left)
+    mine = h_left if side == "left" else h_right
+    return (f"the {side} view is covered ({mine[level]:.0%} of it at grey level {level}, the "
+            f"other view {other[level]:.0%})")
 
 
 def capture_fresh(camera: StereoCamera, warn: Callable[[str], None] = _warn) -> StereoFrame:
