@@ -70,15 +70,24 @@ def test_target_selection(located):
     run, m, holes = located
     best = min(holes["holes"], key=lambda h: h["uncertainty_mm"] + 0.01 * h["tilt_deg"])
     assert holes["target"] == holes["target_hole"] == best["index"] == m["target_hole"]
-    cfg = Config(localize={"target_hole": 0})
+    # The synthetic plane is not the workpiece model: its holes take whatever number the model
+    # registration gives them (or none); a hole is named by that number, not by its index.
+    named = [h for h in holes["holes"] if h["id"] is not None]
+    assert named
+    want = named[-1]
+    cfg = Config(localize={"target_hole": want["id"]})
     RS.run_stage("localize", run.root, cfg)
-    assert json.loads((run.root / "localize" / "holes.json").read_text())["target"] == 0
+    again = json.loads((run.root / "localize" / "holes.json").read_text())
+    assert again["target"] == want["index"] and again["target_id"] == want["id"]
+    RS.run_stage("localize", run.root, Config(localize={"target_hole": "all"}))
+    again = json.loads((run.root / "localize" / "holes.json").read_text())
+    assert again["target"] == best["index"]
     # A hole the workpiece does not have is refused with the config, before any stage runs; one
     # it has but the scan did not find, by the stage.
     with pytest.raises(ValueError, match="does not exist"):
         Config(localize={"target_hole": 5})
     wider = Config(scene={"workpiece": {"n_holes": 6}}, localize={"target_hole": 5})
-    with pytest.raises(UserError, match="only holes"):
+    with pytest.raises(UserError, match="hole 5 was not localized"):
         RS.run_stage("localize", run.root, wider)
     with pytest.raises(UserError, match="no hole"):
         H.select_target([], "best")

@@ -72,6 +72,8 @@ def ground_truth_metrics(gt, records: list[dict], T_base_flange0: np.ndarray) ->
         "hole_position_error_mm_true_camera": pos_c0,
         "hole_lateral_error_mm_true_camera": lat_c0,
         "hole_true_index": match,
+        "hole_id_is_true_index": [r.get("id") == j for r, j in zip(records, match, strict=True)
+                                  if j is not None],
         "n_holes_true": len(p_true),
         "unmatched_true_holes": [j for j in range(len(p_true)) if j not in found],
         "unmatched_estimated_holes": [r["index"] for r, j in zip(records, match, strict=False)

@@ -40,6 +40,7 @@ from peghole_cli.dic.stereo import triangulate
 from peghole_cli.errors import StageInputMissing, UserError
 from peghole_cli.vision import calibration as cal
 from peghole_cli.vision import localize as loc
+from peghole_cli.vision.hole_ids import HoleModel, register
 
 DEPTH_RANGE_M = (0.1, 2.0)
 SURFACE_WINDOW_PX = 60.0
@@ -87,6 +88,7 @@ class Hole:
     n_views: int
     p0_rays: np.ndarray  # the centroid rays' centre (the rim fit's start)
     rim: loc.RimFit | None  # None: the rim fit failed or is off; p0 is then p0_rays
+    sigma_lateral_m: float = float("nan")  # 1-sigma of the centre across the axis
 
 
 @dataclass(frozen=True)
@@ -95,7 +97,7 @@ class Localization:
 
     Attributes:
       target: index of the hole to insert into; T_base_camera0: eq. (4);
-      records: ``holes.json``'s hole entries (base frame, sorted along base x);
+      records: ``holes.json``'s hole entries (base frame, sorted by model id);
       holes: the estimates behind them (view 0's frame); groups: every view's observations;
       n_merged: clusters joined because they ended on one hole.
     """
@@ -109,12 +111,15 @@ class Localization:
 
     def document(self) -> dict:
         """The ``holes.json`` document."""
-        return {"target": self.target, "target_hole": self.target, "frame": "base",
+        return {"target": self.target, "target_hole": self.target,
+                "target_id": self.records[self.target]["id"], "frame": "base",
                 "T_base_camera0": self.T_base_camera0, "holes": self.records}
 
     def metrics(self) -> dict:
         return {"n_holes": len(self.records), "target_hole": self.target,
+                "hole_id": [h["id"] for h in self.records],
                 "hole_uncertainty_mm": [h["uncertainty_mm"] for h in self.records],
+                "hole_sigma_lateral_mm": [h["sigma_lateral_mm"] for h in self.records],
                 "hole_n_views": [h["n_views"] for h in self.records],
                 "n_stereo_pairs": sum(g.triangulated for g in self.groups),
                 "n_lone_centroids": sum(not g.triangulated for g in self.groups),
@@ -124,11 +129,14 @@ class Localization:
 
 def localize_holes(rig: StereoRig, T_flange_camera: np.ndarray, views: list[ScanView],
                    detections: list[tuple[list[dict], list[dict]]], rec: Reconstruction,
-                   sec: LocalizeConfig, log: Log = print) -> Localization:
+                   sec: LocalizeConfig, log: Log = print, model: HoleModel | None = None
+                   ) -> Localization:
     """Every detected hole's centre and axis in the base frame, and the target hole.
 
     ``detections``: per view, the (left, right) image's detections; ``rec``: the views'
-    clouds and merge transforms.  Raises `UserError` when no hole is found."""
+    clouds and merge transforms; ``model``: the workpiece's holes, which number the localized
+    ones (`vision.hole_ids`; without it every ``id`` is None).  Raises `UserError` when no hole
+    is found."""
     if len(rec.T_cam0_camk) != len(views):
         raise StageInputMissing(f"reconstruct has {len(rec.T_cam0_camk)} views but scan has "
                         f"{len(views)}")
@@ -161,7 +169,7 @@ def localize_holes(rig: StereoRig, T_flange_camera: np.ndarray, views: list[Scan
                          for lab in range(n_clusters)) if h is not None]
     holes, n_merged = merge_duplicates(holes, duplicate_distance_m(sec), locate, log)
     T_b0 = loc.T_base_camera0(views[0].T_base_flange, T_flange_camera)
-    records = hole_records(holes, T_b0)
+    records = hole_records(holes, T_b0, model, log)
     target = select_target(records, sec.target_hole)
     return Localization(target, T_b0, records, holes, groups, n_merged)
 
@@ -336,7 +344,7 @@ def localize_hole(hole_groups: list[Group], clouds: list[PointCloud], T_0k: list
     p_tri = loc.robust_mean(np.array(tri_c))[0] if tri_c else np.full(3, np.nan)
     unc, unc_deg = uncertainty(rays, sig, surf0, sec, hole_groups, merge_mm, rim)
     return Hole(hole_groups, centre, a0, p_tri, unc, unc_deg, surf0.rms_m, rays,
-                len({g.view for g in hole_groups}), p_rays, rim)
+                len({g.view for g in hole_groups}), p_rays, rim, unc)
 
 
 def fuse_centres(p_rim: np.ndarray, p_rays: np.ndarray, surf, weight: float, gate_m: float
@@ -437,30 +445,49 @@ def uncertainty(rays, sig, surf, sec, groups, merge_mm, rim=None) -> tuple[float
 
 
 def select_target(holes: list[dict], choice) -> int:
-    """``choice`` an index, or "best": most views, then the lowest ``uncertainty_mm + 0.01 mm
-    per degree of tilt`` (a steep hole is harder to approach and to see)."""
+    """The ``index`` of the hole to insert into (holes.json's ``target``): for ``choice`` N the
+    hole whose ``id`` (model number) is N; for "best" and "all" (whose first hole is the best)
+    the one with most views, then the lowest ``uncertainty_mm + 0.01 mm per degree of tilt`` (a
+    steep hole is harder to approach and to see)."""
     if not holes:
         raise UserError("localize: no hole was found in the scan (see detect/overlays)")
-    if choice != "best":
-        idx = [h["index"] for h in holes]
-        if int(choice) not in idx:
-            raise UserError(f"localize.target_hole={choice}: only holes {idx} were found")
-        return int(choice)
+    if choice not in ("best", "all"):
+        ids = [h.get("id") for h in holes]
+        if int(choice) not in ids:
+            found = sorted(i for i in ids if i is not None)
+            raise UserError(f"localize.target_hole={choice}: hole {choice} was not localized "
+                            f"(holes found: {found}; see localize/overlays)")
+        return int(holes[ids.index(int(choice))]["index"])
     best = min(holes, key=lambda h: (-h["n_views"], h["uncertainty_mm"] + 0.01 * h["tilt_deg"],
                                      h["index"]))
     return int(best["index"])
 
 
-def hole_records(holes: list[Hole], T_b0: np.ndarray) -> list[dict]:
-    """holes.json entries in the base frame (eqs. 4-5), sorted along the base x axis."""
+def hole_records(holes: list[Hole], T_b0: np.ndarray, model: HoleModel | None = None,
+                 log: Log = print) -> list[dict]:
+    """holes.json entries in the base frame (eqs. 4-5), each with its model number ``id``
+    (None: no model, or no model hole there), sorted by id (holes without one last, along the
+    base x axis)."""
     R = T_b0[:3, :3]
+    p_all = np.array([cal.transform(T_b0, h.p0[None])[0] for h in holes]).reshape(-1, 3)
+    a_all = np.array([R @ h.a0 for h in holes]).reshape(-1, 3)
+    ids: list[int | None] = [None] * len(holes)
+    if model is not None and holes:
+        reg = register(model, p_all, a_all)
+        ids = reg.ids
+        if len(holes) == 1:
+            log(f"one hole localized: numbered {ids[0]} from the nominal placement alone")
+        for i in (i for i, m in enumerate(ids) if m is None):
+            log(f"the hole at {np.round(p_all[i] * 1e3, 1)} mm (base) is no hole of the "
+                f"workpiece model (placement fitted to {reg.n_matched} holes, rms "
+                f"{reg.rms_m * 1e3:.2f} mm): no id")
     out = []
-    for h in holes:
-        p = cal.transform(T_b0, h.p0[None])[0]
-        a = R @ h.a0
+    for h, p, a, hid in zip(holes, p_all, a_all, ids, strict=True):
         out.append({
+            "id": hid,
             "p_base_m": p, "a_base": a, "T_base_hole": loc.hole_frame(p, a),
             "uncertainty_mm": h.uncertainty_m * 1e3,
+            "sigma_lateral_mm": h.sigma_lateral_m * 1e3,
             "axis_uncertainty_deg": h.axis_uncertainty_deg,
             "n_views": h.n_views,
             "tilt_deg": loc.angle_deg(a, np.array([0.0, 0.0, 1.0])),
@@ -476,7 +503,8 @@ def hole_records(holes: list[Hole], T_b0: np.ndarray) -> list[dict]:
             "observations": [{"view": o.view, "side": o.side, "detection": o.detection,
                               "centroid_xy": o.uv} for g in h.groups for o in g.obs],
         })
-    out.sort(key=lambda r: (float(r["p_base_m"][0]), float(r["p_base_m"][1])))
+    out.sort(key=lambda r: (r["id"] is None, r["id"] or 0, float(r["p_base_m"][0]),
+                            float(r["p_base_m"][1])))
     for i, r in enumerate(out):
         r["index"] = i
     return out

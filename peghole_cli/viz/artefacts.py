@@ -36,6 +36,7 @@ class Hole:
 
     index: int
     T_base_hole: np.ndarray
+    id: int | None = None  # its number on the workpiece model (holes.json "id")
 
 
 @dataclass
@@ -323,7 +324,8 @@ def _read_holes(art: RunArtefacts) -> None:
         if T is None:
             art.note(f"{path}: hole {i} has neither T_base_hole nor p_base_m + a_base; skipped")
             continue
-        art.holes.append(Hole(int(h.get("index", i)), T))
+        hid = h.get("id")
+        art.holes.append(Hole(int(h.get("index", i)), T, hid if isinstance(hid, int) else None))
 
 
 TIP_KEYS = ("p_tip_base", "p_tip_m", "p_tip_base_m", "p_pegtip_base", "p_tip")

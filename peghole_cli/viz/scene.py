@@ -148,8 +148,9 @@ def _circle(r: float, n: int = 48) -> np.ndarray:
 def draw_holes(buf: CommandBuffer, art: RunArtefacts) -> None:
     for h in art.holes:
         star = " *" if art.target_hole is not None and h.index == art.target_hole else ""
+        name = f"#{h.id}" if h.id is not None else str(h.index)  # the model number, as overlays
         draw_hole(buf, f"{ROOT}/holes/estimate/hole_{h.index}", h.T_base_hole, ESTIMATE_COLOR,
-                  f"hole {h.index}{star}", 0.0, 0.07)
+                  f"hole {name}{star}", 0.0, 0.07)
     if art.truth is not None:
         for k, ht in enumerate(art.truth.holes):
             if ht.T_base_hole is not None:
