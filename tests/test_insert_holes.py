@@ -68,6 +68,14 @@ def test_ids_fall_back_to_the_index_when_localize_gives_none():
     assert [h["index"] for h in requested_holes(doc, 3)] == [3]
 
 
+def test_a_hole_that_is_no_model_hole_has_no_id_and_is_not_inserted_into():
+    doc = doc_of(frames(), ids=(2, None, 0, 1))
+    assert [h["index"] for h in requested_holes(doc, "all")] == [2, 3, 0]
+    with pytest.raises(InputError, match=r"holes \[0, 1, 2\] only"):
+        requested_holes(doc, 3)
+    assert [h["index"] for h in requested_holes(doc, 1)] == [3]  # id 1, not index 1
+
+
 def test_load_targets_reads_the_lateral_sigma_before_the_position_uncertainty(tmp_path):
     doc = doc_of(frames(), sigmas=[0.07, None, None, None])
     (tmp_path / "holes.json").write_text(json.dumps(doc))

@@ -8,8 +8,9 @@ matrices row-major)::
       "holes": [
         {
           "index": 0,                      # position in this list's (detection) order
-          "id": 2,                         # optional: the hole's number on the workpiece model
-                                           #   (what `localize.target_hole: N` names); else index
+          "id": 2,                         # the hole's number on the workpiece model (what
+                                           #   `localize.target_hole: N` names); null: no model
+                                           #   hole; no "id" key at all: the index stands for it
           "p_base_m": [x, y, z],           # hole centre O_h on the top surface
           "a_base": [ax, ay, az],          # unit OUTWARD hole axis a_h (the surface normal)
           "T_base_hole": [[...], ...],     # optional 4x4 Σh: origin O_h, z = a_h; x = the
@@ -27,7 +28,7 @@ matrices row-major)::
     }
 
 Which holes are inserted into is ``localize.target_hole``: ``"best"`` (holes.json's ``target``),
-a hole id, or ``"all"`` (every hole, in the order of their ids).
+a hole id, or ``"all"`` (every hole with an id, in the order of their ids).
 """
 
 from __future__ import annotations
@@ -75,6 +76,18 @@ class Target:
 def hole_id(hole: dict) -> int:
     """A holes.json entry's id: ``id`` (the workpiece model's number), else its ``index``."""
     return int(hole["id"] if hole.get("id") is not None else hole["index"])
+
+
+def _numbered(holes: list[dict]) -> list[tuple[int, dict]]:
+    """(id, entry) of the holes a user can name: with ids (localize numbers the holes on the
+    workpiece model), those that have one (``id: null`` is a hole that is no model hole);
+    without (an older holes.json), every hole by its index."""
+    try:
+        if any("id" in h for h in holes):
+            return [(int(h["id"]), h) for h in holes if h.get("id") is not None]
+        return [(int(h["index"]), h) for h in holes]
+    except (TypeError, ValueError):
+        raise InputError("holes.json: a hole's 'id' is not an integer") from None
 
 
 def _hole_frame(hole: dict) -> np.ndarray:
@@ -139,21 +152,21 @@ def requested_holes(doc: dict, choice: TargetChoice) -> list[dict]:
     holes, target = _entries(doc)
     if choice == "best":
         return [next(h for h in holes if int(h["index"]) == target)]
-    try:
-        ids = [hole_id(h) for h in holes]
-    except (TypeError, ValueError):
-        raise InputError("holes.json: a hole's 'id' is not an integer") from None
+    numbered = _numbered(holes)
+    ids = [i for i, _ in numbered]
     if len(set(ids)) != len(ids):
         raise InputError(f"holes.json: hole ids {ids} are not unique")
     if choice == "all":
-        return [h for _, h in sorted(zip(ids, holes, strict=True), key=lambda t: t[0])]
+        if not numbered:
+            raise InputError("holes.json: no hole has an id (none matched the workpiece model)")
+        return [h for _, h in sorted(numbered, key=lambda t: t[0])]
     if isinstance(choice, str) and not choice.isdigit():
         raise InputError(f"localize.target_hole={choice!r}: a hole id, 'best' or 'all'")
     want = int(choice)
     if want not in ids:
         raise InputError(f"localize.target_hole={want}: holes.json has holes {sorted(ids)} only "
                          "(see localize/overlays for their numbers)")
-    return [holes[ids.index(want)]]
+    return [numbered[ids.index(want)][1]]
 
 
 def load_targets(localize_dir: Path, peg: PegConfig, choice: TargetChoice = "best"
