@@ -7,6 +7,8 @@ typed error and its message.
 
 from __future__ import annotations
 
+from typing import Any, cast
+
 import numpy as np
 import pytest
 
@@ -27,6 +29,11 @@ def faulty(scene_seed: int = 0, **faults_section) -> faults.FaultyBackend:
     b = faults.wrap(MujocoBackend(cfg), cfg)
     assert isinstance(b, faults.FaultyBackend)
     return b
+
+
+def inner_mode(b: faults.FaultyBackend) -> RobotMode:
+    """The simulated robot's own mode (braked in reflex mode after an abort)."""
+    return cast(Any, b.robot)._inner.mode
 
 
 def next_view(b, warn):
@@ -104,7 +111,7 @@ def test_a_camera_that_keeps_repeating_itself_stops_with_one_message(warnings):
     try:
         capture_fresh(b.camera, warnings.append)
         run_for(b.robot, 3)
-        with pytest.raises(TaskFailed, match="no usable stereo pair in 4 captures: a stale"):
+        with pytest.raises(TaskFailed, match="no usable stereo pair in 6 captures: a stale"):
             capture_fresh(b.camera, warnings.append)
     finally:
         b.close()
@@ -179,9 +186,9 @@ def test_missing_commands_in_a_row_abort_with_communication_constraints_violatio
             run_for(b.robot, 500)
         assert exc.value.reason == "communication_constraints_violation"
         assert "20 periods in a row" in exc.value.message
-        assert b.robot._inner.mode == RobotMode.REFLEX
+        assert inner_mode(b) == RobotMode.REFLEX
         b.robot.automatic_error_recovery()
-        assert b.robot._inner.mode == RobotMode.IDLE
+        assert inner_mode(b) == RobotMode.IDLE
     finally:
         b.close()
 
@@ -195,7 +202,7 @@ def test_a_reflex_at_the_chosen_time_of_the_chosen_motion():
         assert exc.value.reason == "cartesian_reflex"
         assert "0.050 s into motion 2" in exc.value.message
         assert len(exc.value.log) > 40  # the last states, as libfranka's log
-        assert b.robot._inner.mode == RobotMode.REFLEX
+        assert inner_mode(b) == RobotMode.REFLEX
     finally:
         b.close()
 
@@ -240,7 +247,7 @@ def test_a_hidden_hole_is_no_longer_found_and_the_others_still_are():
     try:
         _look_at_hole(b, cfg, 0)
         hidden = b.camera.capture()
-        seen = b.camera._inner.capture()
+        seen = cast(Any, b.camera)._inner.capture()
     finally:
         b.close()
     n_seen, n_hidden = len(det.detect(seen.left)), len(det.detect(hidden.left))

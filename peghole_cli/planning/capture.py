@@ -31,7 +31,7 @@ from peghole_cli.interfaces import (
     StereoFrame,
 )
 
-MAX_CAPTURES = 4
+MAX_CAPTURES = 6
 """Captures tried for one view before the stage stops (a timeout, a stale or covered frame)."""
 MAX_MOVES = 2
 """Tries of the move to a view: a reflex on the way is cleared once."""
