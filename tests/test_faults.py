@@ -312,3 +312,30 @@ def test_a_camera_unplugged_during_calibration_stops_the_run_with_one_line(tmp_p
     assert not list(run_dir.glob(".tmp-*"))
     frames = list(iter_messages(run_dir / "recording.mcap", ["/camera/left/image"]))
     assert len(frames) == 2  # what crossed the boundary before the camera went
+
+
+def test_the_same_layer_on_pybullet(warnings):
+    """The layer is the backend contract's: on pybullet too, a reflex, a torque bias and a
+    dropped frame behave as on MuJoCo."""
+    pytest.importorskip("pybullet")
+    from backends.pybullet.backend import PybulletBackend
+
+    cfg = contract_config(0, kind="pybullet",
+                          faults={"camera": {"drop_probability": 0.5},
+                                  "robot": {"reflex_motion": 2, "reflex_at_s": 0.001,
+                                            "tau_bias_Nm": [1.0, 0, 0, 0, 0, 0, 0]}})
+    inner = PybulletBackend(cfg)
+    b = faults.wrap(inner, cfg)
+    try:
+        d_tau = b.robot.read_once().tau_J - inner.robot.read_once().tau_J
+        np.testing.assert_allclose(d_tau, [1.0, 0, 0, 0, 0, 0, 0], atol=1e-9)
+        frames = [next_view(b, warnings.append) for _ in range(2)]  # motions 1 and 2 ...
+    except ControlException as exc:
+        assert exc.reason == "cartesian_reflex"  # ... motion 2 is the reflex
+        b.robot.automatic_error_recovery()
+        frames = [next_view(b, warnings.append) for _ in range(3)]
+    else:
+        pytest.fail("no reflex in motion 2")
+    finally:
+        b.close()
+    assert len(frames) == 3 and any("didn't arrive" in w for w in warnings), warnings
