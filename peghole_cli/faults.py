@@ -75,7 +75,9 @@ def backend_config(config: Config) -> Config:
     rf = config.faults.robot
     if not _emulates_faults(config) or (not rf.reflex_motion and not rf.lost_probability):
         return config
-    update: dict = {"emulator_loss": rf.lost_probability}
+    update: dict = {}
+    if rf.lost_probability:
+        update["emulator_loss"] = rf.lost_probability
     if rf.reflex_motion:
         update |= {"emulator_reflex": rf.reflex_reason, "emulator_reflex_motion": rf.reflex_motion,
                    "emulator_reflex_at_s": rf.reflex_at_s}
@@ -132,7 +134,7 @@ class FaultyRobot:
             t["s"] += period_s
             sensed = self._sensed(state)
             if abort:  # stop() was asked: the inner loop aborts after this period
-                return last[-1]
+                return last[-1] if last else JointVelocities(np.zeros_like(state.dq))
             if reflex_here and t["s"] >= cfg.reflex_at_s - 1e-12:
                 abort.append((cfg.reflex_reason,
                               f"injected fault: reflex {t['s']:.3f} s into motion {self.motions}"))

@@ -339,3 +339,33 @@ def test_the_same_layer_on_pybullet(warnings):
     finally:
         b.close()
     assert len(frames) == 3 and any("didn't arrive" in w for w in warnings), warnings
+
+
+def _peghole(*args: str) -> Any:
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
+    return subprocess.run([sys.executable, "-m", "peghole_cli.cli", *args], capture_output=True,
+                          text=True, timeout=900, env=env, cwd=Path(__file__).resolve().parents[1],
+                          stdin=subprocess.DEVNULL)
+
+
+@pytest.mark.slow
+def test_a_hidden_hole_the_pipeline_goes_on_without_or_stops_at_if_it_was_the_target(tmp_path):
+    import json
+
+    run = ["reconstruct", "-c", "configs/recording-small.yaml", "--run-dir", str(tmp_path),
+           "--set", "faults.camera.hidden_holes=[1]"]
+    r = _peghole(*run)
+    assert r.returncode == 0, r.stderr[-3000:]
+    holes = json.loads((tmp_path / "localize" / "holes.json").read_text())
+    assert [h["id"] for h in holes["holes"]] == [0, 2, 3]
+    r = _peghole(*run, "--set", "localize.target_hole=1")  # only localize reruns
+    assert "Traceback" not in r.stderr
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    assert r.returncode == 2 and len(errors) == 1, r.stderr[-3000:]
+    assert "hole 1 was not localized (holes found: [0, 2, 3]" in errors[0]
+    assert "resume with: peghole reconstruct" in r.stderr
