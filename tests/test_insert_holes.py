@@ -199,6 +199,9 @@ def test_all_holes_in_turn_seats_every_hole(tmp_path):
         assert r["max_force_N"] <= 20.0, r
         assert r["observer_rms_error_N"] < 2.0, r
         assert r["wall_s"] > 0.0 and r["duration_s"] > 1.0, r
+    for r in per[:3]:  # drawn out before the next hole; the peg stays in the last one
+        assert 0.0 <= r["withdrawal_max_force_N"] <= 20.0, r
+    assert "withdrawal_max_force_N" not in per[3]
     # the scalars are the first requested hole's (id 0 = entry 1), and the peg ended in id 3
     assert m["insertion_depth_mm"] == per[0]["insertion_depth_mm"]
     last = gt.holes[2].T_base_hole

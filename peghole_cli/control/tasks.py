@@ -15,7 +15,7 @@ above the workpiece), and the next insertion's move to P1 is the approach P(now)
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -175,6 +175,7 @@ class HoleOutcome:
     refused: str = ""
     skipped: str = ""
     wall_s: float = 0.0
+    withdrawal_max_force_N: float | None = None  # true peak on the peg while drawn out
 
     @property
     def success(self) -> bool:
@@ -190,6 +191,8 @@ class HoleOutcome:
             if k in m:
                 r[k] = m[k]
         r["wall_s"] = self.wall_s
+        if self.withdrawal_max_force_N is not None:
+            r["withdrawal_max_force_N"] = self.withdrawal_max_force_N
         if not self.success:
             r["reason"] = (self.refused or self.skipped or str(m.get("reflex") or "")
                            or f"not seated: depth {m.get('insertion_depth_mm', 0.0):.2f} mm < "
@@ -217,7 +220,11 @@ def insert_holes(robot: Robot, model: PandaModel, targets: list[Target], cfg: In
             out.append(HoleOutcome(t, refused=why))
             continue
         if visited is not None and k > 0:
-            stop = _retreat(robot, model, visited, cfg, approach_cfg, peg.length_m, log)
+            stop, peak = _retreat(robot, model, visited, cfg, approach_cfg, peg.length_m, truth,
+                                  log)
+            j = next((i for i, h in enumerate(out) if h.target is visited), None)
+            if j is not None and peak is not None:
+                out[j] = replace(out[j], withdrawal_max_force_N=peak)
             if stop:
                 out += [HoleOutcome(u, skipped=f"not attempted: {stop}") for u in targets[k:]]
                 return out
@@ -229,29 +236,36 @@ def insert_holes(robot: Robot, model: PandaModel, targets: list[Target], cfg: In
 
 
 def _retreat(robot: Robot, model: PandaModel, t: Target, cfg: InsertConfig,
-             approach_cfg: ApproachConfig, peg_length_m: float, log) -> str:
+             approach_cfg: ApproachConfig, peg_length_m: float, truth: SimulatorTruth | None,
+             log) -> tuple[str, float | None]:
     """Withdraw the peg from ``t`` to P1's height (admittance, `withdrawal_params`), then up its
-    axis to P0's height (`retreat_params`); "" or why it stopped."""
+    axis to P0's height (`retreat_params`).  ("" or why it stopped, the peak true force on the
+    peg while it was drawn out (simulation; None otherwise))."""
     T_fp, T_h = t.T_flange_pegtip, t.T_base_hole
     p_tip = (robot.read_once().O_T_EE @ T_fp)[:3, 3]
     what = f"the withdrawal from hole {t.hole_id}"
+    peak = None
     if float((p_tip - T_h[:3, 3]) @ T_h[:3, 2]) < approach_cfg.delta1_m - cfg.at_P1_tolerance_m:
+        probe = TruthLog(truth) if truth is not None else None
         ctl = InsertionController(withdrawal_params(cfg, model, T_fp, T_h, p_tip, peg_length_m,
-                                                    approach_cfg.delta1_m))
+                                                    approach_cfg.delta1_m), probe)
+        stop = ""
         try:
             with no_gc_pauses():
                 robot.control_joint_velocities(ctl)
         except ControlException as exc:
             robot.automatic_error_recovery()
-            return f"{what} stopped ({exc.reason}: {exc.message})"
-        if ctl.reflex:
-            return f"{what} stopped ({ctl.reflex})"
+            stop = f"{what} stopped ({exc.reason}: {exc.message})"
+        if probe is not None:
+            peak = max((float(np.linalg.norm(f[:3])) for f in probe.peg), default=0.0)
+        if stop or ctl.reflex:
+            return stop or f"{what} stopped ({ctl.reflex})", peak
         p_tip = (robot.read_once().O_T_EE @ T_fp)[:3, 3]
     try:
         res, _ = run_path(robot, retreat_params(approach_cfg, model, T_fp, T_h, p_tip))
     except ControlException as exc:
         robot.automatic_error_recovery()
-        return f"{what} stopped above the hole ({exc.reason}: {exc.message})"
+        return f"{what} stopped above the hole ({exc.reason}: {exc.message})", peak
     if not res.converged:
         log(f"warning: the move up from hole {t.hole_id} did not fully converge")
-    return ""
+    return "", peak
