@@ -208,8 +208,9 @@ def insert_holes(robot: Robot, model: PandaModel, targets: list[Target], cfg: In
 
     A hole whose lateral uncertainty is above ``cfg.max_uncertainty_fraction`` of the radial
     clearance is refused (not touched); after an insertion the peg is withdrawn up that hole's
-    axis (`control.approach.retreat_params`) before the next.  A reflex during a withdrawal
-    stops the sequence: the holes left are recorded as not attempted."""
+    axis (`insertion.withdrawal_params`, then `approach.retreat_params`) before the next.  A
+    reflex during a withdrawal stops the sequence: the holes left are recorded as not
+    attempted."""
     out: list[HoleOutcome] = []
     visited = targets[0] if targets else None  # the approach stage went to the first's P1
     for k, t in enumerate(targets):
