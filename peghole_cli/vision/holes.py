@@ -49,6 +49,11 @@ RIM_MAX_MOVE_M = 1.5e-3
 """A rim fit that moves the centre farther than this from the centroid rays' estimate (about
 3 px; the centroids are biased by at most ~1 px) has locked onto something else: not used."""
 
+SIGMA_GAP_FACTOR = 0.2
+"""Share of the rim/rays disagreement in a hole's lateral sigma (`sigma_lateral`), set so that
+the lateral errors fall within 2 sigma about 95 % of the time (measured over simulated
+placements: README, localize)."""
+
 Log = Callable[[str], None]
 Images = Callable[[int, str], np.ndarray]
 
@@ -344,7 +349,23 @@ def localize_hole(hole_groups: list[Group], clouds: list[PointCloud], T_0k: list
     p_tri = loc.robust_mean(np.array(tri_c))[0] if tri_c else np.full(3, np.nan)
     unc, unc_deg = uncertainty(rays, sig, surf0, sec, hole_groups, merge_mm, rim)
     return Hole(hole_groups, centre, a0, p_tri, unc, unc_deg, surf0.rms_m, rays,
-                len({g.view for g in hole_groups}), p_rays, rim, unc)
+                len({g.view for g in hole_groups}), p_rays, rim,
+                sigma_lateral(unc, a0, p_rays, None if rim is None else rim.centre))
+
+
+def sigma_lateral(unc_m: float, axis: np.ndarray, p_rays: np.ndarray,
+                  p_rim: np.ndarray | None) -> float:
+    """1-sigma of the centre across the axis [m]: the model's `uncertainty` and
+    ``SIGMA_GAP_FACTOR`` times the rim fit's and the rays' disagreement across the axis.
+
+    The model alone is too optimistic where one of the two estimates is off (a speckle on the
+    rim biasing every centroid alike, a rim fit caught by something else): their disagreement
+    is the one per-hole measure of that, and the error grows with it."""
+    if p_rim is None:
+        return float(unc_m)
+    d = np.asarray(p_rim, float) - np.asarray(p_rays, float)
+    gap = float(np.linalg.norm(d - axis * (d @ axis)))
+    return float(np.hypot(unc_m, SIGMA_GAP_FACTOR * gap))
 
 
 def fuse_centres(p_rim: np.ndarray, p_rays: np.ndarray, surf, weight: float, gate_m: float
