@@ -62,7 +62,9 @@ class LibfrankaStubBackend(BackendBase):
                   f"{info['libfranka']} (panda-python {info['panda_python']}), FCI protocol "
                   f"version {info['protocol_version']}", file=sys.stderr, flush=True)
             cam = config.camera
+            source: SoftwareSource | DeviceSource  # FileSource is a DeviceSource
             if bc.camera == "emulated":
+                assert self._cell is not None  # "emulated" needs fci_emulator (checked above)
                 source = SoftwareSource(rs, self._cell.calibration(), self._cell.frame,
                                         fps=bc.camera_fps)
             elif bc.camera == "realsense_file":
@@ -87,6 +89,8 @@ class LibfrankaStubBackend(BackendBase):
         return self._camera
 
     def connection_info(self) -> dict:
+        if self._robot is None:
+            raise BackendUnavailable("the robot is not connected (the backend is closed)")
         info = self._robot.connection_info()
         if self._cell is not None:
             emu = self._cell.info()
