@@ -355,15 +355,24 @@ def _peghole(*args: str) -> Any:
 
 @pytest.mark.slow
 def test_a_hidden_hole_the_pipeline_goes_on_without_or_stops_at_if_it_was_the_target(tmp_path):
+    """Through the command line on the small recording config (8 calibration views)."""
     import json
 
     run = ["reconstruct", "-c", "configs/recording-small.yaml", "--run-dir", str(tmp_path),
            "--set", "faults.camera.hidden_holes=[1]"]
-    r = _peghole(*run)
+    # with camera faults on the way, recovered by re-capturing (seed 1: a few of each)
+    flaky = ["--set", "faults.seed=1", "--set", "faults.camera.drop_probability=0.2",
+             "--set", "faults.camera.stale_probability=0.1",
+             "--set", "faults.camera.occlude_probability=0.1"]
+    r = _peghole(*run, *flaky)
     assert r.returncode == 0, r.stderr[-3000:]
+    assert "didn't arrive" in r.stderr and "stale frame" in r.stderr and "covered" in r.stderr
     holes = json.loads((tmp_path / "localize" / "holes.json").read_text())
     assert [h["id"] for h in holes["holes"]] == [0, 2, 3]
-    r = _peghole(*run, "--set", "localize.target_hole=1")  # only localize reruns
+    # the recording of the faulty run replays bit-exactly (what the pipeline saw is recorded)
+    r = _peghole("replay", str(tmp_path / "recording.mcap"), "--run-dir", str(tmp_path / "re"))
+    assert r.returncode == 0 and "bit-identical" in r.stdout + r.stderr, r.stderr[-3000:]
+    r = _peghole(*run, *flaky, "--set", "localize.target_hole=1")  # only localize reruns
     assert "Traceback" not in r.stderr
     errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
     assert r.returncode == 2 and len(errors) == 1, r.stderr[-3000:]
