@@ -91,3 +91,16 @@ def test_overlay_shows_each_holes_number():
     assert (a[:, 120:] == 128).all()  # nothing elsewhere
     c = numbered_overlay(gray, [(None, (40.0, 60.0))])
     assert (c[label] != a[label]).any()  # no number: drawn differently
+
+
+def test_lateral_sigma_grows_with_the_disagreement_across_the_axis_only():
+    axis = np.array([0.0, 0.0, 1.0])
+    p = np.array([0.5, 0.0, 0.05])
+    unc = 20e-6
+    assert H.sigma_lateral(unc, axis, p, None) == unc  # no rim fit: the model alone
+    assert H.sigma_lateral(unc, axis, p, p) == pytest.approx(unc)
+    along = H.sigma_lateral(unc, axis, p, p + [0.0, 0.0, 3e-4])
+    assert along == pytest.approx(unc)  # a gap along the axis is no lateral error
+    across = H.sigma_lateral(unc, axis, p, p + [3e-4, 0.0, 0.0])
+    assert across == pytest.approx(np.hypot(unc, H.SIGMA_GAP_FACTOR * 3e-4))
+    assert across > H.sigma_lateral(unc, axis, p, p + [1e-4, 0.0, 0.0]) > unc

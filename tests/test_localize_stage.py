@@ -48,6 +48,9 @@ def test_centres_and_axes_against_the_truth(located):
         np.testing.assert_allclose(T[:3, 3], h["p_base_m"], atol=1e-12)
         assert h["n_views"] == 2 and len(h["observations"]) == 4
         assert 0 < h["uncertainty_mm"] < 0.1
+        # the lateral 1-sigma: at least the model's, and the error is within 3 of it here
+        assert h["uncertainty_mm"] <= h["sigma_lateral_mm"] < 0.1
+        assert e_lat * 1e3 < 3 * h["sigma_lateral_mm"]
         assert h["tilt_deg"] == pytest.approx(12.0, abs=0.1)
     assert found == {0, 1}
 
