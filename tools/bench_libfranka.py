@@ -46,7 +46,9 @@ def callback_timing(n_moves: int = 4) -> None:
             move_joints(b.robot, q0 + (offs if k % 2 == 0 else 0.0), speed_scale=0.5)
         wall = time.perf_counter() - wall0
         t = np.array(b.robot.callback_s) * 1e6
-        emu = b._cell.info()["stats"]
+        cell = b._cell
+        assert cell is not None  # driver fci_emulator: the backend started the emulated cell
+        emu = cell.info()["stats"]
         st = b.robot.stats
         print(f"callback wall time per period through libfranka 0.9.2 ({len(t)} periods, "
               f"{n_moves} joint moves, {wall:.1f} s):")
