@@ -39,6 +39,7 @@ def numbered_overlay(gray: np.ndarray, marks) -> np.ndarray:
         colour = (0, 160, 255) if hole_id is None else (255, 80, 0)
         c = (int(round(u)), int(round(v)))
         cv2.circle(img, c, 14, colour, 2, cv2.LINE_AA)
-        cv2.putText(img, hole_id_label(hole_id), (c[0] + 16, c[1] - 16),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.8, colour, 2, cv2.LINE_AA)
+        for col, thick in (((255, 255, 255), 6), (colour, 2)):  # white halo: legible on speckle
+            cv2.putText(img, hole_id_label(hole_id), (c[0] + 16, c[1] - 16),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.8, col, thick, cv2.LINE_AA)
     return img
