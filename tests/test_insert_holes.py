@@ -100,10 +100,10 @@ def test_refusal_bound_is_a_fraction_of_the_radial_clearance():
     assert refusal(target(0.049), 0.0122, 0.0124, 0.5) == ""
     assert refusal(target(None), 0.0122, 0.0124, 0.5) == ""
     msg = refusal(target(0.051), 0.0122, 0.0124, 0.5)
-    assert msg.startswith("hole 5:") and "0.051 mm" in msg and "0.050 mm" in msg, msg
+    assert msg.startswith("lateral uncertainty 0.051 mm exceeds 0.050 mm"), msg
     assert "0.100 mm radial clearance" in msg
     assert refusal(target(0.051), 0.0122, 0.0124, 0.6) == ""
-    assert "hole 5" in refusal(target(0.03), 0.0122, 0.0123, 0.5)  # 0.05 mm clearance: 0.025
+    assert "exceeds 0.025 mm" in refusal(target(0.03), 0.0122, 0.0123, 0.5)  # 0.05 mm clearance
     assert "no clearance" in refusal(target(0.0), 0.0122, 0.0122, 0.5)
     big = Target(0, 5, T, T, 0.06, diameter_m=0.0126)  # the hole's own diameter wins
     assert refusal(big, 0.0122, 0.0124, 0.5) == ""
@@ -219,23 +219,23 @@ def test_an_imprecise_hole_is_refused_and_the_next_one_inserted(tmp_path):
     from tests.backend_contract import contract_config
 
     cfg = contract_config(3, localize={"target_hole": "all"})
-    T = None
-
     def doc(gt):
-        nonlocal T
         T = true_frames(gt)
         return doc_of([T[0], T[1]], sigmas=[0.2, 0.01], ids=(0, 3))
 
     gt, _, m, lines, T_tip = run_stages(cfg, tmp_path, doc)
+    T = true_frames(gt)
     per = m["per_hole"]
     assert [r["hole_id"] for r in per] == [0, 3]
     assert not m["success"] and m["holes_seated"] == 1
     refused, seated = per
     assert not refused["success"] and "insertion_depth_mm" not in refused
-    assert refused["reason"].startswith("hole 0: lateral uncertainty 0.200 mm exceeds 0.050 mm")
+    assert refused["reason"].startswith("lateral uncertainty 0.200 mm exceeds 0.050 mm")
     assert refused["sigma_lateral_mm"] == 0.2
     assert m["refused"] == refused["reason"]
-    assert any("refusing hole 0" in line for line in lines), lines
+    assert m["failure"] == f"1 of 2 holes not seated: hole 0: {refused['reason']}"
+    assert any(line.startswith("refusing hole 0: lateral uncertainty 0.200 mm")
+               for line in lines), lines
     assert seated["success"], seated
     assert seated["lateral_error_mm"] < 0.1
     d = T_tip[:3, 3] - T[1][:3, 3]

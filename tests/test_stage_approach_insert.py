@@ -42,8 +42,9 @@ def test_parse_holes_builds_a_frame_and_rejects_bad_input():
     np.testing.assert_allclose(T[:3, 3], [0.5, 0.1, 0.05])
     np.testing.assert_allclose(frame_from_axis(np.zeros(3), np.array([1.0, 0, 0]))[:3, 2],
                                [1, 0, 0])
-    for bad in ({"holes": []}, {"target": 3, "holes": doc["holes"]},
-                {"holes": [{"index": 0, "p_base_m": [0, 0], "a_base": [0, 0, 1]}]}):
+    bads: list[dict] = [{"holes": []}, {"target": 3, "holes": doc["holes"]},
+                        {"holes": [{"index": 0, "p_base_m": [0, 0], "a_base": [0, 0, 1]}]}]
+    for bad in bads:
         with pytest.raises(InputError):
             parse_holes(bad)
 
@@ -188,4 +189,4 @@ def test_metrics_judge_against_the_true_hole_nearest_the_target_not_the_same_ind
 
     gt = NS(holes=[NS(T_base_hole=frame(x)) for x in (0.40, 0.45, 0.50, 0.55)])
     est = frame(0.4502)
-    assert matching_true_hole(gt, est)[0, 3] == 0.45
+    assert matching_true_hole(gt, est)[0, 3] == 0.45  # type: ignore[arg-type]  # duck-typed

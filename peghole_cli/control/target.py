@@ -204,10 +204,9 @@ def refusal(target: Target, peg_diameter_m: float, hole_diameter_m: float,
     clearance_mm = 0.5 * (d_hole - peg_diameter_m) * 1e3
     sigma = target.sigma_lateral_mm
     if clearance_mm <= 0:
-        return (f"hole {target.hole_id}: no clearance (hole {d_hole * 1e3:.2f} mm, peg "
-                f"{peg_diameter_m * 1e3:.2f} mm)")
+        return f"no clearance (hole {d_hole * 1e3:.2f} mm, peg {peg_diameter_m * 1e3:.2f} mm)"
     bound = max_fraction * clearance_mm
     if sigma is None or sigma <= bound:
         return ""
-    return (f"hole {target.hole_id}: lateral uncertainty {sigma:.3f} mm exceeds "
-            f"{bound:.3f} mm ({max_fraction:g} of the {clearance_mm:.3f} mm radial clearance)")
+    return (f"lateral uncertainty {sigma:.3f} mm exceeds {bound:.3f} mm ({max_fraction:g} of "
+            f"the {clearance_mm:.3f} mm radial clearance)")

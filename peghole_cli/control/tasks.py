@@ -217,7 +217,7 @@ def insert_holes(robot: Robot, model: PandaModel, targets: list[Target], cfg: In
         tic = time.perf_counter()
         why = refusal(t, peg.diameter_m, hole_diameter_m, cfg.max_uncertainty_fraction)
         if why:
-            log(f"refusing {why}: not inserting into it")
+            log(f"refusing hole {t.hole_id}: {why}: not inserting into it")
             out.append(HoleOutcome(t, refused=why))
             continue
         if visited is not None and k > 0:

@@ -79,9 +79,14 @@ def run(ctx: StageContext) -> dict:
     metrics["per_hole"] = per_hole
     metrics["holes_seated"] = sum(h.success for h in holes)
     metrics["holes_requested"] = len(holes)
+    failed = [r for r in per_hole if not r["success"]]
+    if failed and (len(holes) > 1 or first.refused):
+        metrics["failure"] = (f"{len(failed)} of {len(holes)} holes not seated: "
+                              + "; ".join(f"hole {r['hole_id']}: {r['reason']}" for r in failed))
     if len(holes) > 1:
         ctx.log("holes: " + "; ".join(
-            f"{r['hole_id']} " + ("seated" if r["success"] else r["reason"]) for r in per_hole))
+            f"{r['hole_id']} " + ("seated" if r["success"] else f"not seated ({r['reason']})")
+            for r in per_hole))
     last = [h.outcome for h in inserted if h.outcome is not None]
     final = last[-1].final if last else backend.robot.read_once()
     T_tip = final.O_T_EE @ targets[0].T_flange_pegtip
