@@ -114,7 +114,7 @@ def test_cli_prints_boxes_and_writes_overlays(scan_view, tmp_path, capsys):
 
 def test_detect_stage_on_scan_folder(scan_view, tmp_path):
     from peghole_cli.config import Config
-    from peghole_cli.pipeline.context import Progress, StageContext
+    from peghole_cli.stages.context import Progress, StageContext
     from peghole_cli.stages import detect
 
     img, _ = scan_view
