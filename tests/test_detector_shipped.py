@@ -114,8 +114,8 @@ def test_cli_prints_boxes_and_writes_overlays(scan_view, tmp_path, capsys):
 
 def test_detect_stage_on_scan_folder(scan_view, tmp_path):
     from peghole_cli.config import Config
-    from peghole_cli.stages.context import Progress, StageContext
     from peghole_cli.stages import detect
+    from peghole_cli.stages.context import Progress, StageContext
 
     img, _ = scan_view
     scan = tmp_path / "scan"
