@@ -16,8 +16,8 @@ import numpy as np
 
 from peghole_cli.config import Config
 from peghole_cli.dic import synth
-from peghole_cli.pipeline.context import Progress, StageContext
 from peghole_cli.recording.codec import to_jsonable
+from peghole_cli.stages.context import Progress, StageContext
 from peghole_cli.vision.hole_centre import hole_centre
 
 W, H, F_PX, BASELINE_M = 640, 480, 640.0, 0.05
