@@ -264,15 +264,15 @@ def test_a_backend_without_truth_records_none_and_replays_none(recording):
     assert replay_backend(path).sim_truth() is None
 
 
-def test_the_committed_recording_predates_the_channel_and_has_no_truth():
+def test_the_committed_recording_carries_the_simulator_truth():
+    """Regenerated with the channel: its replay serves truth (recordings without it give None,
+    see the test above)."""
     from pathlib import Path
 
     path = Path(__file__).parent.parent / "recordings" / "small.mcap"
-    if not path.is_file():
-        pytest.skip("no committed recording")
-    if any(True for _ in iter_messages(path, topics=["/ground_truth/contact"])):
-        pytest.skip("regenerated with the simulator-truth channel")
-    assert replay_backend(path).sim_truth() is None
+    assert path.is_file(), "recordings/small.mcap is committed"
+    assert any(True for _ in iter_messages(path, topics=["/ground_truth/contact"]))
+    assert replay_backend(path).sim_truth() is not None
 
 
 def test_the_recorder_passes_only_the_contracts_through(tmp_path):
