@@ -118,8 +118,11 @@ def start_viz(run_dir: Path, *extra: str) -> tuple[subprocess.Popen, int, str]:
     """`peghole viz RUN_DIR` in a child process; returns (process, server pid, URL)."""
     cmd = [sys.executable, "-c", "import sys; from peghole_cli.cli import main; sys.exit(main())",
            "viz", str(run_dir), *extra]
+    # Ctrl-C as in a terminal: a runner started in the background (`cmd &` without job control)
+    # hands SIGINT down ignored, and a Python child then never sees KeyboardInterrupt.
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            cwd=Path(__file__).resolve().parents[1])
+                            cwd=Path(__file__).resolve().parents[1],
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert proc.stdout is not None
     lines = []
     deadline = time.monotonic() + 120
