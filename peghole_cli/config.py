@@ -54,13 +54,14 @@ _Pos1e6 = Annotated[float, Field(ge=1e-06, le=1000000.0)]
 _Upto0_05 = Annotated[float, Field(ge=0.0, le=0.05)]
 _Upto0_1 = Annotated[float, Field(ge=0.0, le=0.1)]
 _Upto1 = Annotated[float, Field(ge=0.0, le=1.0)]
-_Upto10 = Annotated[float, Field(ge=0.0, le=10.0)]
+Upto10 = Annotated[float, Field(ge=0.0, le=10.0)]
 _Upto150 = Annotated[float, Field(ge=0.0, le=150.0)]
 _Upto1e4 = Annotated[float, Field(ge=0.0, le=10000.0)]
 _Upto1e5 = Annotated[float, Field(ge=0.0, le=100000.0)]
 _Upto1e6 = Annotated[float, Field(ge=0.0, le=1000000.0)]
-_Upto1e5x7 = tuple[_Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5]
-_Upto1e6x7 = tuple[_Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6]
+# Per-joint gains, public for the backends' own config models (backends/<name>/config.py).
+Upto1e5x7 = tuple[_Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5]
+Upto1e6x7 = tuple[_Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6]
 _KObserver7 = tuple[
     _KObserver, _KObserver, _KObserver, _KObserver, _KObserver, _KObserver, _KObserver
 ]

@@ -6,18 +6,11 @@ this kind without importing mujoco.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Literal
 
 from pydantic import Field
 
-from peghole_cli.config import BackendSection, Perturbation
-
-_Upto10 = Annotated[float, Field(ge=0.0, le=10.0)]
-_Upto1e5 = Annotated[float, Field(ge=0.0, le=100000.0)]
-_Upto1e6 = Annotated[float, Field(ge=0.0, le=1000000.0)]
-_Upto1e5x7 = tuple[_Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5]
-_Upto1e6x7 = tuple[_Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6]
-
+from peghole_cli.config import BackendSection, Perturbation, Upto1e5x7, Upto1e6x7, Upto10
 
 
 class MujocoBackendConfig(BackendSection):
@@ -26,11 +19,11 @@ class MujocoBackendConfig(BackendSection):
         0.001, gt=0.0, le=0.001,
         description="Physics time step [s]; the 1 ms control period is an integer number of steps.",
     )
-    velocity_gain_Nm_s_per_rad: _Upto1e5x7 = Field(
+    velocity_gain_Nm_s_per_rad: Upto1e5x7 = Field(
         (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0),
         description="Gains of the emulated internal joint-velocity loop of the Panda [N m s/rad].",
     )
-    position_gain_Nm_per_rad: _Upto1e6x7 = Field(
+    position_gain_Nm_per_rad: Upto1e6x7 = Field(
         (3000.0, 3000.0, 3000.0, 3000.0, 1250.0, 750.0, 250.0),
         description=(
             "Gains on the integral of the joint-velocity error (the commanded velocity integrated "
@@ -38,7 +31,7 @@ class MujocoBackendConfig(BackendSection):
             "velocity loop."
         ),
     )
-    armature_kgm2: tuple[_Upto10, _Upto10, _Upto10, _Upto10, _Upto10, _Upto10, _Upto10] = Field(
+    armature_kgm2: tuple[Upto10, Upto10, Upto10, Upto10, Upto10, Upto10, Upto10] = Field(
         (0.1, 0.1, 0.1, 0.1, 0.05, 0.05, 0.05),
         description=(
             "Reflected rotor inertia of each joint in the plant (motor side of the torque sensor) "

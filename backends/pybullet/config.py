@@ -6,17 +6,11 @@ this kind without importing pybullet.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Literal
 
 from pydantic import Field
 
-from peghole_cli.config import BackendSection, Perturbation
-
-_Upto1e5 = Annotated[float, Field(ge=0.0, le=100000.0)]
-_Upto1e6 = Annotated[float, Field(ge=0.0, le=1000000.0)]
-_Upto1e5x7 = tuple[_Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5, _Upto1e5]
-_Upto1e6x7 = tuple[_Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6, _Upto1e6]
-
+from peghole_cli.config import BackendSection, Perturbation, Upto1e5x7, Upto1e6x7
 
 
 class PybulletBackendConfig(BackendSection):
@@ -25,14 +19,14 @@ class PybulletBackendConfig(BackendSection):
         0.001, gt=0.0, le=0.001,
         description="Physics time step [s]; the 1 ms control period is an integer number of steps.",
     )
-    velocity_gain_Nm_s_per_rad: _Upto1e5x7 = Field(
+    velocity_gain_Nm_s_per_rad: Upto1e5x7 = Field(
         (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0),
         description=(
             "Gains of the emulated internal joint-velocity loop of the Panda [N m s/rad] "
             "(evaluated implicitly: pybullet has no rotor inertia)."
         ),
     )
-    position_gain_Nm_per_rad: _Upto1e6x7 = Field(
+    position_gain_Nm_per_rad: Upto1e6x7 = Field(
         (3000.0, 3000.0, 3000.0, 3000.0, 1250.0, 750.0, 250.0),
         description=(
             "Gains on the integral of the joint-velocity error of the emulated internal loop "
