@@ -267,12 +267,57 @@ class TargetConfig(Section):
     yaw_deg: Deg = Field(0.0, description="Yaw of the placed target about the base z axis [deg].")
 
 
+class AppearanceConfig(Section):
+    """What a real IR image brings (issue 20): see `peghole_cli.scene.appearance`."""
+
+    randomize: bool = Field(
+        False,
+        description=(
+            "Draw every appearance factor from the scene seed (the fields below are then "
+            "ignored)."
+        ),
+    )
+    hole_interior: Literal["dark", "bright", "textured"] = Field(
+        "dark",
+        description="What is seen through the holes: dark, bright, or a textured surface.",
+    )
+    rim_highlight: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="Glint of the chamfer just inside each hole's rim (0 = none, 1 = white).",
+    )
+    specular: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description="Specular reflectance of the sheet (0 = matte paint).",
+    )
+    illumination_gradient: float = Field(
+        0.0, ge=0.0, le=0.8,
+        description="Relative illumination change from the image centre to its corner.",
+    )
+    vignetting: float = Field(
+        0.0, ge=0.0, le=0.8,
+        description="Relative darkening at the image corners.",
+    )
+    blur_px: float = Field(0.0, ge=0.0, le=5.0, description="Optical blur (Gaussian sigma) [px].")
+    exposure: float = Field(
+        1.0, gt=0.2, lt=5.0,
+        description="Exposure gain on top of camera.exposure.",
+    )
+
+
 class SceneConfig(Section):
     seed: int = Field(
         0, ge=0, le=2**32 - 1,
         description=(
             "Seed of the simulated placement, speckle and noise; the same seed gives the same "
             "world."
+        ),
+    )
+    cell_seed: int | None = Field(
+        None, ge=0, le=2**32 - 1,
+        description=(
+            "Seed of the cell: the plant perturbations, the camera mount error and the image "
+            "noise while the calibration target is placed (the workpiece is not on the table "
+            "then). Unset: scene.seed. Trials of one cell_seed share a calibration."
         ),
     )
     table_height_m: float = Field(
@@ -292,6 +337,15 @@ class SceneConfig(Section):
         default_factory=TargetConfig,
         description="Planar calibration target.",
     )
+    appearance: AppearanceConfig = Field(
+        default_factory=AppearanceConfig,
+        description="Appearance randomization of the simulated images (hole interior, rim, ...).",
+    )
+
+    @property
+    def cell(self) -> int:
+        """The seed of the cell's draws (`cell_seed`, else `seed`)."""
+        return self.seed if self.cell_seed is None else self.cell_seed
 
 
 class CameraConfig(Section):

@@ -147,9 +147,9 @@ def test_failure_categories_from_the_stage_and_the_insert_metrics():
 
 # --------------------------------------------------------------------------- real sweeps
 
-# Four trials of calibrate + scan of one placement with a varied settle time: the trials share
-# one calibration (one calibrate key), the scans differ per trial.
-ARGS = ["--trials", "4", "--until", "scan", "--vary", "scene.seed=5",
+# Four trials of calibrate + scan, four placements (seeds 0-3) of one cell, with a varied settle
+# time: the trials share one calibration (one calibrate key), the scans differ per trial.
+ARGS = ["--trials", "4", "--until", "scan",
         "--vary", "scan.settle_s=uniform(0.03,0.06)"]
 
 

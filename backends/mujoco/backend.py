@@ -24,7 +24,16 @@ from peghole_cli.scene.world import Scene, build_scene, stream
 from .camera import MujocoStereoCamera
 from .config import MujocoBackendConfig
 from .robot import MujocoRobot
-from .world import ARM_TYPE, PEG, TARGET_AWAY_M, TARGET_BODY, build_model, quat
+from .world import (
+    ARM_TYPE,
+    PEG,
+    TARGET_AWAY_M,
+    TARGET_BODY,
+    WORKPIECE_AWAY_M,
+    WORKPIECE_BODY,
+    build_model,
+    quat,
+)
 
 
 def _warnings_to_stderr_only() -> None:
@@ -92,6 +101,7 @@ class MujocoBackend(BackendBase):
         self.data.qpos[:7] = config.robot.q_home_rad
         self._peg = self.model.geom(PEG).id
         self._target_mocap = self.model.body_mocapid[self.model.body(TARGET_BODY).id]
+        self._workpiece = self.model.body(WORKPIECE_BODY).id
         self._target_present = False
         self._robot = MujocoRobot(self.model, self.data, config, self.scene.plant_dynamics,
                                   contact_force_N=self._contact_force_norm)
@@ -111,10 +121,22 @@ class MujocoBackend(BackendBase):
         return self.scene.ground_truth(self._target_present)
 
     def place_calibration_target(self, present: bool) -> None:
-        """Move the target (a mocap body) to its place, or back below the table. No time passes."""
+        """Move the target (a mocap body) to its place, or back below the table. No time passes.
+
+        The cell is calibrated before a workpiece is placed: while the target is on the table the
+        workpiece is below it and the image noise comes from the cell's stream, so that the
+        calibration is a function of the cell alone (trials of one ``scene.cell_seed`` share
+        it).  Taking the target away brings the workpiece and restarts the placement's own noise
+        stream, so a scan sees the same noise whether the calibration ran here or was shared."""
         T = self.scene.T_base_target_placed
         self.data.mocap_pos[self._target_mocap] = T[:3, 3] if present else TARGET_AWAY_M
         self.data.mocap_quat[self._target_mocap] = quat(T[:3, :3]) if present else (1, 0, 0, 0)
+        T_wp = self.scene.T_base_workpiece
+        self.model.body_pos[self._workpiece] = (T_wp[:3, 3] + WORKPIECE_AWAY_M if present
+                                                else T_wp[:3, 3])
+        if bool(present) != self._target_present:
+            seed = self.config.scene.cell if present else self.config.scene.seed
+            self._camera.rng = stream(seed, "calibration_noise" if present else "noise")
         self._target_present = bool(present)
         mujoco.mj_forward(self.model, self.data)
 

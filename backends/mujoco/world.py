@@ -33,6 +33,10 @@ PEG = "peg"
 LEFT_CAM, RIGHT_CAM = "ir_left", "ir_right"
 TARGET_BODY = "calibration_target"
 TARGET_AWAY_M = np.array([0.0, 0.0, -2.0])
+WORKPIECE_BODY = "workpiece"
+# Where the workpiece waits (an offset from its placement) while the cell is calibrated: below
+# the table and apart from the stowed target.
+WORKPIECE_AWAY_M = np.array([1.0, 1.0, -2.0])
 R_CV_MJ = np.diag([1.0, -1.0, -1.0])
 """OpenCV optical frame (z forward, y down) → MuJoCo camera frame (-z forward, y up)."""
 
@@ -86,7 +90,7 @@ def _textured_mesh(spec, name: str, verts, faces, uv) -> None:
 
 def add_workpiece(spec: mujoco.MjSpec, scene: Scene, contact: ContactParams) -> None:
     wp = scene.workpiece
-    body = spec.worldbody.add_body(name="workpiece")
+    body = spec.worldbody.add_body(name=WORKPIECE_BODY)
     _place(body, scene.T_base_workpiece)
     _texture(spec, "speckle", wp.texture)
     _textured_mesh(spec, "sheet_top", wp.vertices_m, wp.faces, wp.texcoords)

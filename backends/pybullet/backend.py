@@ -28,7 +28,7 @@ from peghole_cli.scene.world import Scene, build_scene, stream
 from .camera import PybulletStereoCamera, load_renderer, quiet_plugin_output, unload_renderer
 from .config import PybulletBackendConfig
 from .robot import PybulletRobot
-from .world import TARGET_AWAY_M, build_world, xyzw
+from .world import TARGET_AWAY_M, WORKPIECE_AWAY_M, build_world, xyzw
 
 
 def peg_contact_wrench(client: int, body: int, link: int | None,
@@ -97,6 +97,16 @@ class PybulletBackend(BackendBase):
         quat = xyzw(T[:3, :3]) if present else (0.0, 0.0, 0.0, 1.0)
         p.resetBasePositionAndOrientation(self.world.target, list(pos), list(quat),
                                           physicsClientId=self.client)
+        # As on MuJoCo: the cell is calibrated without the workpiece on the table and with the
+        # cell's noise stream, so the calibration depends on the cell alone.
+        T_wp = self.scene.T_base_workpiece
+        p_wp = T_wp[:3, 3] + (WORKPIECE_AWAY_M if present else 0.0)
+        for body in self.world.workpiece_all:
+            p.resetBasePositionAndOrientation(body, p_wp.tolist(), xyzw(T_wp[:3, :3]),
+                                              physicsClientId=self.client)
+        if bool(present) != self._target_present:
+            seed = self.config.scene.cell if present else self.config.scene.seed
+            self._camera.rng = stream(seed, "calibration_noise" if present else "noise")
         self._target_present = bool(present)
 
     def T_base_pegtip(self) -> np.ndarray:

@@ -58,6 +58,8 @@ period); 0.5 mm keeps ~12 and is still 50 steps of travel at the insertion's 10 
 MAX_COMPOUND_CHILDREN = 16
 """pybullet's ``MAX_COMPOUND_COLLISION_SHAPES``: children beyond it are dropped without a word."""
 TARGET_AWAY_M = np.array([0.0, 0.0, -2.0])
+# Where the workpiece waits (an offset from its placement) while the cell is calibrated.
+WORKPIECE_AWAY_M = np.array([1.0, 1.0, -2.0])
 CHECKER_UPSAMPLE = 4
 
 
@@ -73,6 +75,8 @@ class World:
     workpiece: tuple[int, ...]
     """The workpiece's collision bodies (its visual surface is a body of its own)."""
     target: int
+    workpiece_all: tuple[int, ...] = ()
+    """Every body of the workpiece, seen or colliding (all placed at T_base_workpiece)."""
 
 
 def xyzw(R: np.ndarray) -> list[float]:
@@ -287,17 +291,18 @@ def _box_bodies(c: int, boxes, T: np.ndarray) -> tuple[int, ...]:
     return tuple(bodies)
 
 
-def add_workpiece(c: int, scene: Scene, tmp: Path) -> tuple[int, ...]:
+def add_workpiece(c: int, scene: Scene, tmp: Path) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """The speckled top surface and the end flanges (seen), and the collision boxes (chords,
-    hole rings, flanges) in static bodies of at most 16 boxes each; returns those bodies."""
+    hole rings, flanges) in static bodies of at most 16 boxes each; returns those collision
+    bodies, and every body of the workpiece."""
     wp = scene.workpiece
     boxes = wp.boxes
     T = scene.T_base_workpiece
     tex = _texture(tmp, "speckle", wp.texture)
     verts = np.asarray(wp.vertices_m, dtype=float)
     faces = np.asarray(wp.faces, dtype=int)
-    _textured_body(c, tmp, "sheet_top", verts, faces, wp.texcoords, _vertex_normals(verts, faces),
-                   tex, T)
+    top = _textured_body(c, tmp, "sheet_top", verts, faces, wp.texcoords,
+                         _vertex_normals(verts, faces), tex, T)
     # The end flanges are seen (plain white); the other boxes are collision only.
     legs = [boxes[i] for i in wp.leg_boxes]
     vis = p.createVisualShapeArray(
@@ -305,12 +310,13 @@ def add_workpiece(c: int, scene: Scene, tmp: Path) -> tuple[int, ...]:
         visualFramePositions=[b.T_workpiece_box[:3, 3].tolist() for b in legs],
         visualFrameOrientations=[xyzw(b.T_workpiece_box[:3, :3]) for b in legs],
         rgbaColors=[(0.85, 0.85, 0.85, 1.0)] * len(legs), physicsClientId=c)
-    p.createMultiBody(0.0, -1, vis, T[:3, 3].tolist(), xyzw(T[:3, :3]), physicsClientId=c)
+    flanges = p.createMultiBody(0.0, -1, vis, T[:3, 3].tolist(), xyzw(T[:3, :3]),
+                                physicsClientId=c)
     bodies = _box_bodies(c, boxes, T)
     n = sum(len(p.getCollisionShapeData(b, -1, physicsClientId=c)) for b in bodies)
     if n != len(boxes):
         raise RuntimeError(f"pybullet kept {n} of the workpiece's {len(boxes)} collision boxes")
-    return bodies
+    return bodies, (top, flanges, *bodies)
 
 
 def add_table(c: int, scene: Scene) -> int:
@@ -378,6 +384,6 @@ def build_world(c: int, scene: Scene, urdf: str, tmp: Path) -> World:
                                 contactBreakingThreshold=CONTACT_BREAKING_M, physicsClientId=c)
     robot, arm, flange, peg, fingers = load_robot(c, pybullet_urdf(urdf, scene, tmp))
     add_table(c, scene)
-    wp = add_workpiece(c, scene, tmp)
+    wp, wp_all = add_workpiece(c, scene, tmp)
     target = add_target(c, scene, tmp)
-    return World(robot, arm, flange, peg, fingers, wp, target)
+    return World(robot, arm, flange, peg, fingers, wp, target, wp_all)

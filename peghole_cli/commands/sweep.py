@@ -25,7 +25,8 @@ some failed, 2 for a bad option, config or --vary.""")
               help="Base YAML config of every trial (default: configs/default.yaml if it exists).")
 @click.option("--spec", "spec_file", type=click.Path(path_type=Path), default=None,
               help="A sweep file with a top-level `sweep:` mapping (config, trials, seed_start, "
-                   "vary, set, workers, executor, address, out, until, share_calibration); "
+                   "vary, set, workers, executor, address, out, until, cell_seed, "
+                   "share_calibration); "
                    "command-line options override it.")
 @click.option("--trials", type=int, default=None, help="Number of trials.")
 @click.option("--seed-start", "seed_start", type=int, default=None,
@@ -44,6 +45,11 @@ some failed, 2 for a bad option, config or --vary.""")
                    "Ray.")
 @click.option("--until", type=click.Choice(STAGE_NAMES), default=None,
               help="Run each trial's pipeline up to this stage (default: insert).")
+@click.option("--cell-seed", "cell_seed", default=None, metavar="N|trial",
+              help="scene.cell_seed of every trial: the cell (plant perturbations, camera mount, "
+                   "calibration) they share, so they share one calibration; `trial`: each trial "
+                   "its own cell (cell seed = its scene.seed). Default: the config's "
+                   "scene.cell_seed, else SEED_START.")
 @click.option("--no-share-calibration", "no_share", is_flag=True, default=None,
               help="Calibrate in every trial even where the calibrate stage key is the same.")
 @click.option("--retry-failed", is_flag=True, default=None,
@@ -51,7 +57,7 @@ some failed, 2 for a bad option, config or --vary.""")
 @click.option("--out", type=click.Path(path_type=Path), default=None,
               help="Sweep directory (required here or in the sweep file).")
 def sweep_cmd(config, spec_file, trials, seed_start, vary, overrides, workers, executor, address,
-              until, no_share, retry_failed, out):
+              until, cell_seed, no_share, retry_failed, out):
     from peghole_cli.commands.common import resolve_config_path
     from peghole_cli.sweep.driver import run_sweep
     from peghole_cli.sweep.spec import merge_options, read_sweep_file
@@ -59,7 +65,7 @@ def sweep_cmd(config, spec_file, trials, seed_start, vary, overrides, workers, e
     file_opts = read_sweep_file(spec_file) if spec_file is not None else {}
     cli = {"config": config, "trials": trials, "seed_start": seed_start, "vary": vary,
            "overrides": overrides, "workers": workers, "executor": executor, "address": address,
-           "until": until, "share_calibration": False if no_share else None,
+           "until": until, "cell_seed": cell_seed, "share_calibration": False if no_share else None,
            "retry_failed": True if retry_failed else None, "out": out}
     if config is None and "config" not in file_opts:
         cli["config"] = resolve_config_path(None)

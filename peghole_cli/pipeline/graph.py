@@ -7,7 +7,8 @@ A stage module (``peghole_cli.stages.<name>``) provides::
     def key_extra(config) -> str       # optional: more key material (e.g. a model file's hash)
 
 A stage reads only the artefacts of its ``inputs`` (``ctx.input_dir(name)``) and the config
-sections in ``sections``; those, its version and its inputs' keys make its key.
+sections in ``sections``; those (less the dotted keys in ``ignore``, which it provably does not
+depend on), its version and its inputs' keys make its key.
 
 Rules that keep every run replayable bit-exactly (``peghole replay``):
 - never branch on ``config.backend.kind``; ``ctx.ground_truth() is not None`` says whether
@@ -36,6 +37,9 @@ class StageSpec:
     sections: tuple[str, ...]
     uses_backend: bool
     module: str = ""
+    ignore: tuple[str, ...] = ()
+    """Dotted config keys inside ``sections`` left out of the key: what the stage's outputs do
+    not depend on (the calibrate stage and the placement; tests/test_cell_seed.py shows it)."""
 
     @property
     def module_name(self) -> str:
@@ -56,7 +60,11 @@ class StageSpec:
 
 
 STAGES: tuple[StageSpec, ...] = (
-    StageSpec("calibrate", (), (*_WORLD, "calibrate"), True),
+    # The cell is calibrated without the workpiece (see the backends' place_calibration_target):
+    # the placement, the workpiece and the trial's seed do not reach it; the cell's seed does
+    # (calibrate.key_extra).
+    StageSpec("calibrate", (), (*_WORLD, "calibrate"), True,
+              ignore=("scene.seed", "scene.cell_seed", "scene.placement", "scene.workpiece")),
     StageSpec("scan", ("calibrate",), (*_WORLD, "scan"), True),
     StageSpec("detect", ("scan",), ("detect",), False),
     StageSpec("reconstruct", ("calibrate", "scan", "detect"), ("reconstruct",), False),

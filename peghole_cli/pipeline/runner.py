@@ -81,6 +81,18 @@ def manifest_digest(manifest: dict) -> str:
     return digest({k: v for k, v in manifest.items() if k != "digest"})
 
 
+def _without(sections: dict, ignore: tuple[str, ...]) -> dict:
+    """``sections`` less the dotted keys of ``ignore`` (a key that is absent is fine)."""
+    for dotted in ignore:
+        *path, last = dotted.split(".")
+        node: Any = sections
+        for part in path:
+            node = node.get(part) if isinstance(node, dict) else None
+        if isinstance(node, dict):
+            node.pop(last, None)
+    return sections
+
+
 def failure_reason(name: str, metrics: dict) -> str:
     """Why a stage's task failed, from its metrics (the same words every time it is asked)."""
     reflex = metrics.get("reflex")
@@ -155,7 +167,9 @@ class Runner:
                 "stage": name,
                 "version": str(getattr(mod, "VERSION", "0")),
                 "peghole": peghole_cli.__version__,
-                "sections": {sec: json.loads(self.config.section_json(sec)) for sec in s.sections},
+                "sections": _without(
+                    {sec: json.loads(self.config.section_json(sec)) for sec in s.sections},
+                    s.ignore),
                 "inputs": {i: self.key(i) for i in s.inputs},
                 "extra": extra,
             })

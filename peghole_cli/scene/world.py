@@ -1,8 +1,11 @@
 """The backend-neutral simulated world, seeded by ``scene.seed``: same seed → same world.
 
 `build_scene` draws, from independent random streams of the seed, the workpiece placement, the
-speckle, the plant perturbations (masses, friction, camera mount, load) and the image noise
-generator the backend uses.  `Scene.ground_truth` is for metrics and tests only.
+speckle and the image noise generator the backend uses; the plant perturbations (masses,
+friction, camera mount, load) and the image noise while the calibration target is placed come
+from the cell's seed (``scene.cell_seed``, else ``scene.seed``): they belong to the cell, not to
+the placement, so trials of one cell can share its calibration.  `Scene.ground_truth` is for
+metrics and tests only.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from peghole_cli.scene.target import CalibrationTarget, make_target, placed_T_ba
 from peghole_cli.scene.tool import nominal_T_flange_camera, nominal_T_flange_pegtip
 from peghole_cli.scene.workpiece import Workpiece, make_workpiece
 
-STREAMS = {"placement": 0, "speckle": 1, "perturbation": 2, "noise": 3}
+STREAMS = {"placement": 0, "speckle": 1, "perturbation": 2, "noise": 3, "calibration_noise": 4}
 
 
 def stream(seed: int, name: str) -> np.random.Generator:
@@ -96,7 +99,7 @@ def build_scene(config: Config) -> Scene:
     seed = sc.seed
     wp = make_workpiece(sc.workpiece, speckle_radius_m(config), stream(seed, "speckle"))
     T_bw = sample_T_base_workpiece(sc.placement, sc.table_height_m, stream(seed, "placement"))
-    rng_p = stream(seed, "perturbation")
+    rng_p = stream(sc.cell, "perturbation")
     dyn = perturbed_dynamics(nominal_dynamics(config.robot), pert, rng_p)
     T_fc = perturb_mount(nominal_T_flange_camera(config.camera), pert, rng_p)
     target = make_target(sc.target)

@@ -28,6 +28,15 @@ from peghole_cli.vision.viewpoints import PinholeView
 VERSION = "1"
 
 
+def key_extra(config) -> str:
+    """The cell's seed (the graph leaves ``scene.seed`` out of this stage's key); with faults
+    configured also ``scene.seed``, which seeds the fault stream, and the faults themselves."""
+    extra = f"cell={config.scene.cell}"
+    if config.faults.active:
+        extra += f";seed={config.scene.seed};faults={config.section_json('faults')}"
+    return extra
+
+
 def run(ctx: StageContext) -> dict:
     cfg = ctx.config
     sec = cfg.calibrate

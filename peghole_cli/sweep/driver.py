@@ -114,7 +114,8 @@ def run_sweep(spec: SweepSpec, stream=None) -> dict:
         "config": str(spec.config_path) if spec.config_path else None, "trials": spec.trials,
         "seed_start": spec.seed_start, "vary": {k: d.text for k, d in spec.vary},
         "set": spec.overrides, "until": spec.until, "executor": spec.executor,
-        "workers": spec.workers, "share_calibration": spec.share_calibration}, indent=2) + "\n")
+        "workers": spec.workers, "cell_seed": spec.cell_seed,
+        "share_calibration": spec.share_calibration}, indent=2) + "\n")
 
     rows: dict[int, dict] = {}
     todo: list[TrialPlan] = []

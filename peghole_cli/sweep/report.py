@@ -17,7 +17,7 @@ import numpy as np
 ERRORS = ("hole_position_error_mm", "target_lateral_error_mm", "hole_axis_error_deg",
           "peak_peg_force_N", "observer_rms_error_N")
 PERCENTILES = (50, 90, 95, 99)
-_COLUMNS = ("trial", "seed", "success", "category", "failed_stage", "target_hole",
+_COLUMNS = ("trial", "seed", "cell_seed", "success", "category", "failed_stage", "target_hole",
             "hole_position_error_mm", "hole_axis_error_deg", "target_lateral_error_mm",
             "hole_position_error_mm_max", "hole_axis_error_deg_max", "insertion_depth_mm",
             "peak_peg_force_N", "observer_rms_error_N", "holes_requested", "holes_seated",

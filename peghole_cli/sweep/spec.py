@@ -18,7 +18,7 @@ from peghole_cli.sweep.dist import Dist, VaryError, parse_dist, parse_vary
 
 EXECUTORS = ("local", "ray")
 _SPEC_KEYS = {"config", "trials", "seed_start", "vary", "set", "workers", "executor", "address",
-              "out", "until", "share_calibration", "retry_failed"}
+              "out", "until", "cell_seed", "share_calibration", "retry_failed"}
 
 
 @dataclass
@@ -35,6 +35,9 @@ class SweepSpec:
     until: str = STAGE_NAMES[-1]
     share_calibration: bool = True
     retry_failed: bool = False
+    cell_seed: int | str | None = None
+    """scene.cell_seed of every trial; "trial": each trial's own seed; None: the config's, else
+    seed_start (one cell, one calibration, for the whole sweep)."""
 
     @property
     def targets(self) -> tuple[str, ...]:
@@ -52,6 +55,14 @@ class SweepSpec:
         if self.until not in STAGE_NAMES:
             raise UserError(f"--until {self.until}: unknown stage; stages: "
                             f"{', '.join(STAGE_NAMES)}")
+        if isinstance(self.cell_seed, str):
+            if self.cell_seed.strip().isdigit():
+                self.cell_seed = int(self.cell_seed)
+            elif self.cell_seed != "trial":
+                raise UserError(f"--cell-seed {self.cell_seed}: give a seed (0 or more) or "
+                                f"`trial`")
+        if isinstance(self.cell_seed, int) and not 0 <= self.cell_seed <= 2**32 - 1:
+            raise UserError(f"--cell-seed {self.cell_seed}: must be in [0, 2**32 - 1]")
         keys = [k for k, _ in self.vary]
         dup = sorted({k for k in keys if keys.count(k) > 1})
         if dup:
@@ -115,6 +126,7 @@ def merge_options(file_opts: dict, cli: dict[str, Any]) -> SweepSpec:
         workers=int(pick("workers", 1)), executor=str(pick("executor", "local")),
         address=pick("address"), until=str(pick("until", STAGE_NAMES[-1])),
         share_calibration=bool(pick("share_calibration", True)),
+        cell_seed=pick("cell_seed"),
         retry_failed=bool(pick("retry_failed", False)))
     spec.check()
     return spec
@@ -134,7 +146,8 @@ class TrialPlan:
 
     def task(self, spec: SweepSpec) -> dict:
         """What a worker needs, as plain data (a resolved config, no file paths to read)."""
-        return {"index": self.index, "name": self.name, "seed": self.seed, "values": self.values,
+        return {"index": self.index, "name": self.name, "seed": self.seed,
+                "cell_seed": self.config.scene.cell, "values": self.values,
                 "overrides": self.overrides, "config_yaml": dump_config(self.config),
                 "config_path": str(spec.config_path.absolute()) if spec.config_path else None,
                 # Absolute: a Ray worker's working directory is not the driver's.
@@ -168,6 +181,14 @@ def _config_message(exc: ConfigError) -> str:
     return "; ".join(line.split("): ", 1)[-1] if "(with --set" in line else line for line in lines)
 
 
+def _cell_seed(spec: SweepSpec, base: Config, seed: int) -> int:
+    if spec.cell_seed == "trial":
+        return seed
+    if isinstance(spec.cell_seed, int):
+        return spec.cell_seed
+    return base.scene.cell_seed if base.scene.cell_seed is not None else spec.seed_start
+
+
 def plan_trials(spec: SweepSpec) -> tuple[Config, list[TrialPlan]]:
     """Every trial's config, validated; a bad --vary raises `VaryError` naming it."""
     base = load_config(spec.config_path, spec.overrides)
@@ -185,7 +206,8 @@ def plan_trials(spec: SweepSpec) -> tuple[Config, list[TrialPlan]]:
                 raise VaryError(f"--vary {key}={dist.text}: trial {i} (seed {seed}) drew "
                                 f"{values[key]!r}, which the config rejects: "
                                 f"{_config_message(exc)}") from None
-        overrides = [*spec.overrides, f"scene.seed={seed}", *varied]
+        overrides = [*spec.overrides, f"scene.seed={seed}",
+                     f"scene.cell_seed={_cell_seed(spec, base, seed)}", *varied]
         try:
             cfg = load_config(spec.config_path, overrides)
         except ConfigError as exc:

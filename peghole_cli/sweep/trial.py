@@ -216,7 +216,8 @@ def run_trial(task: dict) -> dict:
         reason = ""
     row: dict[str, Any] = {
         "trial": task["index"], "name": task["name"], "seed": task["seed"],
-        "values": task["values"], "success": category == "", "category": category,
+        "cell_seed": task.get("cell_seed"), "values": task["values"],
+        "success": category == "", "category": category,
         "failed_stage": failed_stage if category else "", "reason": reason,
         "calibration_shared": shared, "run_dir": str(run_dir), "digest": task["digest"],
         **row_metrics(stages),
@@ -277,7 +278,8 @@ def run_task(task: dict) -> dict:
 def crash_row(task: dict, reason: str) -> dict:
     """The row of a trial whose worker died (segfault, out of memory, a lost node)."""
     row = {"trial": task["index"], "name": task["name"], "seed": task["seed"],
-           "values": task["values"], "success": False, "category": "crash", "failed_stage": "",
+           "cell_seed": task.get("cell_seed"), "values": task["values"], "success": False,
+           "category": "crash", "failed_stage": "",
            "reason": reason[:300], "calibration_shared": False, "run_dir": task["run_dir"],
            "digest": task["digest"], **row_metrics({}), "wall_s": {}, "ran": {},
            "wall_trial_s": 0.0}
