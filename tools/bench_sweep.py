@@ -8,8 +8,8 @@ same small cell (320 x 180 images, 4 calibration views; the figures are for the 
 and its scaling, not for the full-size pipeline, whose trial is ~20x longer).  Trials per hour
 are counted from the executor's start (worker spawn or Ray start included) to the last result;
 "wall" adds the planning and preflight of the command.  Scaling efficiency = (2-worker rate /
-1-worker rate) / 2, measured in the same run.  Sharing: the same four trials (one placement,
-the scan's settle time varied) with one shared calibration against a calibration per trial.
+1-worker rate) / 2, measured in the same run.  Sharing: the same four placements of one cell
+(``--cell-seed 0``) with one shared calibration against a calibration per trial.
 """
 
 from __future__ import annotations
@@ -64,7 +64,8 @@ def main() -> int:
         have_ray = not args.no_ray
     except ImportError:
         have_ray = False
-    same_cell = ["--vary", "scene.seed=5", "--vary", "scan.settle_s=uniform(0.03,0.06)"]
+    # N placements (seeds 0..N-1) of one cell: one calibration for all of them when shared.
+    same_cell = ["--cell-seed", "0"]
     cases = {
         "local_1w": ["--workers", "1"],
         "local_2w": ["--workers", "2"],
