@@ -125,7 +125,12 @@ def main(argv=None) -> int:
     tilt_hit: dict[str, int] = {}
     missed_tilts: list[float] = []
     err_by_tilt: dict[str, list[float]] = {}
+    # Per hole interior of a randomized world (`scene.appearance`; "plain" = not randomized).
+    kind_pos: dict[str, int] = {}
+    kind_hit: dict[str, int] = {}
+    kind_err: dict[str, list[float]] = {}
     for rec in recs:
+        kind = rec.get("appearance", {}).get("hole_interior", "plain")
         img = cv2.imread(str(split_dir / rec["file"]), cv2.IMREAD_GRAYSCALE)
         if img is None:
             raise SystemExit(f"{split_dir / rec['file']}: cannot read the image")
@@ -153,8 +158,10 @@ def main(argv=None) -> int:
         for j, h in enumerate(full):
             tb = tilt_bin(h["tilt_deg"])
             tilt_pos[tb] = tilt_pos.get(tb, 0) + 1
+            kind_pos[kind] = kind_pos.get(kind, 0) + 1
             if j in found:
                 tilt_hit[tb] = tilt_hit.get(tb, 0) + 1
+                kind_hit[kind] = kind_hit.get(kind, 0) + 1
             else:
                 missed_tilts.append(float(h["tilt_deg"]))
         t2 = time.perf_counter()
@@ -169,6 +176,7 @@ def main(argv=None) -> int:
                 continue
             err_c.append(float(np.hypot(*(dets[d].centroid_xy - h["centre_xy"]))))
             err_by_tilt.setdefault(tilt_bin(h["tilt_deg"]), []).append(err_c[-1])
+            kind_err.setdefault(kind, []).append(err_c[-1])
             err_e.append(float(np.hypot(*(dets[d].centroid_xy - h["ellipse_centre_xy"]))))
             sigma = dets[d].centroid_sigma_px
             if sigma is not None:
@@ -211,6 +219,11 @@ def main(argv=None) -> int:
         "centre_error_by_tilt_deg": {k: {"mean": round(float(np.mean(v)), 4), "median": pct(v, 50),
                                          "p95": pct(v, 95), "n": len(v)}
                                      for k, v in sorted(err_by_tilt.items())},
+        "by_hole_interior": {k: {"positives": v, "recall": round(kind_hit.get(k, 0) / max(v, 1), 5),
+                                 "centre_error_mean_px": round(float(np.mean(kind_err[k])), 4)
+                                 if kind_err.get(k) else None,
+                                 "centre_error_p95_px": pct(kind_err.get(k, []), 95)}
+                             for k, v in sorted(kind_pos.items())},
         "centre_error_vs_rim_ellipse_px": {
             "mean": round(float(err_e_px.mean()), 4) if len(err_e_px) else None,
             "p95": pct(err_e_px, 95)},

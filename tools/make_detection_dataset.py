@@ -48,12 +48,14 @@ ARM_AWAY_Q = (2.6, -1.2, 0.0, -2.6, 0.0, 1.6, 0.8)
 """Arm swung round behind its base, out of the free camera's views."""
 
 
-def world_config(seed: int, rng: np.random.Generator):
-    """A `Config` for one world: the default task with a randomised sheet and speckle."""
+def world_config(seed: int, rng: np.random.Generator, randomize_appearance: bool = False):
+    """A `Config` for one world: the default task with a randomised sheet and speckle (and, with
+    ``randomize_appearance``, ``scene.appearance.randomize``: interior, rim, optics ...)."""
     from peghole_cli.config import Config
 
     cfg = Config()
     cfg.scene.seed = int(seed)
+    cfg.scene.appearance.randomize = bool(randomize_appearance)
     wp = cfg.scene.workpiece
     for _ in range(20):
         try:
@@ -68,7 +70,8 @@ def world_config(seed: int, rng: np.random.Generator):
             return cfg
         except ValueError:
             continue
-    return Config(scene={"seed": int(seed)})
+    return Config(scene={"seed": int(seed),
+                         "appearance": {"randomize": bool(randomize_appearance)}})
 
 
 class World:
@@ -84,6 +87,12 @@ class World:
         self.cfg = cfg
         self.be = MujocoBackend(cfg)
         self.be.place_calibration_target(target_present)
+        # The backend stows the workpiece while the target is on the table (a cell is calibrated
+        # before a workpiece comes); here the target is a distractor beside the sheet.
+        from backends.mujoco.world import WORKPIECE_BODY
+
+        wp_body = self.be.model.body(WORKPIECE_BODY).id
+        self.be.model.body_pos[wp_body] = self.be.scene.T_base_workpiece[:3, 3]
         self.be.data.qpos[:7] = ARM_AWAY_Q
         mujoco.mj_kinematics(self.be.model, self.be.data)
         self.cam_id = self.be.model.cam(LEFT_CAM).id
@@ -96,6 +105,11 @@ class World:
         self.T_base_workpiece = gt.T_base_workpiece
         self._cams: dict = {}
         self._depth: dict = {}
+
+    def appearance_summary(self) -> dict:
+        from peghole_cli.scene.appearance import resolve_appearance
+
+        return resolve_appearance(self.cfg).summary()
 
     def _camera(self, size):
         from backends.mujoco.camera import MujocoStereoCamera
@@ -208,7 +222,7 @@ def yolo_lines(labels, size) -> list[str]:
 
 
 def render_split(out: Path, split: str, n_images: int, seed0: int, views_per_world: int,
-                 hd_share: float) -> dict:
+                 hd_share: float, randomize_share: float = 0.0) -> dict:
     from peghole_cli.vision.hole_labels import Pinhole, hole_labels
 
     (out / split / "images").mkdir(parents=True, exist_ok=True)
@@ -220,14 +234,20 @@ def render_split(out: Path, split: str, n_images: int, seed0: int, views_per_wor
     for wi in range(n_worlds):
         seed = seed0 + wi
         rng = np.random.default_rng([seed, 77])
-        cfg = world_config(seed, rng)
+        # Its own stream, so that --randomize-share 0 renders exactly the plain dataset.
+        randomized = bool(np.random.default_rng([seed, 78]).uniform() < randomize_share)
+        cfg = world_config(seed, rng, randomized)
         world = World(cfg, target_present=bool(rng.uniform() < 0.5))
+        appearance = world.appearance_summary() if randomized else None
         for _ in range(min(views_per_world, n_images - k)):
             size = SIZES["hd"] if rng.uniform() < hd_share else SIZES["vga"]
             T_bc = sample_view(world, rng)
             exposure = float(np.exp(rng.uniform(np.log(0.55), np.log(1.8))))
             noise = float(rng.uniform(0.5, 4.0))
             blur = float(rng.uniform(0.0, 1.2)) if rng.uniform() < 0.6 else 0.0
+            if randomized:  # the world's optics already blur and expose; keep the sum plausible
+                exposure = float(np.sqrt(exposure))
+                blur *= 0.5
             img, depth = world.render(T_bc, size, exposure, noise, blur, rng)
             cam = Pinhole.centred(size[0], size[1], cfg.camera.fx_px, cfg.camera.fy_px)
             labels = hole_labels(world.T_base_holes, world.radius_m, T_bc, cam, depth)
@@ -242,6 +262,7 @@ def render_split(out: Path, split: str, n_images: int, seed0: int, views_per_wor
                 "fx_px": cfg.camera.fx_px, "fy_px": cfg.camera.fy_px,
                 "exposure": round(exposure, 4), "noise_gl": round(noise, 3),
                 "blur_px": round(blur, 3), "T_base_cam": np.round(T_bc, 6).tolist(),
+                **({"appearance": appearance} if randomized else {}),
                 "holes": [lab.to_json() for lab in labels]})
             k += 1
         world.close()
@@ -262,18 +283,26 @@ def main(argv=None) -> int:
     ap.add_argument("--views-per-world", type=int, default=40)
     ap.add_argument("--hd-share", type=float, default=0.15,
                     help="Share of the views rendered as full 1280 x 720 frames.")
+    ap.add_argument("--randomize-share", type=float, default=0.0,
+                    help="Share of the worlds rendered with scene.appearance.randomize (0: the "
+                         "plain dataset, bit for bit).")
+    ap.add_argument("--train-seed0", type=int, default=TRAIN_SEED0)
+    ap.add_argument("--test-seed0", type=int, default=TEST_SEED0)
+    ap.add_argument("--val-seed0", type=int, default=VAL_SEED0)
     a = ap.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     meta_path = a.out / "dataset.json"
     meta: dict[str, Any] = {"generator": "tools/make_detection_dataset.py", "splits": {}}
     if meta_path.exists():  # rendering one split (e.g. --train 0 --test 0) keeps the others
         meta["splits"] = json.loads(meta_path.read_text()).get("splits", {})
-    for split, n, s0 in (("train", a.train, TRAIN_SEED0), ("test", a.test, TEST_SEED0),
-                         ("val", a.val, VAL_SEED0)):
+    for split, n, s0 in (("train", a.train, a.train_seed0), ("test", a.test, a.test_seed0),
+                         ("val", a.val, a.val_seed0)):
         if n <= 0:
             continue
-        idx = render_split(a.out, split, n, s0, a.views_per_world, a.hd_share)
+        idx = render_split(a.out, split, n, s0, a.views_per_world, a.hd_share,
+                           a.randomize_share)
         meta["splits"][split] = {"images": len(idx["images"]), "world_seeds": idx["seeds"],
+                                 "randomize_share": a.randomize_share,
                                  "index_sha256": hashlib.sha256(
                                      json.dumps(idx, sort_keys=True).encode()).hexdigest()}
     h = hashlib.sha256()

@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from peghole_cli.config import Config
 from peghole_cli.geometry import pose
+from peghole_cli.scene.appearance import Appearance, ImageEffects, resolve_appearance, sheet_texture
 from peghole_cli.scene.peg import peg_vertices_pegtip
 from peghole_cli.scene.robot_description import ARM_JOINTS, FLANGE_LINK
 from peghole_cli.scene.target import PLATE_THICKNESS_M
@@ -37,6 +38,8 @@ WORKPIECE_BODY = "workpiece"
 # Where the workpiece waits (an offset from its placement) while the cell is calibrated: below
 # the table and apart from the stowed target.
 WORKPIECE_AWAY_M = np.array([1.0, 1.0, -2.0])
+IMAGE_EFFECTS = "appearance_image_effects"
+"""Custom numeric of a model whose images carry `ImageEffects` (absent: none)."""
 R_CV_MJ = np.diag([1.0, -1.0, -1.0])
 """OpenCV optical frame (z forward, y down) → MuJoCo camera frame (-z forward, y up)."""
 
@@ -88,11 +91,16 @@ def _textured_mesh(spec, name: str, verts, faces, uv) -> None:
     mesh.userfacetexcoord = np.asarray(faces, dtype=np.int32).ravel()
 
 
-def add_workpiece(spec: mujoco.MjSpec, scene: Scene, contact: ContactParams) -> None:
+def add_workpiece(spec: mujoco.MjSpec, scene: Scene, contact: ContactParams,
+                  app: Appearance | None = None) -> None:
     wp = scene.workpiece
+    app = app or Appearance()
     body = spec.worldbody.add_body(name=WORKPIECE_BODY)
     _place(body, scene.T_base_workpiece)
-    _texture(spec, "speckle", wp.texture)
+    _texture(spec, "speckle", sheet_texture(wp, app))
+    if app.specular > 0:  # bare steel glints through the thin paint
+        mat = spec.material("speckle")
+        mat.specular, mat.shininess = app.specular, app.shininess
     _textured_mesh(spec, "sheet_top", wp.vertices_m, wp.faces, wp.texcoords)
     body.add_geom(name="sheet_visual", type=mujoco.mjtGeom.mjGEOM_MESH, meshname="sheet_top",
                   material="speckle", contype=0, conaffinity=0, group=1)
@@ -102,6 +110,10 @@ def add_workpiece(spec: mujoco.MjSpec, scene: Scene, contact: ContactParams) -> 
                         size=box.half_size_m, group=1 if leg else HIDDEN_GROUP,
                         rgba=(0.85, 0.85, 0.85, 1.0))
         _place(g, box.T_workpiece_box)
+        if leg and app.specular > 0:
+            mat = spec.add_material(name=f"flange_steel{i}", rgba=(1.0, 1.0, 1.0, 1.0))
+            mat.specular, mat.shininess = app.specular, app.shininess
+            g.material = mat.name
 
 
 def add_table(spec: mujoco.MjSpec, scene: Scene, contact: ContactParams) -> None:
@@ -213,14 +225,33 @@ def configure_options(spec: mujoco.MjSpec, config: Config) -> None:
     spec.stat.extent = 2.0
 
 
-def add_lights(spec: mujoco.MjSpec) -> None:
-    """Room light from above (the IR emitter is off): soft, no shadows."""
+def add_lights(spec: mujoco.MjSpec, app: Appearance | None = None) -> None:
+    """Room light from above (the IR emitter is off): soft, no shadows; tilted, and with a
+    specular part when the appearance asks for it."""
+    app = app or Appearance()
     light = spec.worldbody.add_light(name="room", pos=(0.5, 0.0, 2.5), dir=(0.0, 0.0, -1.0),
                                      castshadow=False)
     light.type = mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
     light.diffuse = (0.40, 0.40, 0.40)
     light.specular = (0.0, 0.0, 0.0)
     light.ambient = (0.0, 0.0, 0.0)
+    if app.lit_differently:
+        light.dir = app.light_dir()
+        light.specular = (0.6, 0.6, 0.6) if app.specular > 0 else (0.0, 0.0, 0.0)
+
+
+def add_image_effects(spec: mujoco.MjSpec, effects: ImageEffects) -> None:
+    """The optics' image effects travel with the model (the camera reads them back)."""
+    if not effects.is_identity:
+        spec.add_numeric(name=IMAGE_EFFECTS, data=effects.to_vector(), size=5)
+
+
+def image_effects(model: mujoco.MjModel) -> ImageEffects | None:
+    """`ImageEffects` of a model built by `build_model`, None when it has none."""
+    try:
+        return ImageEffects.from_vector(model.numeric(IMAGE_EFFECTS).data)
+    except KeyError:
+        return None
 
 
 def contact_params(config: Config) -> ContactParams:
@@ -232,15 +263,17 @@ def build_model(config: Config, scene: Scene, urdf: str) -> mujoco.MjModel:
         warnings.simplefilter("ignore")  # pybullet_data OBJ files lack some texture coordinates
         spec = mujoco.MjSpec.from_string(urdf)
     contact = contact_params(config)
+    app = resolve_appearance(config)
     configure_options(spec, config)
     configure_arm(spec, config, contact)
     flange = spec.body(FLANGE_LINK)
     add_peg(spec, flange, scene, contact)
     add_camera(spec, flange, scene, contact)
     add_table(spec, scene, contact)
-    add_workpiece(spec, scene, contact)
+    add_workpiece(spec, scene, contact, app)
     add_target(spec, scene, contact)
-    add_lights(spec)
+    add_lights(spec, app)
+    add_image_effects(spec, app.effects)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return spec.compile()

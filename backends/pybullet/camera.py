@@ -5,11 +5,15 @@ The EGL plugin must be loaded before the world's visual shapes are created (it o
 shapes it was told about), so `load_renderer` runs right after ``connect``.  Both renderers get
 the same lights and a projection in their own pixel convention (`gl_projection`).
 
-Images are 8-bit grey (Y8), as in the MuJoCo backend: luminance of the RGB render times the
-exposure, plus seeded Gaussian noise.  The projection matrix is built from fx, fy and the
-principal point of the device calibration (OpenCV pixel centres), so that a point projects to the
-same pixel as ``K`` says.  The device reports the NOMINAL calibration; the true mount (the scene's
-``T_flange_camera``) may differ (Perturbation).
+Images are 8-bit grey (Y8), as in the MuJoCo backend: luminance of the RGB render (the light
+tilted as ``scene.appearance`` asks), shaded and blurred by the optics (`ImageEffects`), times the
+exposure, plus seeded Gaussian noise.  The appearance's specular steel is not rendered here
+(TinyRenderer and the EGL plugin take one specular coefficient for the whole scene).
+
+The projection matrix is built from fx, fy and the principal point of the device calibration
+(OpenCV pixel centres), so that a point projects to the same pixel as ``K`` says.  The device
+reports the NOMINAL calibration; the true mount (the scene's ``T_flange_camera``) may differ
+(Perturbation).
 """
 
 from __future__ import annotations
@@ -25,8 +29,11 @@ import pybullet as p
 
 from peghole_cli.config import CameraConfig
 from peghole_cli.interfaces import CameraIntrinsics, StereoCalibration, StereoFrame
+from peghole_cli.scene.appearance import Appearance
 from peghole_cli.scene.sensor import LUMA, to_y8
 from peghole_cli.scene.tool import T_left_right, nominal_calibration
+
+from .world import world_appearance
 
 R_CV_GL = np.diag([1.0, -1.0, -1.0])
 """OpenCV optical frame (z forward, y down) → OpenGL camera frame (-z forward, y up)."""
@@ -44,6 +51,14 @@ EGL_MAX_TILE_PX = (1024, 768)
 resampling (at 1280 x 720 checkerboard corners moved by up to 0.6 px, 0.16 px RMS), so larger
 images are rendered in tiles no larger than this (corners then within 0.03 px RMS)."""
 _NOTE_PRINTED = [False]
+
+
+def light_for(app: Appearance) -> dict:
+    """`LIGHT`, with the room light tilted when the appearance tilts it (pybullet wants the
+    direction towards the light)."""
+    if app.light_tilt_deg == 0.0:
+        return LIGHT
+    return {**LIGHT, "lightDirection": tuple(float(v) for v in -app.light_dir())}
 
 
 _LIBC = ctypes.CDLL(None)
@@ -164,25 +179,28 @@ class PybulletStereoCamera:
         self.clock = clock
         self._tiles = render_tiles(nominal_calibration(cam).left, renderer)
         self._egl = renderer == p.ER_BULLET_HARDWARE_OPENGL
+        app = world_appearance(client)
+        self.effects = app.effects
+        self._light = light_for(app)
 
     def device_calibration(self) -> StereoCalibration:
         return nominal_calibration(self.cfg)
 
     def render_radiance(self, T_base_cam: np.ndarray) -> np.ndarray:
-        """Float32 grey image in [0, 255] before exposure and noise."""
+        """Float32 grey image in [0, 255] before the optics' effects, exposure and noise."""
         out = np.empty((self.cfg.height_px, self.cfg.width_px), dtype=np.float32)
         view = gl_view(T_base_cam)
         for (x0, y0, w, h), proj in self._tiles:
             with quiet_plugin_output() if self._egl else contextlib.nullcontext():
                 _, _, rgba, _, _ = p.getCameraImage(w, h, view, proj, renderer=self.renderer,
                                                     flags=p.ER_NO_SEGMENTATION_MASK,
-                                                    physicsClientId=self.c, **LIGHT)
+                                                    physicsClientId=self.c, **self._light)
             rgb = np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[:, :, :3]
             out[y0:y0 + h, x0:x0 + w] = rgb.astype(np.float32) @ LUMA
         return out
 
     def _to_y8(self, radiance: np.ndarray) -> np.ndarray:
-        return to_y8(radiance, self.cfg, self.rng)
+        return to_y8(radiance, self.cfg, self.rng, self.effects)
 
     def capture(self) -> StereoFrame:
         T_base_flange = self.flange_pose()

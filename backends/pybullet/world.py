@@ -34,6 +34,7 @@ from scipy.spatial import ConvexHull, HalfspaceIntersection
 from scipy.spatial.transform import Rotation
 
 from peghole_cli.geometry import pose
+from peghole_cli.scene.appearance import Appearance, resolve_appearance, sheet_texture
 from peghole_cli.scene.peg import peg_vertices_pegtip
 from peghole_cli.scene.robot_description import ARM_JOINTS, FLANGE_LINK
 from peghole_cli.scene.target import PLATE_THICKNESS_M
@@ -77,6 +78,17 @@ class World:
     target: int
     workpiece_all: tuple[int, ...] = ()
     """Every body of the workpiece, seen or colliding (all placed at T_base_workpiece)."""
+
+
+_APPEARANCE: dict[int, Appearance] = {}
+"""The appearance (`scene.appearance`) each client's world was built with, for its camera: the
+backend builds the camera from the camera section alone, so the world leaves it here, keyed by
+the client (a later world on a reused client id replaces it)."""
+
+
+def world_appearance(c: int) -> Appearance:
+    """The appearance of client ``c``'s world (the default one if it has none)."""
+    return _APPEARANCE.get(c, Appearance())
 
 
 def xyzw(R: np.ndarray) -> list[float]:
@@ -291,14 +303,16 @@ def _box_bodies(c: int, boxes, T: np.ndarray) -> tuple[int, ...]:
     return tuple(bodies)
 
 
-def add_workpiece(c: int, scene: Scene, tmp: Path) -> tuple[tuple[int, ...], tuple[int, ...]]:
+def add_workpiece(c: int, scene: Scene, tmp: Path, app: Appearance | None = None
+                  ) -> tuple[tuple[int, ...], tuple[int, ...]]:
     """The speckled top surface and the end flanges (seen), and the collision boxes (chords,
     hole rings, flanges) in static bodies of at most 16 boxes each; returns those collision
-    bodies, and every body of the workpiece."""
+    bodies, and every body of the workpiece.  ``app`` paints the holes' interiors and rims
+    (`scene.appearance.sheet_texture`, the same texture as the MuJoCo world's)."""
     wp = scene.workpiece
     boxes = wp.boxes
     T = scene.T_base_workpiece
-    tex = _texture(tmp, "speckle", wp.texture)
+    tex = _texture(tmp, "speckle", sheet_texture(wp, app or Appearance()))
     verts = np.asarray(wp.vertices_m, dtype=float)
     faces = np.asarray(wp.faces, dtype=int)
     top = _textured_body(c, tmp, "sheet_top", verts, faces, wp.texcoords,
@@ -384,6 +398,8 @@ def build_world(c: int, scene: Scene, urdf: str, tmp: Path) -> World:
                                 contactBreakingThreshold=CONTACT_BREAKING_M, physicsClientId=c)
     robot, arm, flange, peg, fingers = load_robot(c, pybullet_urdf(urdf, scene, tmp))
     add_table(c, scene)
-    wp, wp_all = add_workpiece(c, scene, tmp)
+    app = resolve_appearance(cfg)
+    _APPEARANCE[c] = app
+    wp, wp_all = add_workpiece(c, scene, tmp, app)
     target = add_target(c, scene, tmp)
     return World(robot, arm, flange, peg, fingers, wp, target, wp_all)
