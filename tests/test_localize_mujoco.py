@@ -169,6 +169,7 @@ def test_centre_is_the_mean_of_the_rim_fit_and_the_rays(run):
     assert config.localize.rim_weight == 0.5
     holes = json.loads((d / "localize" / "holes.json").read_text())["holes"]
     loc = m["localize"]
+    shift_mm = 0.0
     for h in holes:
         assert h["p_base_m_rim"] is not None
         gap = np.linalg.norm(np.array(h["p_base_m_rim"]) - np.array(h["p_base_m_rays"]))
@@ -178,6 +179,9 @@ def test_centre_is_the_mean_of_the_rim_fit_and_the_rays(run):
         a = np.array(h["a_base"])
         assert np.linalg.norm(e - (e @ a) * a) < 1e-6  # across the axis: the midpoint
         assert abs(e @ a) < 3e-5  # along it: onto the fitted surface (the rays' sit on each view's)
+        shift_mm = max(shift_mm, abs(float(e @ a)) * 1e3)
+    # Triangle inequality: the midpoint's error is at most the mean of the two; the move onto the
+    # fitted surface along the axis adds at most its own length.
     for e, e_rim, e_ray in zip(loc["hole_position_error_mm"], loc["hole_position_error_mm_rim_fit"],
                                loc["hole_position_error_mm_centroid_rays"], strict=False):
-        assert e <= 0.5 * (e_rim + e_ray) + 0.005
+        assert e <= 0.5 * (e_rim + e_ray) + shift_mm + 1e-4
