@@ -81,11 +81,11 @@ def _controller(model, T_h, **update):
     return InsertionController(insertion_params(cfg, model, T_FP, T_h, CFG.scene.peg.length_m))
 
 
-def _run(model, wrench=None, duration_s=3.0, hold_s=1.5):
+def _run(model, wrench=None, duration_s=3.0, hold_s=1.5, **update):
     q0 = np.array(CFG.robot.q_home_rad)
     T_h = _hole_below_tip(model, q0)
     robot = ModelRobot(model, q0, dynamic=True, wrench=wrench, T_flange_wrench=T_FP, substeps=5)
-    ctl = _controller(model, T_h, duration_s=duration_s, hold_s=hold_s)
+    ctl = _controller(model, T_h, duration_s=duration_s, hold_s=hold_s, **update)
     final = robot.control_joint_velocities(ctl)
     return ctl, ctl.log(), final, T_h
 
@@ -106,14 +106,16 @@ def test_free_motion_tracks_the_quintic_to_P2(model):
 
 def test_constant_lateral_wrench_makes_the_reference_yield(model):
     """3.6 N along the hole's x axis on the tip: the estimate finds it, the dead zone removes 3 N,
-    and the admittance moves x_r along the force (Table I: K = 45 N/m, so it creeps at ~1 mm/s)."""
+    and the admittance moves x_r along the force (Table I: K = 45 N/m, so it creeps at ~1 mm/s).
+    Untared: a wrench there from the start is, to the tare, indistinguishable from a model error
+    (tests/test_model_error.py covers the tare)."""
     f = 3.6
 
     def wrench(t, q):
         T_h = _hole_below_tip(model, np.array(CFG.robot.q_home_rad))
         return np.r_[f * T_h[:3, 0], 0, 0, 0]
 
-    ctl, log, _, _ = _run(model, wrench, duration_s=2.0, hold_s=3.0)
+    ctl, log, _, _ = _run(model, wrench, duration_s=2.0, hold_s=3.0, tare=False)
     assert not ctl.reflex
     h_task_x = log["h_filtered"][-1, 0]
     assert h_task_x == pytest.approx(f, rel=0.03)

@@ -643,3 +643,73 @@ def limit_rate_step(dq_cmd, dq_last, ddq_last, J, A, V, dt):
         ddq_last[i] = (out[i] - dq_last[i]) / dt
         dq_last[i] = out[i]
     return out
+
+
+@jit
+def limiter_resync(dq_d, dt, dt_nominal, dq_prev, dq_last, ddq_last):
+    """Bring the rate limiter's state back to what the ROBOT last executed (libfranka's
+    ``limitRate`` works from the state's ``dq_d``/``ddq_d`` for the same reason).  A late
+    callback (``dt`` longer than one period) means the robot repeated ``dq_last`` for the missed
+    periods: its last acceleration is zero.  A lost command shows as ``dq_d`` equal to the
+    command before the last (``dq_prev``) and not the last: the robot repeated that one, at zero
+    acceleration.  Otherwise (``dq_d`` is the last command, or something else shaped it, e.g.
+    libfranka's own filter) the state is left as it is.  Returns 0 (in sync), 1 (late), 2
+    (lost); the limiter state is updated in place."""
+    n = dq_d.shape[0]
+    same_last = True
+    same_prev = True
+    for i in range(n):
+        if dq_d[i] != dq_last[i]:
+            same_last = False
+        if dq_d[i] != dq_prev[i]:
+            same_prev = False
+    if same_last:
+        if dt > 1.5 * dt_nominal:
+            for i in range(n):
+                ddq_last[i] = 0.0
+            return 1
+        return 0
+    if same_prev:
+        for i in range(n):
+            dq_last[i] = dq_d[i]
+            ddq_last[i] = 0.0
+        return 2
+    return 0
+
+
+@jit
+def tare_add(stats, z, tau):
+    """One free-space sample of the observer's estimate ``tau`` (7,) at the height ``z`` along
+    the hole axis, into the running sums ``stats = [n, sum z, sum z^2, sum tau (7), sum z tau
+    (7)]`` of the tare's least-squares line (`tare_bias`)."""
+    n = tau.shape[0]
+    stats[0] += 1.0
+    stats[1] += z
+    stats[2] += z * z
+    for i in range(n):
+        stats[3 + i] += tau[i]
+        stats[3 + n + i] += z * tau[i]
+
+
+@jit
+def tare_bias(stats, z, prior_var, out):
+    """The tare: the observer's free-space estimate (the model error: gravity and load error,
+    a torque-sensor bias) as a straight line in the height ``z`` along the hole axis, fitted by
+    least squares to the samples of `tare_add` and evaluated at ``z``, into ``out``:
+
+        b(z) = mean(tau) + s (z - mean(z)),   s = cov(z, tau) / (var(z) + prior_var),
+
+    the slope shrunk towards 0 by ``prior_var`` [m^2] (a short span of heights gives no slope
+    to extrapolate).  Zero without samples."""
+    n = out.shape[0]
+    cnt = stats[0]
+    if cnt <= 0.0:
+        for i in range(n):
+            out[i] = 0.0
+        return
+    mz = stats[1] / cnt
+    var = max(stats[2] / cnt - mz * mz, 0.0)
+    for i in range(n):
+        mb = stats[3 + i] / cnt
+        cov = stats[3 + n + i] / cnt - mz * mb
+        out[i] = mb + cov / (var + prior_var) * (z - mz)

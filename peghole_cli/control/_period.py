@@ -25,6 +25,7 @@ from peghole_cli.control._kernels import jit
 from peghole_cli.control.chain import chain_kinematics, chain_terms
 
 MAX_ZONES = 4
+TARE_STATS = 3 + 2 * 7  # `_kernels.tare_add`'s running sums
 
 PARAMS = np.dtype([
     # model (chain.SerialChain) and the peg-tip frame on the flange
@@ -49,6 +50,11 @@ PARAMS = np.dtype([
     ("duration", "f8"), ("zones", "f8", (MAX_ZONES, 3)), ("n_zones", "i8"), ("ramp_s", "f8"),
     ("pause_lo", "f8"), ("pause_hi", "f8"), ("has_seat", "b1"), ("seat_z", "f8"),
     ("seat_force", "f8"), ("hold_s", "f8"), ("max_duration", "f8"),
+    # tare (`_kernels.tare_add`/`tare_bias`): height z = (p_tip - tare_o) . tare_a
+    ("use_tare", "b1"), ("tare_fit", "b1"), ("tare_settle", "f8"), ("tare_hold", "f8"),
+    ("tare_min_z", "f8"), ("tare_contact", "f8"), ("tare_max_force", "f8"),
+    ("tare_prior_var", "f8"), ("tare_o", "f8", (3,)), ("tare_a", "f8", (3,)),
+    ("tare_init", "f8", (TARE_STATS,)),
 ])
 
 STATE = np.dtype([
@@ -62,7 +68,11 @@ STATE = np.dtype([
     ("nu0", "f8", (7,)), ("integral", "f8", (7,)), ("tau_e_hat", "f8", (7,)),
     ("h_hat", "f8", (6,)), ("h_f", "f8", (6,)), ("h_dz", "f8", (6,)),
     ("adm_dx", "f8", (6,)), ("adm_ddx", "f8", (6,)),
-    ("dq_last", "f8", (7,)), ("ddq_last", "f8", (7,)),
+    ("dq_last", "f8", (7,)), ("ddq_last", "f8", (7,)), ("dq_prev", "f8", (7,)),
+    ("resyncs", "i8"),
+    # tare: running sums, frozen by a contact, checked once; this period's bias, raw wrench
+    ("tare_stats", "f8", (TARE_STATS,)), ("tare_frozen", "b1"), ("tare_checked", "b1"),
+    ("tau_tare", "f8", (7,)), ("h_raw", "f8", (6,)),
     # path
     ("x_start", "f8", (6,)), ("x_goal", "f8", (6,)), ("tau", "f8"), ("rate", "f8"),
     ("last_x", "f8", (6,)), ("last_v", "f8", (6,)), ("has_last", "b1"),
@@ -93,16 +103,18 @@ def split_log(log: np.ndarray, n: int, columns: dict[str, tuple[int, int]]) -> d
 # Columns of the log (one row per period), name -> (first column, width).
 LOG_FIELDS = (("t_s", 1), ("x", 6), ("x_d", 6), ("x_r", 6), ("h_hat", 6), ("h_filtered", 6),
               ("h_dead_zone", 6), ("q_rad", 7), ("dq_cmd_rad_s", 7), ("tau_e_hat", 7),
-              ("step_us", 1), ("step_cpu_us", 1))
+              ("tau_tare", 7), ("step_us", 1), ("step_cpu_us", 1))
 LOG_COLUMNS, LOG_WIDTH = log_columns(LOG_FIELDS)
 LOG_STEP_US = LOG_COLUMNS["step_us"][0]
 # `insertion_period` writes the row with these column numbers:
 assert [LOG_COLUMNS[k][0] for k in ("x", "x_d", "x_r", "h_hat", "h_filtered", "h_dead_zone",
-                                    "q_rad", "dq_cmd_rad_s", "tau_e_hat", "step_us")] == \
-    [1, 7, 13, 19, 25, 31, 37, 44, 51, 58]
+                                    "q_rad", "dq_cmd_rad_s", "tau_e_hat", "tau_tare",
+                                    "step_us")] == \
+    [1, 7, 13, 19, 25, 31, 37, 44, 51, 58, 65]
 
 # reflex codes returned by `insertion_period` (1-4 as `_kernels.insertion_safety`)
 TIMEOUT = 5
+TARE_TOO_LARGE = 6  # the free-space estimate (model error) exceeds ``tare_max_force``
 
 
 @jit
@@ -111,10 +123,12 @@ def _start_insertion(p, s, dq, dq_d):
     the observer reset at t0 (eq. 9: nu(t0) = M dq, so dq(t0) need not be zero)."""
     for i in range(7):
         s.dq_last[i] = dq_d[i]
+        s.dq_prev[i] = dq_d[i]
         s.ddq_last[i] = 0.0
     for i in range(3):
         for j in range(3):
             s.R0[i, j] = s.T_tip[i, j]
+    s.tare_stats[:] = p.tare_init
     s.x_start[:] = K.task_pose(p.R_h, p.o_h, s.R0, s.T_tip)
     s.x_goal[:] = 0.0
     s.x_goal[2] = -p.delta2
@@ -131,6 +145,10 @@ def _start_insertion(p, s, dq, dq_d):
 @jit
 def _reference(p, s, dt):
     """x_d, dx_d: the speed-capped quintic, paused while the filtered force is high; the seat."""
+    if s.t < p.tare_hold:  # the tare's first samples: at rest at the start
+        s.x_d[:] = s.x_start
+        s.dx_d[:] = 0.0
+        return
     scale = K.pause_scale(s.h_f, p.pause_lo, p.pause_hi)
     tr = np.empty(2)
     tr[0], tr[1] = s.tau, s.rate
@@ -138,14 +156,16 @@ def _reference(p, s, dt):
                              s.last_x, s.last_v, s.has_last, dt, s.x[2], scale, s.x_d, s.dx_d)
     s.tau, s.rate = tr[0], tr[1]
     if (p.has_seat and not s.seated and s.x[2] <= p.seat_z
-            and abs(s.h_f[2]) >= p.seat_force):
-        s.seated = True  # guarded end: the seat is felt, stop pushing towards P2
+            and s.h_f[2] >= p.seat_force):
+        # guarded end: deep enough AND the surface pushes the peg back out along the axis
+        # (the tared estimate: a model error cannot fake it); stop pushing towards P2
+        s.seated = True
     if (s.tau >= p.duration or s.seated) and math.isnan(s.t_done):
         s.t_done = s.t
 
 
 @jit
-def _act(p, s, check_safety, stop_anyway):
+def _act(p, s, h_safety, check_safety, stop_anyway):
     """Admittance (eqs. 13-14, state in place) -> x_r, eq. (15), the reflexes (when
     ``check_safety``), then the rate limiter towards that command, or towards zero when stopping
     (a reflex now, ``stop_anyway``, or stopped before).  Returns (command, reflex code, value)."""
@@ -162,14 +182,50 @@ def _act(p, s, check_safety, stop_anyway):
     dq = K.inversion_velocity(JA, dx_r, s.x_r, s.x, p.Lambda, p.lam2_inversion)
     code, value = 0, 0.0
     if check_safety:
-        code, value = K.insertion_safety(s.h_hat, s.x, p.max_force, p.max_moment, p.lateral_max,
+        code, value = K.insertion_safety(h_safety, s.x, p.max_force, p.max_moment, p.lateral_max,
                                          -p.delta2 - p.workspace_margin,
                                          s.x_start[2] + p.workspace_margin, p.tilt_max)
     if code != 0 or stop_anyway or not check_safety:
         for i in range(dq.shape[0]):
             dq[i] = 0.0
+    s.dq_prev[:] = s.dq_last
     return K.limit_rate_step(dq, s.dq_last, s.ddq_last, p.lim_J, p.lim_A, p.lim_V, p.lim_dt), \
         code, value
+
+
+@jit
+def _tare(p, s):
+    """The tared wrench into ``s.h_hat`` (eq. (12) on ``tau_e_hat - tau_tare``); returns the
+    wrench the reflexes check.
+
+    Until the observer has settled (``tare_settle``, a few 1/K_o after its reset) nothing is
+    known of the model error: the controller sees no wrench and the reflexes see the raw one.
+    Then, while fitting (``tare_fit``), every period with the tip at least ``tare_min_z`` above
+    the hole is a free-space sample of the model error, unless the tared force of the last
+    period exceeded ``tare_contact`` (something touched: the fit freezes for good), and the
+    tare is the line `_kernels.tare_bias` of the samples at this height.  Without fitting the
+    tare is the line of ``tare_init`` (e.g. the insertion's, for the withdrawal)."""
+    if not p.use_tare:
+        s.tau_tare[:] = 0.0
+        s.h_hat[:] = K.wrench_estimate(s.J, s.tau_e_hat, p.lam2_wrench)
+        return s.h_hat
+    if s.t < p.tare_settle:
+        s.tau_tare[:] = s.tau_e_hat
+        s.h_hat[:] = 0.0
+        s.h_raw[:] = K.wrench_estimate(s.J, s.tau_e_hat, p.lam2_wrench)
+        return s.h_raw
+    z = 0.0
+    for i in range(3):
+        z += (s.T_tip[i, 3] - p.tare_o[i]) * p.tare_a[i]
+    if p.tare_fit and not s.tare_frozen and z >= p.tare_min_z:
+        if s.tare_stats[0] > 0.0 and (s.h_hat[0] ** 2 + s.h_hat[1] ** 2 + s.h_hat[2] ** 2
+                                      > p.tare_contact ** 2):
+            s.tare_frozen = True
+        else:
+            K.tare_add(s.tare_stats, z, s.tau_e_hat)
+    K.tare_bias(s.tare_stats, z, p.tare_prior_var, s.tau_tare)
+    s.h_hat[:] = K.wrench_estimate(s.J, s.tau_e_hat - s.tau_tare, p.lam2_wrench)
+    return s.h_hat
 
 
 @jit
@@ -186,15 +242,18 @@ def insertion_period(P, S, L, q, dq, tau_J, dq_d, dt):
                 p.gravity, p.T_ff, s.T_flange, s.T_tip, s.J, s.M, s.Ctdq, s.g, True)
     if not s.started:
         _start_insertion(p, s, dq, dq_d)
+    elif K.limiter_resync(dq_d, dt, p.lim_dt, s.dq_prev, s.dq_last, s.ddq_last) != 0:
+        s.resyncs += 1
     tau = tau_J
     if p.subtract_friction:  # eq. (10)'s -F dq, for motor-side torques only (see `observer`)
         tau_f = np.empty(7)
         K.gaz_friction(dq, p.phi1, p.phi2, p.phi3, tau_f)
         tau = tau_J - tau_f
-    # eqs. (10), (12), task axes, low-pass, dead zone; x and T(phi)
+    # eq. (10): the raw estimate (the observer's own state)
     s.tau_e_hat[:] = K.observer_step(p.K_o, s.M, s.Ctdq, s.g, dq, tau, s.nu0, s.integral,
                                      s.tau_e_hat, dt)
-    s.h_hat[:] = K.wrench_estimate(s.J, s.tau_e_hat, p.lam2_wrench)
+    # the tare: in free space the estimate is the model error; subtract its fit (`_tare`)
+    h_safety = _tare(p, s)
     K.lowpass_step(p.lowpass_alpha, K.task_wrench(p.R_h, s.R0, s.h_hat), s.h_f)
     s.h_dz[:] = K.dead_zone6(s.h_f, p.dead_zone_force, p.dead_zone_moment)
     s.x[:] = K.task_pose(p.R_h, p.o_h, s.R0, s.T_tip)
@@ -203,11 +262,21 @@ def insertion_period(P, S, L, q, dq, tau_J, dq_d, dt):
     # admittance, eq. (15), reflexes, rate limiter
     timeout = not s.stopping and s.t >= p.max_duration
     finished = (not s.stopping and not math.isnan(s.t_done) and s.t >= s.t_done + p.hold_s)
-    dq_cmd, code, value = _act(p, s, not s.stopping, timeout or finished)
+    tare_code, tare_value = 0, 0.0
+    if p.use_tare and not s.tare_checked and s.t >= p.tare_hold:
+        s.tare_checked = True
+        h_bias = K.wrench_estimate(s.J, s.tau_tare, p.lam2_wrench)
+        tare_value = math.sqrt(h_bias[0] ** 2 + h_bias[1] ** 2 + h_bias[2] ** 2)
+        if tare_value > p.tare_max_force:
+            tare_code = TARE_TOO_LARGE
+    dq_cmd, code, value = _act(p, s, h_safety, not s.stopping,
+                               timeout or finished or tare_code != 0)
     s.dq[:] = dq_cmd
     result = 0
     if not s.stopping:
-        if code != 0:
+        if tare_code != 0:
+            result, value = tare_code, tare_value
+        elif code != 0:
             result = code
         elif timeout:
             result = TIMEOUT
@@ -230,6 +299,7 @@ def insertion_period(P, S, L, q, dq, tau_J, dq_d, dt):
         row[37:44] = q
         row[44:51] = s.dq
         row[51:58] = s.tau_e_hat
+        row[58:65] = s.tau_tare
     at_rest = True
     for k in range(7):
         if s.dq[k] != 0.0:
@@ -261,6 +331,7 @@ APPROACH_STATE = np.dtype([
     ("T_flange", "f8", (4, 4)), ("T_tip", "f8", (4, 4)), ("J", "f8", (6, 7)),
     ("R", "f8", (7, 3, 3)), ("p", "f8", (7, 3)),
     ("dq_last", "f8", (7,)), ("ddq_last", "f8", (7,)), ("dq", "f8", (7,)),
+    ("dq_prev", "f8", (7,)), ("resyncs", "i8"),
 ])
 
 APPROACH_LOG_FIELDS = (("t_s", 1), ("sigma1", 1), ("p_tip_m", 3), ("p_d_m", 3), ("q_rad", 7),
@@ -288,12 +359,15 @@ def approach_period(P, S, L, q, dq_d, dt):
     if not s.started:  # the limiter from the last command; segments from the tip
         for i in range(7):
             s.dq_last[i] = dq_d[i]
+            s.dq_prev[i] = dq_d[i]
             s.ddq_last[i] = 0.0
         for r in range(3):
             s.seg_start[0, r] = p_tip[r]
         for k in range(1, p.n_seg):
             s.seg_start[k] = p.seg_goal[k - 1]
         s.started = True
+    elif K.limiter_resync(dq_d, dt, p.lim_dt, s.dq_prev, s.dq_last, s.ddq_last) != 0:
+        s.resyncs += 1  # a late or lost period: continue from what the robot executed
     P1 = p.seg_goal[p.n_seg - 1]
     s.sigma1 = K.alignment_error(p.a_insert, a_p)
     s.position_error = K.distance(P1, p_tip)
@@ -309,6 +383,7 @@ def approach_period(P, S, L, q, dq_d, dt):
             break
         t0 += p.seg_T[k]
     zero = np.zeros(7)
+    s.dq_prev[:] = s.dq_last
     if s.stopping:
         dq = K.limit_rate_step(zero, s.dq_last, s.ddq_last, p.lim_J, p.lim_A, p.lim_V, p.lim_dt)
     else:

@@ -43,6 +43,7 @@ class ApproachResult:
     position_error_m: float
     duration_s: float
     log: dict
+    resyncs: int = 0  # late or lost periods the limiter resynchronised after
 
 
 def approach_waypoints(p_hole: np.ndarray, a_hole: np.ndarray, delta1_m: float,
@@ -121,7 +122,7 @@ def _params(model: PandaModel, T_flange_pegtip: np.ndarray, a_insert: np.ndarray
     p["q7_hi"] = float(q_max[6]) - LAST_JOINT_MARGIN_RAD
     p["align_damping"] = ALIGN_DAMPING
     p["position_damping"], p["position_threshold"] = POSITION_DAMPING, POSITION_THRESHOLD
-    p["lim_J"], p["lim_A"], p["lim_V"] = rate_limits()
+    p["lim_J"], p["lim_A"], p["lim_V"] = rate_limits(ride_through=True)
     p["lim_dt"] = CONTROL_PERIOD_S
     return out
 
@@ -190,7 +191,8 @@ class ApproachController:
 
     def result(self) -> ApproachResult:
         log = P.split_log(self._log, min(self.n, len(self._log)), P.APPROACH_LOG_COLUMNS)
-        return ApproachResult(self.converged, self.sigma1, self.position_error_m, self.t, log)
+        return ApproachResult(self.converged, self.sigma1, self.position_error_m, self.t, log,
+                              int(self.S[0]["resyncs"]))
 
 
 

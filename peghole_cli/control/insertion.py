@@ -47,6 +47,13 @@ INVERSION_DAMPING = 1e-3
 PATH_RAMP_S = 0.2
 """The reference's progress rate changes by at most 1/PATH_RAMP_S per second."""
 
+TARE_SETTLE_TIME_CONSTANTS = 5.0
+"""The tare's first sample is taken this many observer time constants (1/K_o) after its reset,
+when the estimate has converged to the model error (to within e^-5)."""
+TARE_SLOPE_PRIOR_M = 0.001
+"""`_kernels.tare_bias` shrinks the tare's slope as if the heights sampled had this much more
+spread [m]: a descent of centimetres gives the slope, a few millimetres give (almost) none."""
+
 Zone = tuple[float, float, float]
 
 
@@ -95,7 +102,7 @@ def insertion_params(cfg: InsertConfig, model: PandaModel, T_flange_pegtip: np.n
     p["max_force"], p["max_moment"] = cfg.max_force_N, cfg.max_moment_Nm
     p["lateral_max"], p["workspace_margin"] = cfg.workspace_lateral_m, cfg.workspace_margin_m
     p["tilt_max"], p["delta2"] = np.deg2rad(cfg.max_tilt_deg), cfg.delta2_m
-    p["lim_J"], p["lim_A"], p["lim_V"] = rate_limits()
+    p["lim_J"], p["lim_A"], p["lim_V"] = rate_limits(ride_through=True)
     p["lim_dt"] = CONTROL_PERIOD_S
     p["duration"], p["ramp_s"] = cfg.duration_s, PATH_RAMP_S
     p["n_zones"] = len(zones)
@@ -106,12 +113,20 @@ def insertion_params(cfg: InsertConfig, model: PandaModel, T_flange_pegtip: np.n
     p["seat_z"] = -(peg_length_m - cfg.seat_zone_m)
     p["seat_force"], p["hold_s"] = cfg.dead_zone_force_N, cfg.hold_s
     p["max_duration"] = cfg.max_duration_s
+    K_o = validated_gains(cfg.K_o)
+    settle = TARE_SETTLE_TIME_CONSTANTS / float(K_o.min())
+    p["use_tare"], p["tare_fit"] = bool(cfg.tare), True
+    p["tare_settle"] = settle
+    p["tare_hold"] = max(cfg.tare_hold_s, settle) if cfg.tare else 0.0
+    p["tare_min_z"], p["tare_contact"] = cfg.tare_above_m, cfg.tare_contact_N
+    p["tare_max_force"], p["tare_prior_var"] = cfg.tare_max_force_N, TARE_SLOPE_PRIOR_M**2
+    p["tare_o"], p["tare_a"] = T_h[:3, 3], T_h[:3, 2]
     return out
 
 
 def withdrawal_params(cfg: InsertConfig, model: PandaModel, T_flange_pegtip: np.ndarray,
                       T_base_hole: np.ndarray, p_tip_base: np.ndarray, peg_length_m: float,
-                      height_m: float) -> np.ndarray:
+                      height_m: float, tare: np.ndarray | None = None) -> np.ndarray:
     """The insertion controller run backwards: the peg drawn out of the hole, straight up its
     axis from where the tip is, to ``height_m`` above the hole (Δ1: P1's height), with the same
     observer, admittance and reflexes, so that a peg that rubs the wall yields to it instead of
@@ -119,7 +134,11 @@ def withdrawal_params(cfg: InsertConfig, model: PandaModel, T_flange_pegtip: np.
 
     The task frame Σw has its origin at the tip and z = -a_h (x_goal = (0, 0, -Δ) of the
     insertion then lies Δ up the hole axis); the reference is a quintic whose peak speed is
-    ``withdraw_speed_m_s``; there is no seat and no speed zone."""
+    ``withdraw_speed_m_s``; there is no seat and no speed zone.
+
+    ``tare``: the insertion's tare (`InsertionController.tare_stats`, heights along this hole's
+    axis): the withdrawal subtracts the same line and fits none of its own (the peg is in the
+    hole); without one it runs untared."""
     T_h = np.asarray(T_base_hole, dtype=float)
     a_h = T_h[:3, 2]
     p = np.asarray(p_tip_base, dtype=float)
@@ -131,7 +150,14 @@ def withdrawal_params(cfg: InsertConfig, model: PandaModel, T_flange_pegtip: np.
     out_cfg = cfg.model_copy(update={"delta2_m": up, "duration_s": duration,
                                      "contact_speed_m_s": 0.0, "seat_speed_m_s": 0.0})
     params = insertion_params(out_cfg, model, T_flange_pegtip, T_w, peg_length_m)
-    params[0]["has_seat"] = False
+    p0 = params[0]
+    p0["has_seat"] = False
+    p0["tare_fit"] = False
+    p0["tare_o"], p0["tare_a"] = T_h[:3, 3], a_h
+    if tare is None or not cfg.tare:
+        p0["use_tare"], p0["tare_hold"] = False, 0.0
+    else:
+        p0["tare_init"] = np.asarray(tare, dtype=float)
     return params
 
 
@@ -185,6 +211,21 @@ class InsertionController:
         return self.S[0]["R0"].copy()
 
     @property
+    def tare_stats(self) -> np.ndarray:
+        """The tare's running sums (`_kernels.tare_add`; heights along the hole axis)."""
+        return self.S[0]["tare_stats"].copy()
+
+    @property
+    def tare_frozen(self) -> bool:
+        """The tare stopped sampling because a force appeared above the rim."""
+        return bool(self.S[0]["tare_frozen"])
+
+    @property
+    def resyncs(self) -> int:
+        """Late or lost periods the rate limiter resynchronised after."""
+        return int(self.S[0]["resyncs"])
+
+    @property
     def seated(self) -> bool:
         return bool(self.S[0]["seated"])
 
@@ -207,6 +248,10 @@ class InsertionController:
             return f"workspace: tip at {np.round(x[:3] * 1e3, 2)} mm in the hole frame"
         if code == 4:
             return f"workspace: tilt {math.degrees(value):.1f} deg"
+        if code == P.TARE_TOO_LARGE:
+            return (f"tare: the estimated wrench in free space is {value:.1f} N "
+                    f"(> {float(p['tare_max_force'])} N): the robot's model or its torque "
+                    "sensors are too far off to insert under force control")
         if code == P.TIMEOUT:
             return f"timeout: the insertion took more than {float(p['max_duration'])} s"
         return ""

@@ -110,6 +110,8 @@ class JointTrajectoryFollower:
                                                        limits=self.limiter.limits)
             self.traj = Quintic(state.q, self.q_goal, T)
             self.limiter.reset(state.dq_d)
+        else:
+            self.limiter.resync(state.dq_d, period_s)  # after a late or lost period
         self.t += period_s
         if self.stopping:
             return self.stopper()

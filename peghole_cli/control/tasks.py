@@ -58,6 +58,7 @@ def approach(robot: Robot, model: PandaModel, target: Target, cfg: ApproachConfi
         "converged": res.converged,
         "duration_s": res.duration_s,
         "control_step_us_p99": float(np.percentile(log["step_us"], 99)),
+        "resynced_periods": res.resyncs,
     }
     if gt is not None:
         metrics.update(approach_true_errors(gt, target.T_base_hole, final.O_T_EE, cfg.delta1_m))
@@ -86,6 +87,7 @@ class InsertionOutcome:
     R0: np.ndarray
     sigma1: np.ndarray
     metrics: dict
+    tare: np.ndarray | None = None  # the tare's sums (`InsertionController.tare_stats`)
 
 
 def _step_metrics(log: dict, n: int) -> dict:
@@ -135,6 +137,8 @@ def insert(robot: Robot, model: PandaModel, target: Target, cfg: InsertConfig,
         **_step_metrics(lg, n),
         "reflex": reflex,
         "moved_to_P1_first": bool(moved),
+        "resynced_periods": ctl.resyncs,
+        **_tare_metrics(model, T_fp, lg, ctl, cfg),
     }
     depth_est_m = float(-lg["x"][-1, 2]) if n else 0.0
     m["insertion_depth_mm_estimated"] = depth_est_m * 1e3
@@ -162,7 +166,30 @@ def insert(robot: Robot, model: PandaModel, target: Target, cfg: InsertConfig,
     m["success"] = bool(not reflex and depth_m >= peg_length_m - cfg.seat_tolerance_m)
     sigma1 = insertion_sigma1(lg["x"][:, 3:], ctl.R0, target.a_insert) if n else np.zeros(0)
     m["alignment_error_sq_final"] = float(sigma1[-1]) if n else float("nan")
-    return InsertionOutcome(lg, final, reflex, moved, ctl.R0, sigma1, m)
+    return InsertionOutcome(lg, final, reflex, moved, ctl.R0, sigma1, m,
+                            ctl.tare_stats if cfg.tare else None)
+
+
+def _tare_metrics(model: PandaModel, T_fp: np.ndarray, lg: dict, ctl: InsertionController,
+                  cfg: InsertConfig) -> dict:
+    """What the tare found: the free-space wrench at P1 (the model error seen as a force), its
+    change down to the deepest point reached (the fitted line), the vertical part of the first
+    as a load-mass error (heavier than modelled > 0; link-mass error and a torque-sensor bias
+    read as load here too), and how many samples it took."""
+    if not cfg.tare or len(lg["t_s"]) == 0:
+        return {}
+    from peghole_cli.control.observer import wrench_estimate
+
+    i0 = int(np.searchsorted(lg["t_s"], float(ctl.P[0]["tare_hold"])))
+    i0 = min(i0, len(lg["t_s"]) - 1)
+    h0 = wrench_estimate(model.jacobian(lg["q_rad"][i0], T_fp), lg["tau_tare"][i0])
+    i1 = int(np.argmin(lg["x"][:, 2]))
+    h1 = wrench_estimate(model.jacobian(lg["q_rad"][i1], T_fp), lg["tau_tare"][i1])
+    g = np.asarray(model.model.gravity.linear, dtype=float)
+    return {"tare_force_N": float(np.linalg.norm(h0[:3])),
+            "tare_force_change_N": float(np.linalg.norm(h1[:3] - h0[:3])),
+            "tare_equivalent_load_kg": float(h0[:3] @ g / (g @ g)),
+            "tare_samples": int(ctl.tare_stats[0]), "tare_frozen_by_contact": ctl.tare_frozen}
 
 
 @dataclass(frozen=True)
@@ -221,9 +248,10 @@ def insert_holes(robot: Robot, model: PandaModel, targets: list[Target], cfg: In
             out.append(HoleOutcome(t, refused=why))
             continue
         if visited is not None and k > 0:
-            stop, peak = _retreat(robot, model, visited, cfg, approach_cfg, peg.length_m, truth,
-                                  log)
             j = next((i for i, h in enumerate(out) if h.target is visited), None)
+            prev = out[j].outcome if j is not None else None
+            stop, peak = _retreat(robot, model, visited, cfg, approach_cfg, peg.length_m, truth,
+                                  log, prev.tare if prev is not None else None)
             if j is not None and peak is not None:
                 out[j] = replace(out[j], withdrawal_max_force_N=peak)
             if stop:
@@ -238,7 +266,7 @@ def insert_holes(robot: Robot, model: PandaModel, targets: list[Target], cfg: In
 
 def _retreat(robot: Robot, model: PandaModel, t: Target, cfg: InsertConfig,
              approach_cfg: ApproachConfig, peg_length_m: float, truth: SimulatorTruth | None,
-             log) -> tuple[str, float | None]:
+             log, tare: np.ndarray | None = None) -> tuple[str, float | None]:
     """Withdraw the peg from ``t`` to P1's height (admittance, `withdrawal_params`), then up its
     axis to P0's height (`retreat_params`).  ("" or why it stopped, the peak true force on the
     peg while it was drawn out (simulation; None otherwise))."""
@@ -249,7 +277,7 @@ def _retreat(robot: Robot, model: PandaModel, t: Target, cfg: InsertConfig,
     if float((p_tip - T_h[:3, 3]) @ T_h[:3, 2]) < approach_cfg.delta1_m - cfg.at_P1_tolerance_m:
         probe = TruthLog(truth) if truth is not None else None
         ctl = InsertionController(withdrawal_params(cfg, model, T_fp, T_h, p_tip, peg_length_m,
-                                                    approach_cfg.delta1_m), probe)
+                                                    approach_cfg.delta1_m, tare), probe)
         stop = ""
         try:
             with no_gc_pauses():

@@ -82,19 +82,33 @@ def nominal_dynamics(robot: RobotConfig) -> PandaDynamics:
 
 def perturbed_dynamics(dyn: PandaDynamics, pert: Perturbation,
                        rng: np.random.Generator) -> PandaDynamics:
-    """The plant's parameters: link masses (and inertias) and friction scaled by random factors.
+    """The plant's parameters: link masses (and inertias) and friction scaled by random factors,
+    the load's mass off by a fixed and a random amount.
 
-    Factors are ``1 + N(0, rel)`` clipped to [0.5, 1.5]; the load gets ``pert.load_mass_kg`` more.
+    ``distribution: normal``: factors ``1 + N(0, rel)``; ``uniform``: ``1 + U(-rel, rel)``; the
+    mass factors clipped to [0.5, 1.5], the friction's to [0, 2]; the load gets
+    ``load_mass_kg`` plus ``load_mass_spread_kg`` times a unit draw of the same kind (at least
+    0.05 kg stays).  The draws come in a fixed order (7 masses, 7 frictions, then the load), so
+    the draws after them (the camera mount, `scene.world`) do not depend on the values.
     """
     if not pert.enabled:
         return dyn
-    s_mass = np.clip(1.0 + pert.link_mass_rel * rng.standard_normal(7), 0.5, 1.5)
-    s_fric = np.clip(1.0 + pert.friction_rel * rng.standard_normal(7), 0.0, 2.0)
+
+    def unit(n: int) -> np.ndarray:
+        if pert.distribution == "uniform":
+            return rng.uniform(-1.0, 1.0, n)
+        return rng.standard_normal(n)
+
+    s_mass = np.clip(1.0 + pert.link_mass_rel * unit(7), 0.5, 1.5)
+    s_fric = np.clip(1.0 + pert.friction_rel * unit(7), 0.0, 2.0)
+    load = dyn.load_mass_kg + pert.load_mass_kg
+    if pert.load_mass_spread_kg > 0.0:
+        load += pert.load_mass_spread_kg * float(unit(1)[0])
     return replace(
         dyn,
         mass_kg=dyn.mass_kg * s_mass,
         inertia_kgm2=dyn.inertia_kgm2 * s_mass[:, None],
-        load_mass_kg=max(0.05, dyn.load_mass_kg + pert.load_mass_kg),
+        load_mass_kg=max(0.05, load),
         phi1_Nm=dyn.phi1_Nm * s_fric,
     )
 

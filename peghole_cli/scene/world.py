@@ -50,11 +50,19 @@ def nominal_T_base_workpiece(cfg: PlacementConfig, table_height_m: float) -> np.
 
 def perturb_mount(T_flange_camera: np.ndarray, pert: Perturbation,
                   rng: np.random.Generator) -> np.ndarray:
-    """True camera mount = nominal composed with a small random rigid error (mount frame)."""
+    """True camera mount = nominal composed with a small random rigid error (mount frame): a
+    rotation vector and a translation, per axis ``N(0, std)`` or, with ``distribution:
+    uniform``, ``U(-bound, bound)`` (``camera_mount_deg`` / ``_mm``)."""
     if not pert.enabled:
         return T_flange_camera
-    rotvec = np.deg2rad(pert.camera_mount_deg) * rng.standard_normal(3)
-    dp = 1e-3 * pert.camera_mount_mm * rng.standard_normal(3)
+
+    def unit() -> np.ndarray:
+        if pert.distribution == "uniform":
+            return rng.uniform(-1.0, 1.0, 3)
+        return rng.standard_normal(3)
+
+    rotvec = np.deg2rad(pert.camera_mount_deg) * unit()
+    dp = 1e-3 * pert.camera_mount_mm * unit()
     return T_flange_camera @ pose(Rotation.from_rotvec(rotvec).as_matrix(), dp)
 
 
