@@ -137,6 +137,9 @@ def test_failure_categories_from_the_stage_and_the_insert_metrics():
                 "insertion_depth_mm": 28.0}) == "insertion:false_seat"
     jam = {"success": False, "reflex": "", "insertion_depth_mm_estimated": 12.0}
     assert cat(jam) == "insertion:jam"
+    refused = {"success": False, "reflex": "", "refused": "lateral uncertainty 0.031 mm exceeds"
+               " 0.025 mm (0.5 of the 0.050 mm radial clearance)"}
+    assert cat(refused) == "localization:refused"
     assert cat({"success": False, "reflex": ""},
                loc={"target_hole": 0, "hole_lateral_error_mm": [0.4]}) == "localization"
     assert cat({"success": False, "reflex": ""}, app={"converged": False}) == "approach"

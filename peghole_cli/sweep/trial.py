@@ -38,7 +38,8 @@ def _domain_error(exc: BaseException) -> bool:
 def categorize(stages: dict[str, dict], targets: list[str], failed_stage: str | None,
                error: BaseException | None, config) -> str:
     """'' for a success, else one of: calibration, scan, detection, reconstruction,
-    localization, approach, insertion:{jam,false_seat,reflex,timeout}, crash, incomplete."""
+    localization, localization:refused, approach, insertion:{jam,false_seat,reflex,timeout},
+    crash, incomplete."""
     if error is not None:
         if not _domain_error(error):
             return "crash"
@@ -53,6 +54,10 @@ def categorize(stages: dict[str, dict], targets: list[str], failed_stage: str | 
     ins = stages.get("insert", {})
     if ins.get("success") is True:
         return ""
+    if ins.get("refused"):
+        # The insert stage judged the hole's stated uncertainty too large and never moved:
+        # a localization outcome (nothing touched), not a jam.
+        return "localization:refused"
     loc = stages.get("localize", {})
     lat = target_value(loc, "hole_lateral_error_mm")
     clearance_mm = 0.5e3 * (config.scene.workpiece.hole_diameter_m - config.scene.peg.diameter_m)
@@ -76,6 +81,10 @@ def target_value(loc: dict, name: str):
     if isinstance(values, list) and isinstance(i, int) and 0 <= i < len(values):
         return values[i]
     return None
+
+
+def _num(value) -> float:
+    return float(value) if isinstance(value, (int, float)) else float("nan")
 
 
 def _max(values):
@@ -209,8 +218,8 @@ def run_trial(task: dict) -> dict:
         reason = f"{failed_stage}: {type(error).__name__}: {error}".splitlines()[0][:300]
     elif category:
         ins = stages.get("insert", {})
-        reason = str(ins.get("reflex") or "") or (
-            f"insertion depth {ins.get('insertion_depth_mm', float('nan')):.2f} mm"
+        reason = str(ins.get("failure") or ins.get("refused") or ins.get("reflex") or "") or (
+            f"insertion depth {_num(ins.get('insertion_depth_mm')):.2f} mm"
             if "insert" in stages else f"{failed_stage or '?'} did not succeed")
     else:
         reason = ""
