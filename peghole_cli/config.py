@@ -94,23 +94,38 @@ class Perturbation(Section):
     )
     link_mass_rel: float = Field(
         0.0, ge=0.0, le=0.5,
-        description="Relative std of link-mass errors (plant vs model).",
+        description="Relative std (uniform: bound) of link-mass errors (plant vs model).",
     )
     friction_rel: float = Field(
         0.0, ge=0.0, le=1.0,
-        description="Relative std of Gaz friction-parameter errors.",
+        description="Relative std (uniform: bound) of Gaz friction-parameter errors.",
     )
     camera_mount_mm: float = Field(
         0.0, ge=0.0, le=20.0,
-        description="Std of the camera-mount translation error [mm].",
+        description="Std (uniform: bound) of the camera-mount translation error per axis [mm].",
     )
     camera_mount_deg: float = Field(
         0.0, ge=0.0, le=5.0,
-        description="Std of the camera-mount rotation error [deg].",
+        description="Std (uniform: bound) of the camera-mount rotation error per axis [deg].",
     )
     load_mass_kg: float = Field(
         0.0, ge=-1.0, le=1.0,
         description="Mass added to the load (gripper+peg) in the plant [kg].",
+    )
+    load_mass_spread_kg: float = Field(
+        0.0, ge=0.0, le=1.0,
+        description=(
+            "Spread of a random load-mass error drawn on top of load_mass_kg (its std, or its "
+            "bound with distribution: uniform) [kg]."
+        ),
+    )
+    distribution: Literal["normal", "uniform"] = Field(
+        "normal",
+        description=(
+            "How the plant's link-mass, friction and load errors and the camera mount error are "
+            "drawn: normal (the *_rel, the spread and camera_mount_* are standard deviations) or "
+            "uniform (they are bounds: 1 ± rel, ± spread, ± camera_mount_* per axis)."
+        ),
     )
 
 
@@ -971,6 +986,42 @@ class InsertConfig(Section):
         description=(
             "If the tip is farther than this from P1 when the insertion starts (e.g. resumed in a "
             "new process), move to P1 first [m]."
+        ),
+    )
+    tare: bool = Field(
+        True,
+        description=(
+            "Tare the observer in free space: the estimate before contact is the model error "
+            "(link masses, load, a torque-sensor bias); it is fitted as a line along the hole "
+            "axis over the free descent from P1 and subtracted from the estimate."
+        ),
+    )
+    tare_hold_s: float = Field(
+        0.15, ge=0.05, lt=5.0,
+        description=(
+            "The reference waits this long at P1 before the descent: the observer settles and "
+            "the tare takes its first samples at rest [s]."
+        ),
+    )
+    tare_above_m: float = Field(
+        0.005, ge=0.0, lt=0.2,
+        description=(
+            "The tare samples the estimate only while the tip is at least this far above the "
+            "(estimated) hole along its axis, where nothing can touch the peg [m]."
+        ),
+    )
+    tare_contact_N: float = Field(
+        2.0, gt=0.0, le=50.0,
+        description=(
+            "The tare stops sampling for good once the tared force exceeds this (something "
+            "touched the peg before the rim) [N]."
+        ),
+    )
+    tare_max_force_N: float = Field(
+        25.0, gt=0.0, le=150.0,
+        description=(
+            "Stop the insertion (one line) when the free-space estimate at P1 exceeds this: the "
+            "model or the torque sensors are too far off for a force-controlled insertion [N]."
         ),
     )
     withdraw_speed_m_s: float = Field(
