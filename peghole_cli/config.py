@@ -490,7 +490,10 @@ class CalibrateConfig(Section):
 class ScanConfig(Section):
     n_views: int = Field(
         4, ge=2, le=32,
-        description="Viewpoints on the semi-sphere over the nominal workpiece.",
+        description=(
+            "Viewpoints on the semi-sphere over the nominal workpiece (with scan.adapt, the "
+            "least a searched plan has)."
+        ),
     )
     stand_off_m: float = Field(
         0.30, gt=0.1, lt=1.0,
@@ -528,6 +531,54 @@ class ScanConfig(Section):
     image_margin_px: float = Field(
         30.0, ge=0.0, le=300.0,
         description="A point counts as seen only this far inside the image border [px].",
+    )
+    adapt: bool = Field(
+        True,
+        description=(
+            "When the configured ring (n_views, stand_off_m, tilt_deg, start_azimuth_deg) does not "
+            "cover the placement uncertainty or is not reachable, search for a plan that is: more "
+            "views, a larger stand-off, views aimed around the centre, a second ring "
+            "(`planning.views.plan_scan`). False: refuse instead."
+        ),
+    )
+    max_views: int = Field(
+        16, ge=2, le=32,
+        description="Most views a searched plan may have.",
+    )
+    max_stand_off_m: float = Field(
+        0.40, gt=0.1, lt=1.0,
+        description=(
+            "Largest stand-off a searched plan may use [m] (farther, the speckles and holes image "
+            "smaller: at 0.40 m a speckle of 2 px radius at 0.30 m has 1.5 px)."
+        ),
+    )
+    min_hole_views: int = Field(
+        2, ge=1, le=8,
+        description=(
+            "Views in which every hole centre must be seen (both imagers), for every placement "
+            "inside the uncertainty."
+        ),
+    )
+    max_hole_incidence_deg: float = Field(
+        50.0, gt=0.0, le=90.0,
+        description=(
+            "A hole counts as seen by a view only when the ray to it is within this angle of "
+            "the hole axis [deg] (the detector's recall drops beyond ~50°)."
+        ),
+    )
+    table_clearance_m: float = Field(
+        0.10, ge=0.0, le=1.0,
+        description=(
+            "Least height of the arm's link frames (links 3-8, hand) above the table at the views "
+            "and on the moves between them [m]."
+        ),
+    )
+    tool_clearance_m: float = Field(
+        0.05, ge=0.0, le=1.0,
+        description=(
+            "Least height of the fingers, the peg tip and the camera above the top of the part "
+            "(anywhere in its uncertainty) at the views and on the moves between them [m]."
+        ),
     )
 
 

@@ -91,8 +91,9 @@ def test_plan_is_deterministic(planned):
 def test_a_plan_that_cannot_cover_the_part_is_an_error():
     cfg = Config()
     cfg.scan.stand_off_m = 0.12
+    cfg.scan.adapt = False  # with the search on, a larger stand-off would be planned
     model = PandaModel.from_config(cfg)
-    with pytest.raises(ScanPlanError, match="misses part of the workpiece|reachable"):
+    with pytest.raises(ScanPlanError, match="field of view is the limit|reachable"):
         plan_scan(cfg, model, _view(cfg), nominal_T_flange_camera(cfg.camera),
                   np.array(cfg.robot.q_home_rad))
 

@@ -1,9 +1,13 @@
 """Stage scan (paper §III): stereo pairs from viewpoints on a semi-sphere over the workpiece.
 
 The viewpoints are planned around the NOMINAL workpiece pose (``scene.placement`` on the table)
-with the CALIBRATED camera mount of the calibrate stage, and checked before the robot moves:
-every point of the nominal part, moved to any corner of the placement uncertainty, must be seen
-by both imagers of at least one view, and contiguous views must overlap by ``scan.min_overlap``.
+with the CALIBRATED camera mount of the calibrate stage, and checked before the robot moves
+(`planning.views.plan_scan`): for every placement inside the declared uncertainty, every point of
+the part's top surface seen by both imagers of at least one view and every hole centre by
+``scan.min_hole_views`` views, contiguous views overlapping by ``scan.min_overlap``, each view
+reachable with the arm clear of the table and the part.  The configured ring is kept when it
+passes; otherwise the planner searches more views, larger stand-offs and off-centre or second
+rings, and refuses (exit 2, one line naming what limits it) when no reachable plan passes.
 
 Artefacts: ``view_NN_left.png`` / ``view_NN_right.png``, ``views.json`` (per view: files, q,
 ``T_base_flange`` = O_T_EE, the camera pose it implies, the planned one, capture time; the first
@@ -25,7 +29,7 @@ from peghole_cli.stages.context import StageContext
 from peghole_cli.vision import calibration as cal
 from peghole_cli.vision.viewpoints import PinholeView, visibility
 
-VERSION = "2"
+VERSION = "3"
 
 
 def run(ctx: StageContext) -> dict:
@@ -43,6 +47,8 @@ def run(ctx: StageContext) -> dict:
     ctx.write_json("plan.json", {
         "aim_base_m": plan.aim_base_m, "T_flange_camera": X,
         "contiguous_overlap": plan.overlaps, "worst_case_min_views": plan.worst_case_min_views,
+        "hole_min_views": plan.hole_min_views,
+        "planner": {k: v for k, v in plan.summary().items() if k != "planning_s"},
         "views": [{"T_base_camera": T, "T_base_flange": T @ cal.inv(X), "q": q}
                   for T, q in zip(plan.T_base_cams, plan.q, strict=False)],
         "q_start": q_start,
@@ -64,6 +70,8 @@ def run(ctx: StageContext) -> dict:
                                   "views": views})
 
     metrics = {"n_views": len(views), "worst_case_min_views": plan.worst_case_min_views,
+               "plan_hole_min_views": plan.hole_min_views, "plan_adapted": plan.adapted,
+               "plan_candidates": plan.candidates, "plan_s": plan.planning_s,
                "contiguous_overlap_min": min(plan.overlaps) if plan.overlaps else 1.0,
                "time_total_s": time.perf_counter() - t_start}
     gt = ctx.ground_truth()
