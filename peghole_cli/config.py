@@ -796,13 +796,21 @@ class LocalizeConfig(Section):
             "uncorrelated, so their mean is the minimum-variance combination."
         ),
     )
+    rim_edge_level: float = Field(
+        0.2, ge=0.05, le=0.5,
+        description=(
+            "Where on each blurred hole -> paper edge the rim fit takes the transition, as a "
+            "fraction of the step: 0.5 the half-level crossing; lower, the edge's foot, moved out "
+            "by the clean edges' foot-to-half distance (ink near the rim shifts it less)."
+        ),
+    )
     rim_fusion_gate_m: float = Field(
-        3e-4, gt=0.0, lt=0.01,
+        5e-5, gt=0.0, lt=0.01,
         description=(
             "Where the rim fit and the centroid rays disagree by more than this, the rays are "
-            "taken to be off (a speckle cluster biasing a centroid by a pixel is ~0.5 mm at 300 "
-            "mm) and the rim fit is used alone [m]; this is above their normal disagreement "
-            "(0.19 mm at the 95th percentile in simulation)."
+            "taken to be off and the rim fit is used alone [m]: speckle ink touching the rim "
+            "biases a hole's centroids alike in every view by up to 0.25 mm at 300 mm, the "
+            "foot-level rim fit by at most ~0.07 mm (simulation, README localize)."
         ),
     )
     max_epipolar_px: float = Field(

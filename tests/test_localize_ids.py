@@ -104,3 +104,17 @@ def test_lateral_sigma_grows_with_the_disagreement_across_the_axis_only():
     across = H.sigma_lateral(unc, axis, p, p + [3e-4, 0.0, 0.0])
     assert across == pytest.approx(np.hypot(unc, H.SIGMA_GAP_FACTOR * 3e-4))
     assert across > H.sigma_lateral(unc, axis, p, p + [1e-4, 0.0, 0.0]) > unc
+
+
+def test_lateral_sigma_grows_as_the_rim_fit_loses_its_clean_edges():
+    axis = np.array([0.0, 0.0, 1.0])
+    p = np.array([0.5, 0.0, 0.05])
+    unc = 20e-6
+    full = H.sigma_lateral(unc, axis, p, p, H.RIM_COVERAGE_CLEAN)
+    assert full == pytest.approx(unc)  # a rim with little ink: no extra term
+    assert H.sigma_lateral(unc, axis, p, p, 0.9) == pytest.approx(unc)
+    thin = H.sigma_lateral(unc, axis, p, p, 0.15)
+    assert thin == pytest.approx(np.hypot(unc, H.SIGMA_COVERAGE_M * (H.RIM_COVERAGE_CLEAN / 0.15
+                                                                      - 1)))
+    assert thin > H.sigma_lateral(unc, axis, p, p, 0.3) > unc
+    assert H.sigma_lateral(unc, axis, p, None, 0.15) == unc  # no rim fit, no rim term

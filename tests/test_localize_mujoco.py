@@ -162,26 +162,32 @@ def test_rerun_is_bit_identical(run):
     assert {s: digest(s) for s in ("reconstruct", "localize")} == before
 
 
-def test_centre_is_the_mean_of_the_rim_fit_and_the_rays(run):
-    """Step 3c: with ``rim_weight`` 0.5 the centre is the midpoint of the two independent
-    estimates (on the fitted surface), so its error is at most the mean of theirs."""
+def test_centre_is_the_mean_of_the_rim_fit_and_the_rays_or_the_rim_fit_alone(run):
+    """Step 5: with ``rim_weight`` 0.5 the centre is the midpoint of the two estimates (on the
+    fitted surface), so its error is at most the mean of theirs; where they are farther apart
+    than ``rim_fusion_gate_m`` it is the rim fit's."""
     d, config, _, m = run
     assert config.localize.rim_weight == 0.5
     holes = json.loads((d / "localize" / "holes.json").read_text())["holes"]
     loc = m["localize"]
-    shift_mm = 0.0
+    shift_mm, fused = 0.0, []
     for h in holes:
         assert h["p_base_m_rim"] is not None
-        gap = np.linalg.norm(np.array(h["p_base_m_rim"]) - np.array(h["p_base_m_rays"]))
-        assert gap < config.localize.rim_fusion_gate_m  # (seed 0: no off rays)
-        mid = 0.5 * (np.array(h["p_base_m_rim"]) + np.array(h["p_base_m_rays"]))
-        e = np.array(h["p_base_m"]) - mid
+        rim, rays = np.array(h["p_base_m_rim"]), np.array(h["p_base_m_rays"])
+        gap = np.linalg.norm(rim - rays)
+        fused.append(gap <= config.localize.rim_fusion_gate_m)
+        if not fused[-1]:
+            assert np.array(h["p_base_m"]) == pytest.approx(rim, abs=1e-9)
+            continue
+        e = np.array(h["p_base_m"]) - 0.5 * (rim + rays)
         a = np.array(h["a_base"])
         assert np.linalg.norm(e - (e @ a) * a) < 1e-6  # across the axis: the midpoint
         assert abs(e @ a) < 3e-5  # along it: onto the fitted surface (the rays' sit on each view's)
         shift_mm = max(shift_mm, abs(float(e @ a)) * 1e3)
+    assert any(fused)  # (seed 0: the two agree on some holes)
     # Triangle inequality: the midpoint's error is at most the mean of the two; the move onto the
     # fitted surface along the axis adds at most its own length.
-    for e, e_rim, e_ray in zip(loc["hole_position_error_mm"], loc["hole_position_error_mm_rim_fit"],
-                               loc["hole_position_error_mm_centroid_rays"], strict=False):
-        assert e <= 0.5 * (e_rim + e_ray) + shift_mm + 1e-4
+    for e, e_rim, e_ray, f in zip(loc["hole_position_error_mm"],
+                                  loc["hole_position_error_mm_rim_fit"],
+                                  loc["hole_position_error_mm_centroid_rays"], fused, strict=True):
+        assert e <= (0.5 * (e_rim + e_ray) + shift_mm if f else e_rim) + 1e-4

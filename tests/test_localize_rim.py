@@ -111,3 +111,37 @@ def test_rim_edge_offsets_reject_profiles_through_ink():
     assert off[0] == pytest.approx(0.3, abs=0.08)
     assert np.isnan(off[1])
     assert np.isfinite(loc.rim_edge_offsets(prof, s, HOLE, PAPER)[1])  # without the ink level
+
+
+def test_foot_level_edges_are_not_pushed_out_by_ink_near_the_rim():
+    """Ink just OUTSIDE the rim (a gap of 0.8-1 px of paper between) leaves the profile hole ->
+    paper and moves its half-level crossing outward by 0.1-0.2 px; the foot-level edge (``level``
+    0.2) moves by a quarter of that or is dropped (too wide), and a clean edge is where the
+    half-level one is."""
+    s = np.arange(-4, 4.001, 0.25)
+    fine = np.arange(-6, 6, 0.01)
+    clean = np.where(fine < 0.0, HOLE, PAPER)
+    near = [np.where(fine < 0.0, HOLE, np.where((fine > a) & (fine < a + w), INK, PAPER))
+            for a, w in ((0.8, 0.5), (1.0, 1.0))]
+
+    def blurred(p, shift):
+        b = cv2.GaussianBlur(np.vstack([p] * 3), (0, 0), 65.0)[1]  # sigma 0.65 px (in 0.01 px)
+        return np.interp(s, fine + shift, b)
+
+    shifts = np.linspace(-0.3, 0.3, 12)
+    prof = np.vstack([blurred(clean, d) for d in shifts] + [blurred(p, 0.0) for p in near] * 2)
+    half = loc.rim_edge_offsets(prof, s, HOLE, PAPER, INK)
+    foot = loc.rim_edge_offsets(prof, s, HOLE, PAPER, INK, level=0.2)
+    assert np.abs(half[:12] - shifts).max() < 0.03  # the clean edges: right at the rim
+    assert np.abs(foot[:12] - half[:12]).max() < 0.03
+    assert np.all(half[12:] > 0.1)  # the ink beyond the gap drags the half level out ...
+    assert np.all(np.isnan(foot[12:]) | (np.abs(foot[12:]) < 0.5 * half[12:]))  # ... the foot less
+
+
+def test_foot_level_rim_fit_recovers_the_centre_too(scene):
+    """The pipeline's default (``localize.rim_edge_level`` 0.2) on the same scene."""
+    images, surf, true, n = scene
+    start = true + 0.0004 * np.array([-0.6, 0.8, 0.0])
+    fit = loc.fit_hole_rim(images, surf, surf.project(start), R_M, edge_level=0.2)
+    assert np.linalg.norm(fit.centre - true) < 0.05e-3
+    assert fit.n_edges > 0.3 * fit.n_profiles

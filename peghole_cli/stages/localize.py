@@ -12,7 +12,8 @@ Artefact ``holes.json``::
      across the axis), "a_base", "T_base_hole" (4x4, row-major, z = a_h), "uncertainty_mm",
      "axis_uncertainty_deg", "n_views", "tilt_deg",
      "p_cam0_m", "a_cam0", "p_base_m_triangulated", "p_base_m_rays", "p_base_m_rim" (null
-     without a rim fit), "rim_fit": null or
+     without a rim fit), "rays_scatter_mm" (rms of the views' ray points across the axis),
+     "rim_fit": null or
      {"rms_px", "sigma_mm", "n_edges", "n_profiles", "n_images", "moved_mm"},
      "observations": [...]}, ...]}
 """
@@ -41,7 +42,7 @@ from peghole_cli.vision.hole_metrics import ground_truth_metrics
 from peghole_cli.vision.holes import localize_holes
 from peghole_cli.viz.plots_vision import numbered_overlay
 
-VERSION = "4"
+VERSION = "5"
 
 
 def run(ctx: StageContext) -> dict:

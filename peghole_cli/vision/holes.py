@@ -15,13 +15,16 @@
 4. From there, the model-based multi-view rim fit (`vision.localize.fit_hole_rim`): the circle
    of the nominal ``hole_diameter_m`` on the fitted surface, projected into every image the hole
    was detected in, fitted to the hole -> paper transitions along its normals, one-sided (a
-   speckle touching the rim only moves a transition outward).  The centroids are biased by such
-   speckles alike in every view; the rim fit is not.  Not used where it fails or moves the
-   centre more than `RIM_MAX_MOVE_M`.
-5. The rim fit's and the rays' centres are independent estimates of the same size of error, so
-   the centre is their weighted mean (``rim_weight``) on the fitted surface; where they disagree
-   by more than ``rim_fusion_gate_m`` the rays are off (speckle-biased centroids) and the rim fit
-   is used alone.
+   speckle touching the rim only moves a transition outward), each transition taken at the foot
+   of its edge (``rim_edge_level``: ink near the rim, within the blur, moves the half-level
+   crossing outward, the foot hardly).  The centroids are biased by such speckles alike in every
+   view; the rim fit far less.  Not used where it fails or moves the centre more than
+   `RIM_MAX_MOVE_M`.
+5. Where the rim fit's and the rays' centres agree within ``rim_fusion_gate_m`` (0.05 mm) the
+   centre is their weighted mean (``rim_weight``) on the fitted surface; farther apart, the rays
+   are off (centroids biased alike in every view by ink on the rim, up to 0.25 mm) and the rim
+   fit is used alone.  The lateral sigma (`sigma_lateral`) grows with their disagreement and as
+   the rim fit's share of clean edges drops.
 6. Eq. (4): ``p_base = A_p* A_c^p p_cam0`` with the first view's flange pose and the calibrated
    hand-eye mount; eq. (5) for the axis.
 """
@@ -53,6 +56,16 @@ SIGMA_GAP_FACTOR = 0.2
 """Share of the rim/rays disagreement in a hole's lateral sigma (`sigma_lateral`), set so that
 the lateral errors fall within 2 sigma about 95 % of the time (measured over simulated
 placements: README, localize)."""
+
+RIM_COVERAGE_CLEAN = 0.45
+SIGMA_COVERAGE_M = 2e-5
+"""The rim fit's share of usable edge profiles (`RimFit.n_edges` / ``n_profiles``) is about
+RIM_COVERAGE_CLEAN or more around a hole with little ink on its rim and drops to 0.15 where ink
+lines much of it; the fit then rests on a few clean stretches and the same painted ink biases it
+in every view alike, which its residual sigma cannot see.  So `sigma_lateral` adds
+SIGMA_COVERAGE_M per unit of ``RIM_COVERAGE_CLEAN / coverage - 1`` (0.04 mm at coverage 0.15;
+fitted with `SIGMA_GAP_FACTOR` for ~95 % of the lateral errors within 2 sigma: README,
+localize)."""
 
 Log = Callable[[str], None]
 Images = Callable[[int, str], np.ndarray]
@@ -350,22 +363,36 @@ def localize_hole(hole_groups: list[Group], clouds: list[PointCloud], T_0k: list
     unc, unc_deg = uncertainty(rays, sig, surf0, sec, hole_groups, merge_mm, rim)
     return Hole(hole_groups, centre, a0, p_tri, unc, unc_deg, surf0.rms_m, rays,
                 len({g.view for g in hole_groups}), p_rays, rim,
-                sigma_lateral(unc, a0, p_rays, None if rim is None else rim.centre))
+                sigma_lateral(unc, a0, p_rays, None if rim is None else rim.centre,
+                              None if rim is None else rim.n_edges / max(rim.n_profiles, 1)))
 
 
 def sigma_lateral(unc_m: float, axis: np.ndarray, p_rays: np.ndarray,
-                  p_rim: np.ndarray | None) -> float:
-    """1-sigma of the centre across the axis [m]: the model's `uncertainty` and
-    ``SIGMA_GAP_FACTOR`` times the rim fit's and the rays' disagreement across the axis.
+                  p_rim: np.ndarray | None, rim_coverage: float | None = None) -> float:
+    """1-sigma of the centre across the axis [m]: the model's `uncertainty`,
+    ``SIGMA_GAP_FACTOR`` times the rim fit's and the rays' disagreement across the axis and the
+    rim fit's coverage term (`SIGMA_COVERAGE_M`), in quadrature.
 
-    The model alone is too optimistic where one of the two estimates is off (a speckle on the
-    rim biasing every centroid alike, a rim fit caught by something else): their disagreement
-    is the one per-hole measure of that, and the error grows with it."""
+    The model alone is too optimistic where an estimate is off: ink on the rim biases every
+    centroid alike, and a rim fit left with few clean edges alike in every view.  Their
+    disagreement and the rim fit's share of clean edges are the per-hole measures of that."""
     if p_rim is None:
         return float(unc_m)
     d = np.asarray(p_rim, float) - np.asarray(p_rays, float)
     gap = float(np.linalg.norm(d - axis * (d @ axis)))
-    return float(np.hypot(unc_m, SIGMA_GAP_FACTOR * gap))
+    cover = 0.0
+    if rim_coverage is not None:
+        cover = SIGMA_COVERAGE_M * max(RIM_COVERAGE_CLEAN / max(rim_coverage, 1e-3) - 1.0, 0.0)
+    return float(np.sqrt(unc_m**2 + (SIGMA_GAP_FACTOR * gap) ** 2 + cover**2))
+
+
+def rays_scatter_m(points: np.ndarray, centre: np.ndarray, axis: np.ndarray) -> float:
+    """Rms distance across ``axis`` of the views' ray points from their ``centre`` [m]."""
+    d = np.asarray(points, float).reshape(-1, 3) - np.asarray(centre, float)
+    if len(d) < 2:
+        return 0.0
+    lat = d - np.outer(d @ axis, axis)
+    return float(np.sqrt(np.mean(np.sum(lat**2, axis=1))))
 
 
 def fuse_centres(p_rim: np.ndarray, p_rays: np.ndarray, surf, weight: float, gate_m: float
@@ -431,7 +458,7 @@ def rim_fit(hole_groups: list[Group], images: Images, T_0k: list[np.ndarray], ri
     (logged) where it fails or runs away."""
     try:
         fit = loc.fit_hole_rim(rim_images(hole_groups, images, T_0k, rig), surf0, centre,
-                               0.5 * sec.hole_diameter_m)
+                               0.5 * sec.hole_diameter_m, edge_level=sec.rim_edge_level)
     except (ValueError, np.linalg.LinAlgError) as exc:
         log(f"rim fit of the hole at {np.round(centre * 1e3, 1)} mm (view 0) failed ({exc}); "
             f"keeping the centroid rays' centre")
@@ -517,6 +544,7 @@ def hole_records(holes: list[Hole], T_b0: np.ndarray, model: HoleModel | None = 
             "p_base_m_triangulated": cal.transform(T_b0, h.p0_triangulated[None])[0],
             "p_base_m_rays": cal.transform(T_b0, h.p0_rays[None])[0],
             "p_base_m_rim": None if h.rim is None else cal.transform(T_b0, h.rim.centre[None])[0],
+            "rays_scatter_mm": rays_scatter_m(h.ray_points0, h.p0_rays, h.a0) * 1e3,
             "rim_fit": None if h.rim is None else {
                 "rms_px": h.rim.rms_px, "sigma_mm": h.rim.sigma_m * 1e3,
                 "n_edges": h.rim.n_edges, "n_profiles": h.rim.n_profiles,

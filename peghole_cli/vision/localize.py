@@ -332,6 +332,12 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 # touching speckle moves the transition of its few profiles outward by the speckle's size, far
 # outside the scatter of the clean ones, and those profiles get no weight.
 
+EDGE_WIDTH_RATIO = 1.5
+"""With a foot-level edge (``level`` < 0.5), a profile whose foot-to-75 % rise is wider than this
+times the steep profiles' median is dropped: ink within the blur's reach outside the rim widens
+the edge (lower part from the rim, upper part only past the ink); chosen over 36 simulated
+placements' holes (1.25: a little worse, 2: hardly drops any)."""
+
 RIM_SAMPLES = 96
 """Edge profiles per image of a rim (about one per pixel of its circumference at 300 mm)."""
 PROFILE_STEP_PX = 0.25
@@ -420,7 +426,8 @@ def _profiles(gray: np.ndarray, uv: np.ndarray, nrm: np.ndarray, s: np.ndarray) 
 
 def rim_edge_offsets(prof: np.ndarray, s: np.ndarray, dark: float, bright: float,
                      ink: float | None = None, *, plateau_px: float = 1.0,
-                     max_ramp_px: float = 1.6) -> np.ndarray:
+                     max_ramp_px: float = 1.6, level: float = 0.5,
+                     max_width_ratio: float | None = EDGE_WIDTH_RATIO) -> np.ndarray:
     """Per profile (samples at outward offsets ``s`` across a hole's rim), the offset of its
     first upward crossing of the level half way between the hole (``dark``) and the paper
     (``bright``), linearly interpolated; NaN where the profile does not look like hole → paper:
@@ -429,7 +436,17 @@ def rim_edge_offsets(prof: np.ndarray, s: np.ndarray, dark: float, bright: float
     Where the speckle ink is measurably lighter than the hole (``ink``; the simulator paints it
     so), a profile that rises above the hole's level more than ``max_ramp_px`` before the
     half-level crossing goes hole → ink → paper: a speckle touches the rim there and moves the
-    crossing outward, so it is dropped too (a clean, blurred edge takes 1.1-1.5 px)."""
+    crossing outward, so it is dropped too (a clean, blurred edge takes 1.1-1.5 px).
+
+    ``level`` < 0.5 takes each kept profile's crossing of the lower level ``dark + level *
+    (bright - dark)`` instead (the foot of the edge), moved out by the median foot-to-half
+    distance of the profiles with the steeper edges (the clean ones): the same place for a
+    clean edge.  Why: the half-level crossing of an edge blurred over ~2 px moves outward
+    wherever ink lies within the blur's reach OUTSIDE the rim (not touching it: the profile
+    still looks hole -> paper and is kept), by up to a few tenths of a pixel, and a stretch of
+    such profiles shifts the fitted centre by 0.05-0.15 mm; the foot is formed by the first
+    fraction of a pixel beyond the rim and hardly moves.  Profiles whose edge is wider than
+    ``max_width_ratio`` times the steep ones' are dropped (`EDGE_WIDTH_RATIO`)."""
     off = first_rise(prof, s, 0.5 * (dark + bright))
     i = np.clip(np.searchsorted(s, np.nan_to_num(off, nan=s[0])), 0, len(s) - 1)
     n_plat = int(round(plateau_px / (s[1] - s[0])))
@@ -439,7 +456,19 @@ def rim_edge_offsets(prof: np.ndarray, s: np.ndarray, dark: float, bright: float
     if ink is not None:
         rise = first_rise(prof, s, 0.5 * (dark + ink))
         off = np.where(np.isfinite(rise) & (off - rise < max_ramp_px), off, np.nan)
-    return off
+    if level >= 0.5:
+        return off
+    foot = first_rise(prof, s, dark + level * (bright - dark))
+    top = first_rise(prof, s, dark + 0.75 * (bright - dark))
+    ok = np.isfinite(off) & np.isfinite(foot)
+    if ok.sum() < 3:
+        return off
+    width = np.where(np.isfinite(top), top - foot, np.inf)
+    steep = ok & (width <= np.median(width[ok]))
+    shift = float(np.median((off - foot)[steep] if steep.sum() >= 3 else (off - foot)[ok]))
+    if max_width_ratio is not None and steep.sum() >= 3:
+        ok &= width <= max_width_ratio * np.median(width[steep])
+    return np.where(ok, foot + shift, np.nan)
 
 
 def _profile_levels(prof: np.ndarray, s: np.ndarray) -> tuple[float, float, float | None]:
@@ -456,7 +485,8 @@ def _profile_levels(prof: np.ndarray, s: np.ndarray) -> tuple[float, float, floa
 def fit_hole_rim(images: list[RimImage], surf: LocalSurface, p_init: np.ndarray,
                  radius_m: float, *, n_samples: int = RIM_SAMPLES, inner_px: float = 4.0,
                  outer_px: float = 4.0, passes: int = 3, scale_px: float = 0.06,
-                 quantile: float = 0.2, min_edges: int = 24) -> RimFit:
+                 quantile: float = 0.2, min_edges: int = 24, edge_level: float = 0.5
+                 ) -> RimFit:
     """Model-based multi-view rim fit: the hole centre as 2 coordinates on ``surf``.
 
     The rim (`hole_rim`, nominal radius) is projected into every image; along its outward
@@ -467,6 +497,7 @@ def fit_hole_rim(images: list[RimImage], surf: LocalSurface, p_init: np.ndarray,
     Gauss-Newton with Tukey weights whose scale shrinks to ``scale_px`` outward and is three
     times that inward, with the radius fixed (no offset): the circle of the known size that the
     clean transitions hug.  The profiles are resampled about the new rim ``passes`` times.
+    ``edge_level``: where on each edge the transition is taken (`rim_edge_offsets`' ``level``).
 
     Raises:
       ValueError: fewer than ``min_edges`` edge samples keep a weight.
@@ -492,7 +523,7 @@ def fit_hole_rim(images: list[RimImage], surf: LocalSurface, p_init: np.ndarray,
                 zip(images, np.split(uv0, len(images)), np.split(nrm, len(images)), strict=False)]
         if levels is None:  # about the first rim only: the same levels for every pass
             levels = [_profile_levels(p, s) for p in prof]
-        off = np.concatenate([rim_edge_offsets(p, s, *lv)
+        off = np.concatenate([rim_edge_offsets(p, s, *lv, level=edge_level)
                               for p, lv in zip(prof, levels, strict=False)])
         ok = np.isfinite(off)
         if ok.sum() < min_edges:
