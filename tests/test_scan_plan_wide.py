@@ -9,6 +9,10 @@ forward kinematics."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -158,3 +162,24 @@ def test_a_field_of_view_too_small_for_the_uncertainty_says_so():
                           "scan.max_stand_off_m 0.3 m covers the placement uncertainty (±150 mm")
     assert "field of view is the limit" in msg and "Raise scan.max_views" in msg
     assert "of the swept surface unseen" in msg
+
+
+def test_the_cli_refuses_in_one_line_with_exit_2(tmp_path):
+    """`peghole scan` (a small calibration first): the refusal is the error line, no traceback."""
+    pytest.importorskip("backends.mujoco.backend")
+    sets = ("camera.width_px=640", "camera.height_px=360", "camera.fx_px=320", "camera.fy_px=320",
+            "calibrate.n_views=12", "calibrate.stand_off_m=0.22", "scan.image_margin_px=15",
+            "scene.placement.uncertainty_xy_m=0.08", "scene.placement.uncertainty_yaw_deg=30",
+            "scene.placement.nominal_xyz_m=[0.85,0,0]")
+    args = [sys.executable, "-m", "peghole_cli.cli", "scan", "--run-dir", str(tmp_path)]
+    for s in sets:
+        args += ["--set", s]
+    r = subprocess.run(args, cwd=Path(__file__).resolve().parents[1], capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
+    errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1
+    assert errors[0].startswith("error: scan: no reachable plan covers the placement uncertainty")
+    assert (tmp_path / "calibrate" / "manifest.json").exists()
+    assert not (tmp_path / "scan" / "manifest.json").exists()
