@@ -9,6 +9,7 @@ forward kinematics."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -164,18 +165,24 @@ def test_a_field_of_view_too_small_for_the_uncertainty_says_so():
     assert "of the swept surface unseen" in msg
 
 
+SMALL_CELL = ("camera.width_px=640", "camera.height_px=360", "camera.fx_px=320",
+              "camera.fy_px=320", "calibrate.n_views=12", "calibrate.stand_off_m=0.22",
+              "scan.image_margin_px=15", "scene.placement.uncertainty_xy_m=0.08",
+              "scene.placement.uncertainty_yaw_deg=30")
+
+
+def _peghole_scan(run_dir: Path, *sets: str) -> subprocess.CompletedProcess:
+    pytest.importorskip("backends.mujoco.backend")
+    args = [sys.executable, "-m", "peghole_cli.cli", "scan", "--run-dir", str(run_dir)]
+    for s in (*SMALL_CELL, *sets):
+        args += ["--set", s]
+    return subprocess.run(args, cwd=Path(__file__).resolve().parents[1], capture_output=True,
+                          text=True, timeout=600)
+
+
 def test_the_cli_refuses_in_one_line_with_exit_2(tmp_path):
     """`peghole scan` (a small calibration first): the refusal is the error line, no traceback."""
-    pytest.importorskip("backends.mujoco.backend")
-    sets = ("camera.width_px=640", "camera.height_px=360", "camera.fx_px=320", "camera.fy_px=320",
-            "calibrate.n_views=12", "calibrate.stand_off_m=0.22", "scan.image_margin_px=15",
-            "scene.placement.uncertainty_xy_m=0.08", "scene.placement.uncertainty_yaw_deg=30",
-            "scene.placement.nominal_xyz_m=[0.85,0,0]")
-    args = [sys.executable, "-m", "peghole_cli.cli", "scan", "--run-dir", str(tmp_path)]
-    for s in sets:
-        args += ["--set", s]
-    r = subprocess.run(args, cwd=Path(__file__).resolve().parents[1], capture_output=True,
-                       text=True, timeout=600)
+    r = _peghole_scan(tmp_path, "scene.placement.nominal_xyz_m=[0.85,0,0]")
     assert r.returncode == 2, r.stderr[-2000:]
     assert "Traceback" not in r.stderr
     errors = [line for line in r.stderr.splitlines() if line.startswith("error:")]
@@ -183,3 +190,16 @@ def test_the_cli_refuses_in_one_line_with_exit_2(tmp_path):
     assert errors[0].startswith("error: scan: no reachable plan covers the placement uncertainty")
     assert (tmp_path / "calibrate" / "manifest.json").exists()
     assert not (tmp_path / "scan" / "manifest.json").exists()
+
+
+def test_the_cli_scans_a_wide_placement_with_every_hole_in_two_views(tmp_path):
+    """The simulated part is placed (scene.seed 105) 22 mm, 79 mm and 24° off nominal, outside
+    the default ±40 mm / ±15°; the searched plan's captured views see every true hole twice."""
+    r = _peghole_scan(tmp_path, "scene.seed=105")
+    assert r.returncode == 0, r.stderr[-2000:]
+    plan = json.loads((tmp_path / "scan" / "plan.json").read_text())
+    assert plan["planner"]["adapted"] is True
+    assert len(plan["views"]) == plan["planner"]["n_views"] >= 4
+    m = json.loads((tmp_path / "scan" / "manifest.json").read_text())["metrics"]
+    assert m["plan_adapted"] is True
+    assert m["hole_views_min"] >= 2  # ground truth: true hole centres in the captured views

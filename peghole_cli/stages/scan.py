@@ -11,7 +11,8 @@ rings, and refuses (exit 2, one line naming what limits it) when no reachable pl
 
 Artefacts: ``view_NN_left.png`` / ``view_NN_right.png``, ``views.json`` (per view: files, q,
 ``T_base_flange`` = O_T_EE, the camera pose it implies, the planned one, capture time; the first
-view's flange pose is ``A_p*`` of eq. (4)) and ``plan.json``.
+view's flange pose is ``A_p*`` of eq. (4)) and ``plan.json`` (with ``planner``: the rings and
+figures of a searched plan, only when the configured ring did not pass).
 """
 
 from __future__ import annotations
@@ -44,15 +45,18 @@ def run(ctx: StageContext) -> dict:
     robot, camera = backend.robot, backend.camera
     q_start = robot.read_once().q
     plan = plan_scan(cfg, model, view, X, np.asarray(cfg.robot.q_home_rad))
-    ctx.write_json("plan.json", {
+    plan_json = {
         "aim_base_m": plan.aim_base_m, "T_flange_camera": X,
         "contiguous_overlap": plan.overlaps, "worst_case_min_views": plan.worst_case_min_views,
-        "hole_min_views": plan.hole_min_views,
-        "planner": {k: v for k, v in plan.summary().items() if k != "planning_s"},
         "views": [{"T_base_camera": T, "T_base_flange": T @ cal.inv(X), "q": q}
                   for T, q in zip(plan.T_base_cams, plan.q, strict=False)],
         "q_start": q_start,
-    })
+    }
+    if plan.adapted:
+        # Only a searched plan says how it was found, so a configured ring's plan.json (the
+        # default run's, the committed recordings') stays what it was.
+        plan_json["planner"] = {k: v for k, v in plan.summary().items() if k != "planning_s"}
+    ctx.write_json("plan.json", plan_json)
 
     views = []
     for i in ctx.progress(range(len(plan.q)), "views"):
