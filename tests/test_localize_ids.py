@@ -118,3 +118,22 @@ def test_lateral_sigma_grows_as_the_rim_fit_loses_its_clean_edges():
                                                                       - 1)))
     assert thin > H.sigma_lateral(unc, axis, p, p, 0.3) > unc
     assert H.sigma_lateral(unc, axis, p, None, 0.15) == unc  # no rim fit, no rim term
+
+
+def test_far_weight_trusts_the_estimate_that_looks_less_disturbed():
+    """Beyond the gate: rays scattered by 0.2 mm over the views leave the rim fit nearly alone;
+    rays that agree to 0.025 mm against a rim fit with 0.17 of its edges share about evenly."""
+    unc = 18e-6
+    assert H.far_weight(0.2e-3, unc, 0.15) > 0.9
+    assert 0.3 < H.far_weight(0.025e-3, unc, 0.17) < 0.6
+    assert H.far_weight(0.025e-3, unc, 0.45) > H.far_weight(0.025e-3, unc, 0.2)  # cleaner rim
+    assert H.far_weight(0.0, 0.0, 0.45) == 1.0  # nothing to weigh by: the rim fit
+    c, gap = H.fuse_centres(np.array([1e-4, 0.0, 0.0]), np.zeros(3), FlatSurface(), 0.5, 5e-5, 0.8)
+    assert gap == pytest.approx(1e-4) and c == pytest.approx([0.8e-4, 0.0, 0.0])
+
+
+class FlatSurface:
+    """z = 0: `fuse_centres` projects onto it."""
+
+    def project(self, p):
+        return np.array([p[0], p[1], 0.0])

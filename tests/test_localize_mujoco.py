@@ -162,10 +162,11 @@ def test_rerun_is_bit_identical(run):
     assert {s: digest(s) for s in ("reconstruct", "localize")} == before
 
 
-def test_centre_is_the_mean_of_the_rim_fit_and_the_rays_or_the_rim_fit_alone(run):
+def test_centre_is_a_weighted_mean_of_the_rim_fit_and_the_rays(run):
     """Step 5: with ``rim_weight`` 0.5 the centre is the midpoint of the two estimates (on the
     fitted surface), so its error is at most the mean of theirs; where they are farther apart
-    than ``rim_fusion_gate_m`` it is the rim fit's."""
+    than ``rim_fusion_gate_m`` it is another point between them (`holes.far_weight`), so its
+    error is at most the larger of theirs."""
     d, config, _, m = run
     assert config.localize.rim_weight == 0.5
     holes = json.loads((d / "localize" / "holes.json").read_text())["holes"]
@@ -174,20 +175,20 @@ def test_centre_is_the_mean_of_the_rim_fit_and_the_rays_or_the_rim_fit_alone(run
     for h in holes:
         assert h["p_base_m_rim"] is not None
         rim, rays = np.array(h["p_base_m_rim"]), np.array(h["p_base_m_rays"])
-        gap = np.linalg.norm(rim - rays)
-        fused.append(gap <= config.localize.rim_fusion_gate_m)
-        if not fused[-1]:
-            assert np.array(h["p_base_m"]) == pytest.approx(rim, abs=1e-9)
-            continue
-        e = np.array(h["p_base_m"]) - 0.5 * (rim + rays)
         a = np.array(h["a_base"])
-        assert np.linalg.norm(e - (e @ a) * a) < 1e-6  # across the axis: the midpoint
-        assert abs(e @ a) < 3e-5  # along it: onto the fitted surface (the rays' sit on each view's)
-        shift_mm = max(shift_mm, abs(float(e @ a)) * 1e3)
+        fused.append(np.linalg.norm(rim - rays) <= config.localize.rim_fusion_gate_m)
+        d_lat = (rays - rim) - ((rays - rim) @ a) * a
+        e = np.array(h["p_base_m"]) - rim
+        e_lat = e - (e @ a) * a
+        w_rays = float(e_lat @ d_lat / (d_lat @ d_lat))  # the rays' share across the axis
+        assert np.linalg.norm(e_lat - w_rays * d_lat) < 1e-6  # on the line between the two
+        assert (w_rays == pytest.approx(0.5, abs=1e-3)) if fused[-1] else (-1e-9 <= w_rays <= 1.0)
+        shift_mm = max(shift_mm, abs(float((e - w_rays * (rays - rim)) @ a)) * 1e3)
+    assert shift_mm < 0.03  # along the axis: onto the fitted surface (the rays' sit on each view's)
     assert any(fused)  # (seed 0: the two agree on some holes)
-    # Triangle inequality: the midpoint's error is at most the mean of the two; the move onto the
-    # fitted surface along the axis adds at most its own length.
+    # Triangle inequality: a point between the two is no farther off than the worse of them, the
+    # midpoint than their mean; the move onto the fitted surface adds at most its own length.
     for e, e_rim, e_ray, f in zip(loc["hole_position_error_mm"],
                                   loc["hole_position_error_mm_rim_fit"],
                                   loc["hole_position_error_mm_centroid_rays"], fused, strict=True):
-        assert e <= (0.5 * (e_rim + e_ray) + shift_mm if f else e_rim) + 1e-4
+        assert e <= (0.5 * (e_rim + e_ray) if f else max(e_rim, e_ray)) + shift_mm + 1e-4

@@ -21,10 +21,12 @@
    view; the rim fit far less.  Not used where it fails or moves the centre more than
    `RIM_MAX_MOVE_M`.
 5. Where the rim fit's and the rays' centres agree within ``rim_fusion_gate_m`` (0.05 mm) the
-   centre is their weighted mean (``rim_weight``) on the fitted surface; farther apart, the rays
-   are off (centroids biased alike in every view by ink on the rim, up to 0.25 mm) and the rim
-   fit is used alone.  The lateral sigma (`sigma_lateral`) grows with their disagreement and as
-   the rim fit's share of clean edges drops.
+   centre is their weighted mean (``rim_weight``) on the fitted surface; farther apart, one of
+   them is off (ink on the rim biases the centroids alike in every view, up to 0.25 mm, and the
+   rim fit where it leaves few clean edges) and they are weighted by inverse variances from
+   the rays' scatter over the views and the rim fit's uncertainty and coverage (`far_weight`).
+   The lateral sigma (`sigma_lateral`) grows with their disagreement and as the rim fit's share
+   of clean edges drops.
 6. Eq. (4): ``p_base = A_p* A_c^p p_cam0`` with the first view's flange pose and the calibrated
    hand-eye mount; eq. (5) for the axis.
 """
@@ -347,13 +349,18 @@ def localize_hole(hole_groups: list[Group], clouds: list[PointCloud], T_0k: list
         if rim is not None:  # again on the surface fitted about the rim's centre
             surf0 = fit_surface(xyz0, rim.centre, sec, hint)
             rim = rim_fit(hole_groups, images, T_0k, rig, surf0, rim.centre, sec, log) or rim
-            # step 5: the two independent estimates fused (`LocalizeConfig.rim_weight`), kept
-            # on the fitted surface, unless they disagree beyond `rim_fusion_gate_m`
+            # step 5: the two estimates fused (`LocalizeConfig.rim_weight`) on the fitted
+            # surface; beyond `rim_fusion_gate_m` weighted by how disturbed each one looks
+            axis = surf0.normal_at(surf0.project(rim.centre))
+            w_far = far_weight(rays_scatter_m(rays, p_rays, axis),
+                               uncertainty(rays, sig, surf0, sec, hole_groups, merge_mm, rim)[0],
+                               rim.n_edges / max(rim.n_profiles, 1))
             centre, gap = fuse_centres(rim.centre, p_rays, surf0, sec.rim_weight,
-                                       sec.rim_fusion_gate_m)
+                                       sec.rim_fusion_gate_m, w_far)
             if gap > sec.rim_fusion_gate_m:
                 log(f"the centroid rays of the hole at {np.round(rim.centre * 1e3, 1)} mm (view 0) "
-                    f"are {gap * 1e3:.2f} mm from its rim fit; using the rim fit alone")
+                    f"are {gap * 1e3:.2f} mm from its rim fit; weighting the rim fit "
+                    f"{w_far:.2f}")
     a0 = surf0.normal_at(surf0.project(centre))
     if a0 @ hint < 0:
         a0 = -a0
@@ -380,9 +387,7 @@ def sigma_lateral(unc_m: float, axis: np.ndarray, p_rays: np.ndarray,
         return float(unc_m)
     d = np.asarray(p_rim, float) - np.asarray(p_rays, float)
     gap = float(np.linalg.norm(d - axis * (d @ axis)))
-    cover = 0.0
-    if rim_coverage is not None:
-        cover = SIGMA_COVERAGE_M * max(RIM_COVERAGE_CLEAN / max(rim_coverage, 1e-3) - 1.0, 0.0)
+    cover = 0.0 if rim_coverage is None else coverage_sigma_m(rim_coverage)
     return float(np.sqrt(unc_m**2 + (SIGMA_GAP_FACTOR * gap) ** 2 + cover**2))
 
 
@@ -395,14 +400,32 @@ def rays_scatter_m(points: np.ndarray, centre: np.ndarray, axis: np.ndarray) -> 
     return float(np.sqrt(np.mean(np.sum(lat**2, axis=1))))
 
 
-def fuse_centres(p_rim: np.ndarray, p_rays: np.ndarray, surf, weight: float, gate_m: float
-                 ) -> tuple[np.ndarray, float]:
-    """Step 5: ``surf.project(w p_rim + (1 - w) p_rays)``, or ``p_rim`` alone where the two are
-    more than ``gate_m`` apart.  Returns (centre, their distance)."""
+def coverage_sigma_m(rim_coverage: float) -> float:
+    """The rim fit's bias term for its share of clean edges (`SIGMA_COVERAGE_M`) [m]."""
+    return SIGMA_COVERAGE_M * max(RIM_COVERAGE_CLEAN / max(rim_coverage, 1e-3) - 1.0, 0.0)
+
+
+def far_weight(rays_scatter: float, unc_m: float, rim_coverage: float) -> float:
+    """The rim fit's weight where it and the rays disagree beyond the gate: inverse variances,
+    the rays' the scatter of the views' ray points across the axis (ink pulling each view's
+    centroid its own way; not over sqrt(n), the pull has a common part), the rim fit's its
+    model uncertainty and coverage term.  Measured: rim fit alone where the rays scatter by
+    0.1-0.2 mm, about half and half where they agree to 0.03 mm and the rim fit kept 0.17 of
+    its edges (README, localize)."""
+    v_rays = rays_scatter**2
+    v_rim = unc_m**2 + coverage_sigma_m(rim_coverage) ** 2
+    return float(v_rays / (v_rays + v_rim)) if v_rays + v_rim > 0 else 1.0
+
+
+def fuse_centres(p_rim: np.ndarray, p_rays: np.ndarray, surf, weight: float, gate_m: float,
+                 far_weight: float = 1.0) -> tuple[np.ndarray, float]:
+    """Step 5: ``surf.project(w p_rim + (1 - w) p_rays)`` with w = ``weight`` where the two are
+    within ``gate_m``, else ``far_weight``.  Returns (centre, their distance)."""
     gap = float(np.linalg.norm(p_rim - p_rays))
-    if gap > gate_m:
+    w = far_weight if gap > gate_m else weight
+    if w >= 1.0:
         return np.asarray(p_rim, dtype=float).copy(), gap
-    return surf.project(weight * p_rim + (1.0 - weight) * p_rays), gap
+    return surf.project(w * p_rim + (1.0 - w) * p_rays), gap
 
 
 def duplicate_distance_m(sec: LocalizeConfig) -> float:
