@@ -17,6 +17,7 @@ holes partly out of view or occluded count neither way, as VOC's "difficult"):
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 import time
@@ -193,6 +194,8 @@ def main(argv=None) -> int:
     err_c_px, err_e_px = np.array(err_c), np.array(err_e)
     out = {
         "model": str(det.model_path), "dataset_sha256": det.meta.dataset_sha256,
+        "model_sha256": hashlib.sha256(Path(det.model_path).read_bytes()).hexdigest(),
+        "data": str(a.data),
         "test_images": len(recs), "test_world_seeds": index["seeds"], "positives": n_pos,
         "operating_threshold": thr, "nms_iou": dc.nms_iou,
         "AP50": round(average_precision(scores, flags == 1, n_pos), 5),
