@@ -11,10 +11,11 @@ bounds: link masses ±10 %, friction ±30 %, payload ±0.2 kg, uniform), on the 
 Each trial runs the approach stage and the insert stage (`stages.approach`, `stages.insert`)
 in a fresh backend, as a resumed run dir would, on the hole frames of ``--holes`` (a finished
 run's ``localize`` folder) or, without it, on the simulator's true hole frames (this tool is a
-measurement: that isolates the controller from the localisation).  Prints one row per trial
-and the summary (successes with their Wilson interval, observer RMS error, peak true peg force,
-what the tare found) and writes the rows as JSON.  The camera mount error does not reach these
-stages; the whole pipeline with it is ``peghole sweep --cell-seed trial`` (README text).
+measurement: that isolates the controller from the localisation); ``faults:`` in the config
+(``--set faults.robot.tau_bias_Nm=...``) wraps the backend as the pipeline does.  Prints one
+row per trial and the summary (successes with their Wilson interval, observer RMS error, peak
+true peg force, what the tare found) and writes the rows as JSON.  The camera mount error does
+not reach these stages; the whole pipeline with it is ``peghole sweep --cell-seed trial``.
 """
 
 from __future__ import annotations
@@ -46,12 +47,14 @@ def _holes_doc(gt) -> dict:
 
 def trial(config, holes_dir: Path | None, work: Path) -> dict:
     from backends.mujoco.backend import MujocoBackend
+    from peghole_cli import faults
     from peghole_cli.stages import approach, insert
     from peghole_cli.stages.context import Progress, StageContext
 
-    b = MujocoBackend(config)
+    sim = MujocoBackend(config)
+    dyn = sim.scene.plant_dynamics
+    b = faults.wrap(sim, config)  # `faults:` (e.g. a torque-sensor bias), if configured
     try:
-        dyn = b.scene.plant_dynamics if hasattr(b, "scene") else None
         loc = work / "localize"
         if holes_dir is not None:
             shutil.copytree(holes_dir, loc)
@@ -75,8 +78,7 @@ def trial(config, holes_dir: Path | None, work: Path) -> dict:
                                  "tare_samples", "tare_frozen_by_contact", "duration_s",
                                  "lateral_error_mm")}
     row["approach_converged"] = bool(m_app.get("converged"))
-    if dyn is not None:
-        row["plant_load_mass_kg"] = float(dyn.load_mass_kg)
+    row["plant_load_mass_kg"] = float(dyn.load_mass_kg)
     return row
 
 
