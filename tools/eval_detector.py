@@ -72,11 +72,11 @@ def main(argv=None) -> int:
     splits = []
     for s in a.split:
         name, spec = _pair(s, "split")
-        data, _, which = spec.rpartition(":") if spec.endswith((":test", ":val")) else (spec, "",
+        root, _, which = spec.rpartition(":") if spec.endswith((":test", ":val")) else (spec, "",
                                                                                         "test")
-        if not (Path(data) / which / "index.json").is_file():
-            raise SystemExit(f"--split {s!r}: no {Path(data) / which / 'index.json'}")
-        splits.append((name, Path(data), which))
+        if not (Path(root) / which / "index.json").is_file():
+            raise SystemExit(f"--split {s!r}: no {Path(root) / which / 'index.json'}")
+        splits.append((name, Path(root), which))
     a.out.mkdir(parents=True, exist_ok=True)
     lines = ["| split | model | AP50 | recall / precision | centre error mean / p95 [px] | "
              "recall per hole interior (positives) | network 640×480 median [ms] |",
