@@ -159,3 +159,27 @@ def test_stage_loader_keeps_the_image_depth(tmp_path):
     assert artefacts.read_gray(tmp_path / "c.png").ndim == 2
     with pytest.raises(Exception, match="not an image"):
         artefacts.read_gray(tmp_path / "missing.png")
+
+
+
+def test_scans_the_dic_cannot_use_fail_in_one_line(tmp_path):
+    """Views without a usable speckle (overexposed to one grey level, as under a randomized
+    exposure gain of 1.6; or left and right showing unrelated texture) fail the stage with a
+    TaskFailed naming why, not a ValueError from the DIC or the mesher (which reached the
+    command line as a traceback)."""
+    import cv2
+
+    from peghole_cli.errors import TaskFailed
+
+    synth_run = RS.build(tmp_path)
+    views = sorted((tmp_path / "scan").glob("view_*.png"))
+    for p in views:
+        cv2.imwrite(str(p), np.full((RS.H, RS.W), 255, np.uint8))
+    with pytest.raises(TaskFailed, match=r"view 0 .*constant .*255"):
+        RS.run_stage("reconstruct", synth_run.root)
+    rng = np.random.default_rng(3)
+    for p in views:  # texture, but nothing the two imagers share
+        cv2.imwrite(str(p), cv2.GaussianBlur(rng.integers(0, 256, (RS.H, RS.W), np.uint8),
+                                             (5, 5), 1.5))
+    with pytest.raises(TaskFailed, match=r"matched [0-2] point\(s\) in 2 views"):
+        RS.run_stage("reconstruct", synth_run.root)

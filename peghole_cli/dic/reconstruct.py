@@ -37,6 +37,7 @@ from peghole_cli.dic.bspline import normalise_image
 from peghole_cli.dic.merge import PairRegistration, predict_pixels, register_views
 from peghole_cli.dic.mesh import Mesh, build_mesh
 from peghole_cli.dic.stereo import reconstruct_pair
+from peghole_cli.errors import TaskFailed
 from peghole_cli.vision import calibration as cal
 
 Log = Callable[[str], None]
@@ -189,6 +190,9 @@ def merged_mesh(xyz: np.ndarray, vid: np.ndarray, camera0: Camera, spacing_m: fl
         keep[sel[d > 0.5 * spacing_m]] = True
     keep &= xyz[:, 2] > 0
     V = xyz[keep]
+    if len(V) < 3:
+        raise TaskFailed(f"reconstruct: {len(V)} merged point(s) in front of the camera, at least "
+                         "3 are needed for a surface")
     return build_mesh(V, camera0.project_pinhole(V))
 
 
@@ -275,9 +279,20 @@ def reconstruct_scan(views: list[ScanView], detections: Detections, rig: StereoR
         v = views[k]
         L, R = read_gray(v.left), read_gray(v.right)
         t0 = time.perf_counter()
-        clouds.append(reconstruct_view(L, R, rig, detections_of(detections, v.left), sec))
+        try:
+            clouds.append(reconstruct_view(L, R, rig, detections_of(detections, v.left), sec))
+        except ValueError as exc:  # an image the DIC cannot use (constant, no finite pixel)
+            raise TaskFailed(f"reconstruct: view {k} ({v.left}, {v.right}): {exc}") from None
         t_dic += time.perf_counter() - t0
         lefts.append(L)
+    n_valid = [int(c.valid.sum()) for c in clouds]
+    if sum(n_valid) < 3:
+        # Nothing to merge or mesh: say why in one line (a stage error, not a traceback).
+        saturated = float(np.mean([np.mean(L >= 255) for L in lefts])) if lefts else 0.0
+        raise TaskFailed(
+            f"reconstruct: the stereo DIC matched {sum(n_valid)} point(s) in {len(views)} views "
+            f"(per view {n_valid}; at least 3 are needed for a surface); {100 * saturated:.1f} % "
+            "of the left images is saturated: check camera.exposure, the lighting and the focus")
     t0 = time.perf_counter()
     T_0k, pairs, d_merge = merge(lefts, clouds, views, T_flange_camera, sec, log, rig)
     t_merge = time.perf_counter() - t0
