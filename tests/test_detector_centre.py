@@ -194,3 +194,22 @@ def test_warm_start_at_another_image_scale_scales_the_anchors():
     assert td.anchor_rescale(0.5, 0.6) == pytest.approx(1.2)
     assert td.anchor_rescale(None, 0.75) == pytest.approx(1.5)
     assert td.anchor_rescale(0.6, 0.6) == 1.0
+
+
+def test_a_diverged_seed_fit_does_not_reach_cv2_remap():
+    """A seed ellipse of thousands of px (a diverged fit, seen on randomized-appearance worlds)
+    made the rays longer than cv2.remap accepts (SHRT_MAX columns): an OpenCV error in the
+    detect stage.  The rays now stay within the ROI and a non-finite seed gives no fit."""
+    from peghole_cli.vision.hole_centre import _fit_rim
+
+    img, _ = render((31.3, 30.7), (8.0, 5.5), 25.0)
+    roi = img.astype(np.float32)
+    smooth = cv2.GaussianBlur(roi, (0, 0), 1.0)
+    c0 = np.array([31.3, 30.7])
+    huge = _fit_rim(roi, smooth, c0, (5.0e4, 3.0e4, 0.3), 120.0, None, 2.0, HoleCentreConfig())
+    assert huge is None  # nothing near a 50 000 px rim: no fit, and no exception
+    sane = _fit_rim(roi, smooth, c0, (8.0, 5.5, np.deg2rad(25.0)), 120.0, None, 2.0,
+                    HoleCentreConfig())
+    assert sane is not None and np.hypot(*(np.asarray(sane[0][0]) - c0)) < 0.3
+    assert _fit_rim(roi, smooth, c0, (np.nan, 5.5, 0.0), 120.0, None, 2.0,
+                    HoleCentreConfig()) is None

@@ -172,7 +172,11 @@ def _fit_rim(roi_f, smooth, c0, prior, mid, ink_level, gate_px, p: HoleCentreCon
              box_local=None):
     """Rays from c0 → clean rim points → gated least-squares ellipse; (ell, sigma, n) or None."""
     a, b, ang = prior
-    r_max = 1.6 * max(a, b) + 4
+    if not np.isfinite([a, b, ang, c0[0], c0[1]]).all():
+        return None
+    # A diverged seed fit can have axes of thousands of px; rays never need to leave the ROI
+    # (cv2.remap also refuses maps of SHRT_MAX columns or more).
+    r_max = min(1.6 * max(a, b) + 4, float(np.hypot(*roi_f.shape)) + 4)
     th, rr = _rim_crossings(roi_f, c0, r_max, mid, p)
     keep = np.abs(rr - _ellipse_radius(th, a, b, ang)) < gate_px
     if box_local is not None:
