@@ -57,6 +57,10 @@ def main() -> int:
     ap.add_argument("--trials", type=int, default=4)
     ap.add_argument("--until", default="scan")
     ap.add_argument("--no-ray", action="store_true")
+    ap.add_argument("--sharing-config", type=Path, default=None,
+                    help="config of the two sharing cases (default: the small cell); with "
+                         "configs/default.yaml the 30-view calibration weighs as in a real sweep")
+    ap.add_argument("--only-sharing", action="store_true", help="run only the sharing cases")
     ap.add_argument("--out", type=Path, default=ROOT / ".bench" / "sweep.json")
     args = ap.parse_args()
     try:
@@ -66,19 +70,23 @@ def main() -> int:
         have_ray = False
     # N placements (seeds 0..N-1) of one cell: one calibration for all of them when shared.
     same_cell = ["--cell-seed", "0"]
-    cases = {
+    scaling = {} if args.only_sharing else {
         "local_1w": ["--workers", "1"],
         "local_2w": ["--workers", "2"],
         **({"ray_1w": ["--executor", "ray", "--workers", "1"],
             "ray_2w": ["--executor", "ray", "--workers", "2"]} if have_ray else {}),
+    }
+    sharing = {
         "own_calibration_2w": [*same_cell, "--workers", "2", "--no-share-calibration"],
         "shared_calibration_2w": [*same_cell, "--workers", "2"],
     }
     res = {}
     with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmp:
-        cfg = Path(tmp) / "tiny.yaml"
-        cfg.write_text(TINY)
-        for name, extra in cases.items():
+        tiny = Path(tmp) / "tiny.yaml"
+        tiny.write_text(TINY)
+        share_cfg = args.sharing_config.resolve() if args.sharing_config else tiny
+        for name, extra in {**scaling, **sharing}.items():
+            cfg = share_cfg if name in sharing else tiny
             r = res[name] = sweep(cfg, Path(tmp) / name, args.trials, args.until, extra)
             print(f"{name:<24} {r['trials_per_hour']:>8.1f} trials/h  "
                   f"({r['n_success']}/{r['n']} ok, {r['elapsed_s']:.0f} s; "
@@ -86,10 +94,10 @@ def main() -> int:
                   flush=True)
     fig = {}
     for ex in ("local", "ray"):
-        if f"{ex}_1w" in res:
+        if f"{ex}_1w" in res and f"{ex}_2w" in res:
             fig[f"{ex}_scaling_efficiency_2w"] = round(
                 res[f"{ex}_2w"]["trials_per_hour"] / res[f"{ex}_1w"]["trials_per_hour"] / 2, 3)
-    if have_ray:
+    if have_ray and "ray_2w" in res:
         fig["ray_vs_local_2w"] = round(
             res["ray_2w"]["trials_per_hour"] / res["local_2w"]["trials_per_hour"], 3)
     fig["shared_vs_own_calibration_2w"] = round(
@@ -99,6 +107,7 @@ def main() -> int:
         print(f"{k:<32} {v:.3f}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"trials": args.trials, "until": args.until, "cases": res,
+                                    "sharing_config": str(args.sharing_config or "small cell"),
                                     "figures": fig, "cpus": os.cpu_count(),
                                     "load_avg_at_end": os.getloadavg()}, indent=2) + "\n")
     print(f"wrote {args.out}")
