@@ -238,3 +238,50 @@ def test_ray_sweep_gives_the_same_per_trial_results(local_sweep, tiny, tmp_path,
     assert ray_rows == _rows(local_out)
     pids = {json.loads(p.read_text())["pid"] for p in out.glob("trial-*/sweep_result.json")}
     assert os.getpid() not in pids  # the trials ran in Ray's workers
+
+
+def test_ray_sweep_joins_a_running_cluster_and_leaves_it_running(local_sweep, tiny, tmp_path,
+                                                                 capsys):
+    """`--address` joins a cluster started beforehand (`ray start --head` on 127.0.0.1, what a
+    cluster's head node runs); the trials run in that cluster's workers with the same results as
+    the local executor, and the sweep leaves the cluster up for the next job."""
+    pytest.importorskip("ray")
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ray_cli = Path(sys.executable).with_name("ray")
+    env = {**_env(), "RAY_USAGE_STATS_ENABLED": "0"}
+    head = subprocess.run([str(ray_cli), "start", "--head", f"--port={port}",
+                           "--node-ip-address=127.0.0.1", "--num-cpus=2",
+                           "--include-dashboard=false", "--disable-usage-stats"],
+                          env=env, capture_output=True, text=True, timeout=120)
+    assert head.returncode == 0, head.stderr[-2000:]
+    try:
+        out = tmp_path / "cluster"
+        rc = main(["sweep", "-c", str(tiny), *ARGS, "--executor", "ray",
+                   "--address", f"127.0.0.1:{port}", "--out", str(out)])
+        captured = capsys.readouterr()
+        assert rc == 0, captured.err[-3000:]
+        assert _rows(out) == _rows(local_sweep[0])
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["executor"] == "ray"
+        status = subprocess.run([str(ray_cli), "status", "--address", f"127.0.0.1:{port}"],
+                                env=env, capture_output=True, text=True, timeout=60)
+        assert status.returncode == 0, status.stderr[-2000:]  # the cluster is still up
+        import ray
+        import ray._private.state as ray_state  # the GCS job table (ray is pinned)
+
+        assert not ray.is_initialized()  # the sweep left the cluster when it ended
+        ray.init(address=f"127.0.0.1:{port}", logging_level="ERROR")
+        try:
+            drivers = {(j["DriverPid"], j["IsDead"]) for j in ray_state.jobs()}
+        finally:
+            ray.shutdown()
+        assert (os.getpid(), True) in drivers  # this process's sweep was a job of the cluster
+    finally:
+        subprocess.run([str(ray_cli), "stop", "--force"], env=env, capture_output=True,
+                       timeout=120)

@@ -127,6 +127,8 @@ class RayExecutor:
             except ConnectionError as exc:
                 raise UserError(f"--address {self.address}: cannot join the Ray cluster "
                                 f"({exc})") from None
+            # Leaving is ray.shutdown() too: it ends this driver's job, not the cluster.
+            self._started = True
             return self
         if ray.is_initialized():  # a caller's own Ray (e.g. a notebook): use it, leave it up
             return self
