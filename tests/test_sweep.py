@@ -140,6 +140,21 @@ def test_failure_categories_from_the_stage_and_the_insert_metrics():
     refused = {"success": False, "reflex": "", "refused": "lateral uncertainty 0.031 mm exceeds"
                " 0.025 mm (0.5 of the 0.050 mm radial clearance)"}
     assert cat(refused) == "localization:refused"
+    # target_hole: all — the first hole not seated decides, not the first hole's scalars
+    first_ok = {"success": True, "insertion_depth_mm": 29.9, "insertion_depth_mm_estimated": 30.0,
+                "lateral_error_mm": 0.01}
+    short = {"success": False, "insertion_depth_mm": 29.47, "insertion_depth_mm_estimated": 29.9,
+             "lateral_error_mm": 0.01, "reason": "not seated: depth 29.47 mm < 29.50 mm"}
+    many = {"success": False, "reflex": "", "insertion_depth_mm_estimated": 30.0}
+    assert cat({**many, "per_hole": [first_ok, short]}) == "insertion:false_seat"
+    stuck = {**short, "insertion_depth_mm_estimated": 12.0}
+    assert cat({**many, "per_hole": [first_ok, stuck]}) == "insertion:jam"
+    refused_2 = {"success": False, "reason": refused["refused"]}
+    assert cat({**many, "per_hole": [first_ok, refused_2]}) == "localization:refused"
+    off = {**stuck, "lateral_error_mm": 0.3}
+    assert cat({**many, "per_hole": [first_ok, off]}) == "localization"
+    skipped = {"success": False, "reason": "not attempted: the withdrawal from hole 1 stopped"}
+    assert cat({**many, "per_hole": [first_ok, skipped]}) == "insertion:reflex"
     assert cat({"success": False, "reflex": ""},
                loc={"target_hole": 0, "hole_lateral_error_mm": [0.4]}) == "localization"
     assert cat({"success": False, "reflex": ""}, app={"converged": False}) == "approach"

@@ -213,8 +213,8 @@ class HoleOutcome:
         m = self.outcome.metrics if self.outcome is not None else {}
         r: dict = {"hole_id": self.target.hole_id, "index": self.target.index,
                    "success": self.success, "sigma_lateral_mm": self.target.sigma_lateral_mm}
-        for k in ("insertion_depth_mm", "lateral_error_mm", "max_force_N", "max_force_N_estimated",
-                  "observer_rms_error_N", "duration_s"):
+        for k in ("insertion_depth_mm", "insertion_depth_mm_estimated", "lateral_error_mm",
+                  "max_force_N", "max_force_N_estimated", "observer_rms_error_N", "duration_s"):
             if k in m:
                 r[k] = m[k]
         r["wall_s"] = self.wall_s

@@ -54,14 +54,25 @@ def categorize(stages: dict[str, dict], targets: list[str], failed_stage: str | 
     ins = stages.get("insert", {})
     if ins.get("success") is True:
         return ""
+    loc = stages.get("localize", {})
+    lat = target_value(loc, "hole_lateral_error_mm")
+    per = ins.get("per_hole")
+    bad = next((h for h in per if not h.get("success")), None) if isinstance(per, list) else None
+    if isinstance(per, list) and len(per) > 1 and bad is not None:
+        # Several holes (target_hole: all): the first hole not seated says what went wrong; the
+        # scalars of ``ins`` are the first hole's, which may have seated.
+        reason = str(bad.get("reason", ""))
+        attempted = "insertion_depth_mm" in bad
+        ins = {**bad, "success": False,
+               "refused": reason if not attempted and "uncertainty" in reason else "",
+               "reflex": "" if reason.startswith("not seated") or (
+                   not attempted and "uncertainty" in reason) else reason}
+        lat = bad.get("lateral_error_mm")
     if ins.get("refused"):
         # The insert stage judged the hole's stated uncertainty too large and never moved:
         # a localization outcome (nothing touched), not a jam.
         return "localization:refused"
-    loc = stages.get("localize", {})
-    lat = target_value(loc, "hole_lateral_error_mm")
-    clearance_mm = 0.5e3 * (config.scene.workpiece.hole_diameter_m - config.scene.peg.diameter_m)
-    if lat is not None and lat > clearance_mm:
+    if lat is not None and lat > _clearance_mm(config):
         return "localization"  # the hole frame was off by more than the radial clearance
     if stages.get("approach", {}).get("converged") is False:
         return "approach"
@@ -74,6 +85,11 @@ def categorize(stages: dict[str, dict], targets: list[str], failed_stage: str | 
     if (ins.get("insertion_depth_mm_estimated") or 0.0) >= seat_mm:
         return "insertion:false_seat"  # the controller saw the seat, the truth says short
     return "insertion:jam"
+
+
+def _clearance_mm(config) -> float:
+    """The radial clearance between peg and hole [mm]."""
+    return 0.5e3 * (config.scene.workpiece.hole_diameter_m - config.scene.peg.diameter_m)
 
 
 def target_value(loc: dict, name: str):
