@@ -19,7 +19,7 @@ from peghole_cli.config import Config
 from peghole_cli.interfaces import BackendBase, GroundTruth, SimulatorTruth
 from peghole_cli.scene.robot_description import panda_urdf
 from peghole_cli.scene.tool import finger_half_opening_m
-from peghole_cli.scene.world import Scene, build_scene, stream
+from peghole_cli.scene.world import Scene, build_scene, image_noise_stream
 
 from .camera import MujocoStereoCamera
 from .config import MujocoBackendConfig
@@ -106,7 +106,7 @@ class MujocoBackend(BackendBase):
         self._robot = MujocoRobot(self.model, self.data, config, self.scene.plant_dynamics,
                                   contact_force_N=self._contact_force_norm)
         self._camera = MujocoStereoCamera(self.model, self.data, config.camera,
-                                          stream(config.scene.seed, "noise"),
+                                          image_noise_stream(config, False),
                                           clock=lambda: self._robot.time_ns)
 
     @property
@@ -124,10 +124,9 @@ class MujocoBackend(BackendBase):
         """Move the target (a mocap body) to its place, or back below the table. No time passes.
 
         The cell is calibrated before a workpiece is placed: while the target is on the table the
-        workpiece is below it and the image noise comes from the cell's stream, so that the
-        calibration is a function of the cell alone (trials of one ``scene.cell_seed`` share
-        it).  Taking the target away brings the workpiece and restarts the placement's own noise
-        stream, so a scan sees the same noise whether the calibration ran here or was shared."""
+        workpiece is below it and the image noise is the cell's (`image_noise_stream`), so that
+        the calibration is a function of the cell alone (trials of one ``scene.cell_seed`` share
+        it).  Taking the target away brings the workpiece and the placement's own noise back."""
         T = self.scene.T_base_target_placed
         self.data.mocap_pos[self._target_mocap] = T[:3, 3] if present else TARGET_AWAY_M
         self.data.mocap_quat[self._target_mocap] = quat(T[:3, :3]) if present else (1, 0, 0, 0)
@@ -135,8 +134,7 @@ class MujocoBackend(BackendBase):
         self.model.body_pos[self._workpiece] = (T_wp[:3, 3] + WORKPIECE_AWAY_M if present
                                                 else T_wp[:3, 3])
         if bool(present) != self._target_present:
-            seed = self.config.scene.cell if present else self.config.scene.seed
-            self._camera.rng = stream(seed, "calibration_noise" if present else "noise")
+            self._camera.rng = image_noise_stream(self.config, bool(present))
         self._target_present = bool(present)
         mujoco.mj_forward(self.model, self.data)
 

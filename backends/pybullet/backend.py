@@ -23,7 +23,7 @@ from peghole_cli.config import Config
 from peghole_cli.interfaces import BackendBase, GroundTruth, SimulatorTruth
 from peghole_cli.scene.robot_description import panda_urdf
 from peghole_cli.scene.tool import finger_half_opening_m
-from peghole_cli.scene.world import Scene, build_scene, stream
+from peghole_cli.scene.world import Scene, build_scene, image_noise_stream
 
 from .camera import PybulletStereoCamera, load_renderer, quiet_plugin_output, unload_renderer
 from .config import PybulletBackendConfig
@@ -72,7 +72,7 @@ class PybulletBackend(BackendBase):
                                         contact_force_N=self._contact_force_norm)
             self._camera = PybulletStereoCamera(self.client, config.camera,
                                                 self.scene.T_flange_camera, self._robot._O_T_EE,
-                                                stream(config.scene.seed, "noise"),
+                                                image_noise_stream(config, False),
                                                 clock=lambda: self._robot.time_ns,
                                                 renderer=renderer)
         except Exception:
@@ -105,8 +105,7 @@ class PybulletBackend(BackendBase):
             p.resetBasePositionAndOrientation(body, p_wp.tolist(), xyzw(T_wp[:3, :3]),
                                               physicsClientId=self.client)
         if bool(present) != self._target_present:
-            seed = self.config.scene.cell if present else self.config.scene.seed
-            self._camera.rng = stream(seed, "calibration_noise" if present else "noise")
+            self._camera.rng = image_noise_stream(self.config, bool(present))
         self._target_present = bool(present)
 
     def T_base_pegtip(self) -> np.ndarray:

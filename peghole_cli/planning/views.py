@@ -350,7 +350,7 @@ class Reacher:
     def clearance_problem(self, q: np.ndarray) -> str:
         """Why ``q`` is too close to the table or the part, or ""."""
         m = self.model
-        pin_forward(m, q)
+        m.fk_flange(q)  # updates every frame of m.data
         arm_z = min(float(m.data.oMf[i].translation[2]) for i in self._arm_ids)
         T_f = m.data.oMf[m.flange_id].homogeneous
         tool = [float(m.data.oMf[i].translation[2]) for i in self._tool_ids]
@@ -402,10 +402,6 @@ class Reacher:
             if why:
                 return f"on the move between two views, {why}"
         return ""
-
-
-def pin_forward(model: PandaModel, q: np.ndarray) -> None:
-    model.fk_flange(q)  # updates every frame of model.data
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,8 @@ import cv2
 import numpy as np
 
 from peghole_cli.config import AppearanceConfig, Config
-from peghole_cli.scene.speckle import HOLE_GL, SUBPIXEL_BITS
+from peghole_cli.scene.speckle import HOLE_GL, draw_discs
+from peghole_cli.scene.workpiece import texture_hole_discs
 
 INTERIORS = ("dark", "bright", "textured")
 INTERIOR_P = (0.4, 0.3, 0.3)
@@ -228,13 +229,11 @@ def resolve_appearance(config: Config) -> Appearance:
 
 def _disc_coverage(shape: tuple[int, int], centre_px: np.ndarray, radius_px: float,
                    origin: tuple[int, int]) -> np.ndarray:
-    """Anti-aliased coverage in [0, 1] of a disc drawn exactly as `speckle.draw_discs` does."""
+    """Anti-aliased coverage in [0, 1] of a disc drawn by `speckle.draw_discs`, as the holes."""
     m = np.zeros(shape, dtype=np.uint8)
-    s = 1 << SUBPIXEL_BITS
-    x, y = centre_px[0] - origin[0], centre_px[1] - origin[1]
     if radius_px > 0:
-        cv2.circle(m, (int(round(x * s)), int(round(y * s))), int(round(radius_px * s)), 255,
-                   thickness=-1, lineType=cv2.LINE_AA, shift=SUBPIXEL_BITS)
+        c = np.array([[centre_px[0] - origin[0], centre_px[1] - origin[1]]])
+        draw_discs(m, c, np.array([radius_px]), 255)
     return m.astype(np.float32) / 255.0
 
 
@@ -290,14 +289,8 @@ def paint_holes(texture: np.ndarray, centres_px: np.ndarray, radius_px: float,
 
 def hole_discs_px(wp) -> tuple[np.ndarray, float, float]:
     """The hole discs of a `Workpiece`'s texture: centres (pixel coordinates), radius, px per m
-    (the same numbers `workpiece.speckle_texture` painted them with)."""
-    rows, cols = wp.texture.shape
-    total = wp.profile.total_m
-    px_per_m = cols / total
-    centres = np.column_stack([wp.hole_s_y_m[:, 0] / total * cols,
-                               (wp.hole_s_y_m[:, 1] + wp.config.width_m / 2) / wp.config.width_m
-                               * rows]) - 0.5
-    return centres, 0.5 * wp.config.hole_diameter_m * px_per_m, px_per_m
+    (`workpiece.texture_hole_discs`, what `workpiece.speckle_texture` painted)."""
+    return texture_hole_discs(wp.config, wp.profile, wp.hole_s_y_m)
 
 
 def sheet_texture(wp, app: Appearance) -> np.ndarray:

@@ -8,9 +8,7 @@ import numpy as np
 WHITE_GL = 235
 BLACK_GL = 25
 HOLE_GL = 8
-SUBPIXEL_BITS = 4
-"""cv2 fractional bits: sub-pixel disc centres and radii."""
-_SHIFT = SUBPIXEL_BITS
+_SHIFT = 4  # cv2 fractional bits: sub-pixel disc centres and radii
 
 
 def disc_count(area_px2: float, mean_radius_px: float, coverage: float, spread: float) -> int:

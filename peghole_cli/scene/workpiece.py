@@ -236,13 +236,18 @@ def top_mesh(prof: SheetProfile, holes_sy: np.ndarray, width_m: float):
     return np.concatenate(verts), faces.astype(np.int32), np.concatenate(uv)
 
 
-def speckle_texture(cfg: WorkpieceConfig, prof: SheetProfile, holes_sy: np.ndarray,
-                    speckle_radius_m: float, rng: np.random.Generator) -> np.ndarray:
-    """The painted sheet as a texture (row = v along y, column = u along s); holes dark."""
+def texture_size_px(cfg: WorkpieceConfig, prof: SheetProfile) -> tuple[int, int, float]:
+    """(columns, rows, px per m) of the sheet texture."""
     cols = cfg.texture_px
     px_per_m = cols / prof.total_m
-    rows = int(round(cfg.width_m * px_per_m))
-    img = speckle_image(cols, rows, speckle_radius_m * px_per_m, cfg.speckle_coverage, rng)
+    return cols, int(round(cfg.width_m * px_per_m)), px_per_m
+
+
+def texture_hole_discs(cfg: WorkpieceConfig, prof: SheetProfile,
+                       holes_sy: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """The holes' discs in the sheet texture: centres (pixel coordinates), radius [px], px per m.
+    """
+    cols, rows, px_per_m = texture_size_px(cfg, prof)
     # Texture coordinate u = s / S puts u = 0 on the left EDGE of column 0 (OpenGL sampling), so
     # texel j spans u in [j, j + 1] / cols and its centre, where the drawing's pixel coordinate j
     # lies, is at u = (j + 0.5) / cols: a point at u is at pixel coordinate u * cols - 0.5 (the
@@ -250,7 +255,16 @@ def speckle_texture(cfg: WorkpieceConfig, prof: SheetProfile, holes_sy: np.ndarr
     # geometric ones, a bias the localisation then carried.
     centres = np.column_stack([holes_sy[:, 0] / prof.total_m * cols,
                                (holes_sy[:, 1] + cfg.width_m / 2) / cfg.width_m * rows]) - 0.5
-    draw_discs(img, centres, np.full(len(centres), 0.5 * cfg.hole_diameter_m * px_per_m), HOLE_GL)
+    return centres, 0.5 * cfg.hole_diameter_m * px_per_m, px_per_m
+
+
+def speckle_texture(cfg: WorkpieceConfig, prof: SheetProfile, holes_sy: np.ndarray,
+                    speckle_radius_m: float, rng: np.random.Generator) -> np.ndarray:
+    """The painted sheet as a texture (row = v along y, column = u along s); holes dark."""
+    cols, rows, px_per_m = texture_size_px(cfg, prof)
+    img = speckle_image(cols, rows, speckle_radius_m * px_per_m, cfg.speckle_coverage, rng)
+    centres, radius_px, _ = texture_hole_discs(cfg, prof, holes_sy)
+    draw_discs(img, centres, np.full(len(centres), radius_px), HOLE_GL)
     return img
 
 

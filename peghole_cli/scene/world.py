@@ -48,6 +48,15 @@ def nominal_T_base_workpiece(cfg: PlacementConfig, table_height_m: float) -> np.
                 np.array([x, y, table_height_m]))
 
 
+def image_noise_stream(config: Config, target_placed: bool) -> np.random.Generator:
+    """The simulated imagers' noise: the cell's stream while the calibration target is on the
+    table (the calibration belongs to the cell, so trials of one cell share it), the
+    placement's own otherwise (a scan sees the same noise whether the calibration ran in this
+    process or was shared)."""
+    sc = config.scene
+    return stream(sc.cell, "calibration_noise") if target_placed else stream(sc.seed, "noise")
+
+
 def perturb_mount(T_flange_camera: np.ndarray, pert: Perturbation,
                   rng: np.random.Generator) -> np.ndarray:
     """True camera mount = nominal composed with a small random rigid error (mount frame): a

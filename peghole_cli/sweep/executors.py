@@ -115,7 +115,7 @@ class RayExecutor:
         self.workers = workers
         self.address = address
         self.max_retries = max_retries
-        self._started = False
+        self._connected = False
 
     def __enter__(self):
         ray = self.ray
@@ -127,8 +127,7 @@ class RayExecutor:
             except ConnectionError as exc:
                 raise UserError(f"--address {self.address}: cannot join the Ray cluster "
                                 f"({exc})") from None
-            # Leaving is ray.shutdown() too: it ends this driver's job, not the cluster.
-            self._started = True
+            self._connected = True  # ray.shutdown() then ends this driver's job, not the cluster
             return self
         if ray.is_initialized():  # a caller's own Ray (e.g. a notebook): use it, leave it up
             return self
@@ -137,7 +136,7 @@ class RayExecutor:
             try:
                 ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
                          object_store_memory=100 * 1024 * 1024)
-                self._started = True
+                self._connected = True
                 return self
             except Exception as exc:  # noqa: BLE001 - Ray raises plain Exception here
                 ray.shutdown()
@@ -147,7 +146,7 @@ class RayExecutor:
         return self
 
     def __exit__(self, *exc):
-        if self._started:
+        if self._connected:
             self.ray.shutdown()
 
     def run(self, fn: Callable[[Task], dict], tasks: list[Task],

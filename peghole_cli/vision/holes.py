@@ -349,29 +349,27 @@ def localize_hole(hole_groups: list[Group], clouds: list[PointCloud], T_0k: list
         if rim is not None:  # again on the surface fitted about the rim's centre
             surf0 = fit_surface(xyz0, rim.centre, sec, hint)
             rim = rim_fit(hole_groups, images, T_0k, rig, surf0, rim.centre, sec, log) or rim
-            # step 5: the two estimates fused (`LocalizeConfig.rim_weight`) on the fitted
-            # surface; beyond `rim_fusion_gate_m` weighted by how disturbed each one looks
-            axis = surf0.normal_at(surf0.project(rim.centre))
-            w_far = far_weight(rays_scatter_m(rays, p_rays, axis),
-                               uncertainty(rays, sig, surf0, sec, hole_groups, merge_mm, rim)[0],
-                               rim.n_edges / max(rim.n_profiles, 1))
-            centre, gap = fuse_centres(rim.centre, p_rays, surf0, sec.rim_weight,
-                                       sec.rim_fusion_gate_m, w_far)
-            if gap > sec.rim_fusion_gate_m:
-                log(f"the centroid rays of the hole at {np.round(rim.centre * 1e3, 1)} mm (view 0) "
-                    f"are {gap * 1e3:.2f} mm from its rim fit; weighting the rim fit "
-                    f"{w_far:.2f}")
+    unc, unc_deg = uncertainty(rays, sig, surf0, sec, hole_groups, merge_mm, rim)
+    coverage = None if rim is None else rim.n_edges / max(rim.n_profiles, 1)
+    if rim is not None and coverage is not None:
+        # step 5: the two estimates fused (`LocalizeConfig.rim_weight`) on the fitted
+        # surface; beyond `rim_fusion_gate_m` weighted by how disturbed each one looks
+        axis = surf0.normal_at(surf0.project(rim.centre))
+        w_far = far_weight(rays_scatter_m(rays, p_rays, axis), unc, coverage)
+        centre, gap = fuse_centres(rim.centre, p_rays, surf0, sec.rim_weight,
+                                   sec.rim_fusion_gate_m, w_far)
+        if gap > sec.rim_fusion_gate_m:
+            log(f"the centroid rays of the hole at {np.round(rim.centre * 1e3, 1)} mm (view 0) "
+                f"are {gap * 1e3:.2f} mm from its rim fit; weighting the rim fit {w_far:.2f}")
     a0 = surf0.normal_at(surf0.project(centre))
     if a0 @ hint < 0:
         a0 = -a0
     tri_c = [corrected_triangulation(g, T_0k, rig, surf0, sec) for g in hole_groups
              if g.triangulated]
     p_tri = loc.robust_mean(np.array(tri_c))[0] if tri_c else np.full(3, np.nan)
-    unc, unc_deg = uncertainty(rays, sig, surf0, sec, hole_groups, merge_mm, rim)
     return Hole(hole_groups, centre, a0, p_tri, unc, unc_deg, surf0.rms_m, rays,
                 len({g.view for g in hole_groups}), p_rays, rim,
-                sigma_lateral(unc, a0, p_rays, None if rim is None else rim.centre,
-                              None if rim is None else rim.n_edges / max(rim.n_profiles, 1)))
+                sigma_lateral(unc, a0, p_rays, None if rim is None else rim.centre, coverage))
 
 
 def sigma_lateral(unc_m: float, axis: np.ndarray, p_rays: np.ndarray,
