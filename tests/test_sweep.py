@@ -149,11 +149,12 @@ def test_failure_categories_from_the_stage_and_the_insert_metrics():
     assert cat({**many, "per_hole": [first_ok, short]}) == "insertion:false_seat"
     stuck = {**short, "insertion_depth_mm_estimated": 12.0}
     assert cat({**many, "per_hole": [first_ok, stuck]}) == "insertion:jam"
-    refused_2 = {"success": False, "reason": refused["refused"]}
+    refused_2 = {"success": False, "refused": refused["refused"], "reason": refused["refused"]}
     assert cat({**many, "per_hole": [first_ok, refused_2]}) == "localization:refused"
     off = {**stuck, "lateral_error_mm": 0.3}
     assert cat({**many, "per_hole": [first_ok, off]}) == "localization"
-    skipped = {"success": False, "reason": "not attempted: the withdrawal from hole 1 stopped"}
+    skipped = {"success": False, "skipped": "not attempted: the withdrawal from hole 1 stopped",
+               "reason": "not attempted: the withdrawal from hole 1 stopped"}
     assert cat({**many, "per_hole": [first_ok, skipped]}) == "insertion:reflex"
     assert cat({"success": False, "reflex": ""},
                loc={"target_hole": 0, "hole_lateral_error_mm": [0.4]}) == "localization"

@@ -220,6 +220,10 @@ class HoleOutcome:
         r["wall_s"] = self.wall_s
         if self.withdrawal_max_force_N is not None:
             r["withdrawal_max_force_N"] = self.withdrawal_max_force_N
+        for k, v in (("refused", self.refused), ("skipped", self.skipped),
+                     ("reflex", str(m.get("reflex") or ""))):
+            if v:
+                r[k] = v
         if not self.success:
             r["reason"] = (self.refused or self.skipped or str(m.get("reflex") or "")
                            or f"not seated: depth {m.get('insertion_depth_mm', 0.0):.2f} mm < "

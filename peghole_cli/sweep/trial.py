@@ -60,13 +60,9 @@ def categorize(stages: dict[str, dict], targets: list[str], failed_stage: str | 
     bad = next((h for h in per if not h.get("success")), None) if isinstance(per, list) else None
     if isinstance(per, list) and len(per) > 1 and bad is not None:
         # Several holes (target_hole: all): the first hole not seated says what went wrong; the
-        # scalars of ``ins`` are the first hole's, which may have seated.
-        reason = str(bad.get("reason", ""))
-        attempted = "insertion_depth_mm" in bad
-        ins = {**bad, "success": False,
-               "refused": reason if not attempted and "uncertainty" in reason else "",
-               "reflex": "" if reason.startswith("not seated") or (
-                   not attempted and "uncertainty" in reason) else reason}
+        # scalars of ``ins`` are the first hole's, which may have seated.  A hole left out
+        # after a withdrawal's reflex counts as that reflex.
+        ins = {**bad, "reflex": bad.get("reflex") or bad.get("skipped") or ""}
         lat = bad.get("lateral_error_mm")
     if ins.get("refused"):
         # The insert stage judged the hole's stated uncertainty too large and never moved:
