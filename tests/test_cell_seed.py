@@ -78,13 +78,13 @@ def test_unset_cell_seed_is_the_scene_seed(tmp_path):
     assert a.scene.cell == 3 and c.scene.cell == 4
 
 
-def test_faults_bring_the_scene_seed_back_into_the_calibrate_key(tmp_path):
-    # The fault stream is seeded by scene.seed: with faults configured, placements of one cell
-    # no longer calibrate alike, and their keys must say so.
+def test_faults_stay_out_of_the_calibrate_key(tmp_path):
+    # Faults are not part of any stage key: a calibration a fault interrupted is redone without
+    # them, and one made under faults is current without them (README, Faults), for placements
+    # of one cell as for one placement.
     f = ("faults.camera.drop_probability=0.1",)
     key = lambda cfg: Runner(cfg, tmp_path / "k").key("calibrate")  # noqa: E731
     a = _config(tmp_path, "mujoco", "scene.seed=1", "scene.cell_seed=7", *f)
-    b = _config(tmp_path, "mujoco", "scene.seed=2", "scene.cell_seed=7", *f)
-    assert key(a) != key(b)
-    assert (key(_config(tmp_path, "mujoco", "scene.seed=1", "scene.cell_seed=7"))
-            == key(_config(tmp_path, "mujoco", "scene.seed=2", "scene.cell_seed=7")))
+    b = _config(tmp_path, "mujoco", "scene.seed=2", "scene.cell_seed=7")
+    c = _config(tmp_path, "mujoco", "scene.seed=2", "scene.cell_seed=8", *f)
+    assert key(a) == key(b) != key(c)

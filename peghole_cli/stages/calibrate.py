@@ -29,12 +29,9 @@ VERSION = "1"
 
 
 def key_extra(config) -> str:
-    """The cell's seed (the graph leaves ``scene.seed`` out of this stage's key); with faults
-    configured also ``scene.seed``, which seeds the fault stream, and the faults themselves."""
-    extra = f"cell={config.scene.cell}"
-    if config.faults.active:
-        extra += f";seed={config.scene.seed};faults={config.section_json('faults')}"
-    return extra
+    """The cell's seed (the graph leaves ``scene.seed`` out of this stage's key).  Faults are
+    not part of any stage key (README, Faults): a run a fault stopped resumes without them."""
+    return f"cell={config.scene.cell}"
 
 
 def run(ctx: StageContext) -> dict:
